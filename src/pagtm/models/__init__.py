@@ -1,0 +1,87 @@
+"""DINOv2 ViTs and their loaders.
+
+    model = pagtm.models.load("dinov2_vits14")            # embedded weights, offline
+    model = pagtm.models.load("dinov2_vitb14", weights="salad.ckpt")
+    model = pagtm.models.load("dinov2_vitb14", weights="hub")  # torch.hub, needs internet
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from .checkpoints import CheckpointError, infer_config, load_strict, read_checkpoint, to_pagtm_state_dict
+from .config import MODEL_CONFIGS, ViTConfig, get_config
+from .embedded import MissingWeightsError, embedded_state_dict
+from .preprocess import IMAGENET_MEAN, IMAGENET_STD, fit_to_patch, preprocess
+from .vit import DinoVisionTransformer
+
+__all__ = [
+    "CheckpointError",
+    "DinoVisionTransformer",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "MODEL_CONFIGS",
+    "MissingWeightsError",
+    "ViTConfig",
+    "create_model",
+    "fit_to_patch",
+    "get_config",
+    "load",
+    "preprocess",
+]
+
+EMBEDDED = "dinov2_vits14"
+
+
+def create_model(name: str = EMBEDDED, **overrides) -> DinoVisionTransformer:
+    """A randomly initialised model of a named architecture (cost measurements, tests)."""
+    return DinoVisionTransformer(get_config(name).with_(**overrides)).eval()
+
+
+def load_hub_state_dict(name: str) -> dict:
+    """Weights from ``torch.hub.load('facebookresearch/dinov2', name)`` (needs internet)."""
+    try:
+        hub_model = torch.hub.load("facebookresearch/dinov2", name, trust_repo=True)
+    except Exception as exc:  # network, hub cache, ...
+        raise RuntimeError(
+            f"torch.hub could not fetch facebookresearch/dinov2:{name} ({exc}); without internet, "
+            "pass weights=PATH to a local checkpoint"
+        ) from exc
+    return hub_model.state_dict()
+
+
+def load(
+    name: str = EMBEDDED,
+    weights: str | Path | None = None,
+    interpolation: str | None = None,
+) -> DinoVisionTransformer:
+    """A DINOv2 ViT in eval mode with real weights.
+
+    name: architecture (``dinov2_vits14``, ``dinov2_vitb14``, ``..._reg``, ...).
+    weights: None for the embedded weights (ViT-S/14 only), a checkpoint path (upstream
+    DINOv2, Hugging Face Dinov2Model, or a VPR checkpoint holding one such backbone), or
+    ``"hub"`` for torch.hub.
+    interpolation: position-embedding resize (``"dinov2"`` or ``"hf"``); defaults to the one
+    the weights were made with (``"hf"`` for the embedded HF export, ``"dinov2"`` otherwise).
+    """
+    cfg = get_config(name)
+    if weights is None:
+        if name != EMBEDDED:
+            raise ValueError(
+                f"no embedded weights for {name!r} (only {EMBEDDED!r} has them); pass weights=PATH "
+                "to a checkpoint, or weights='hub' with internet"
+            )
+        sd, _ = embedded_state_dict()
+        fmt = "hf"
+    elif str(weights) == "hub":
+        sd, fmt = to_pagtm_state_dict(load_hub_state_dict(name))
+    else:
+        sd, fmt = to_pagtm_state_dict(read_checkpoint(weights))
+    cfg = cfg.with_(interpolation=interpolation or ("hf" if fmt == "hf" else "dinov2"))
+    if "pos_embed" in sd:
+        cfg = cfg.with_(pos_grid=int((sd["pos_embed"].shape[1] - 1) ** 0.5))
+    model = DinoVisionTransformer(cfg)
+    load_strict(model, sd)
+    return model.eval()

@@ -1,0 +1,197 @@
+"""Reading DINOv2 weights in the formats VPR users have, into our parameter names.
+
+Formats are detected from the keys:
+- upstream facebookresearch/dinov2 (``blocks.N.attn.qkv.weight``, ``ls1.gamma``, ``pos_embed``),
+  also block-chunked (``blocks.0.N.``) and nested under a prefix (SALAD's Lightning checkpoint
+  keeps the backbone under ``backbone.model.``);
+- Hugging Face ``Dinov2Model`` (``embeddings.patch_embeddings.projection.weight``,
+  ``encoder.layer.N.attention.attention.query.weight``), with or without a ``dinov2.`` prefix.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from .config import ViTConfig
+
+StateDict = dict[str, Tensor]
+
+_UPSTREAM_ANCHOR = "blocks.0.attn.qkv.weight"
+_UPSTREAM_CHUNKED = re.compile(r"blocks\.\d+\.(\d+)\.attn\.qkv\.weight$")
+_HF_ANCHOR = "embeddings.patch_embeddings.projection.weight"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit the requested DINOv2 architecture."""
+
+
+def read_checkpoint(path: str | Path) -> StateDict:
+    """Load a state dict from .safetensors, .pth/.pt/.ckpt (plain, ``state_dict`` or ``model`` nested)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    obj = torch.load(str(path), map_location="cpu", weights_only=False)
+    for key in ("state_dict", "model", "model_state_dict"):
+        if isinstance(obj, Mapping) and key in obj and isinstance(obj[key], Mapping):
+            obj = obj[key]
+            break
+    if isinstance(obj, nn.Module):
+        obj = obj.state_dict()
+    if not isinstance(obj, Mapping):
+        raise CheckpointError(f"{path} holds a {type(obj).__name__}, not a state dict")
+    return {k: v for k, v in obj.items() if isinstance(v, Tensor)}
+
+
+def detect_format(sd: Mapping[str, Tensor]) -> tuple[str, str]:
+    """Return (format, prefix) with format in {"upstream", "hf"}; raise if neither fits."""
+    for key in sd:
+        if key.endswith(_UPSTREAM_ANCHOR):
+            return "upstream", key[: -len(_UPSTREAM_ANCHOR)]
+        m = _UPSTREAM_CHUNKED.search(key)
+        if m and m.group(1) == "0":
+            return "upstream", key[: m.start()]
+        if key.endswith(_HF_ANCHOR):
+            return "hf", key[: -len(_HF_ANCHOR)]
+    sample = ", ".join(list(sd)[:6])
+    raise CheckpointError(
+        "no DINOv2 ViT weights found: expected keys like 'blocks.0.attn.qkv.weight' (facebookresearch/"
+        "dinov2) or 'embeddings.patch_embeddings.projection.weight' (Hugging Face Dinov2Model), "
+        f"possibly under a prefix; this checkpoint starts with: {sample}"
+    )
+
+
+def _strip(sd: Mapping[str, Tensor], prefix: str) -> StateDict:
+    return {k[len(prefix) :]: v for k, v in sd.items() if k.startswith(prefix)}
+
+
+def from_upstream(sd: Mapping[str, Tensor]) -> StateDict:
+    """Upstream keys (maybe chunked) -> our keys (identical names, chunks flattened)."""
+    out: StateDict = {}
+    for k, v in sd.items():
+        k = re.sub(r"^blocks\.\d+\.(\d+)\.", r"blocks.\1.", k) if re.match(r"^blocks\.\d+\.\d+\.", k) else k
+        out[k] = v
+    return out
+
+
+_HF_BLOCK = {
+    "norm1.weight": "norm1.weight",
+    "norm1.bias": "norm1.bias",
+    "norm2.weight": "norm2.weight",
+    "norm2.bias": "norm2.bias",
+    "attention.output.dense.weight": "attn.proj.weight",
+    "attention.output.dense.bias": "attn.proj.bias",
+    "layer_scale1.lambda1": "ls1.gamma",
+    "layer_scale2.lambda1": "ls2.gamma",
+    "mlp.fc1.weight": "mlp.fc1.weight",
+    "mlp.fc1.bias": "mlp.fc1.bias",
+    "mlp.fc2.weight": "mlp.fc2.weight",
+    "mlp.fc2.bias": "mlp.fc2.bias",
+    "mlp.weights_in.weight": "mlp.w12.weight",
+    "mlp.weights_in.bias": "mlp.w12.bias",
+    "mlp.weights_out.weight": "mlp.w3.weight",
+    "mlp.weights_out.bias": "mlp.w3.bias",
+}
+_HF_TOP = {
+    "embeddings.cls_token": "cls_token",
+    "embeddings.mask_token": "mask_token",
+    "embeddings.position_embeddings": "pos_embed",
+    "embeddings.register_tokens": "register_tokens",
+    "embeddings.patch_embeddings.projection.weight": "patch_embed.proj.weight",
+    "embeddings.patch_embeddings.projection.bias": "patch_embed.proj.bias",
+    "layernorm.weight": "norm.weight",
+    "layernorm.bias": "norm.bias",
+}
+
+
+def from_hf(sd: Mapping[str, Tensor]) -> StateDict:
+    """Hugging Face Dinov2Model keys -> our keys (query/key/value fused into qkv)."""
+    out: StateDict = {}
+    qkv: dict[tuple[int, str], dict[str, Tensor]] = {}
+    unknown = []
+    for k, v in sd.items():
+        if k in _HF_TOP:
+            out[_HF_TOP[k]] = v
+            continue
+        m = re.match(r"encoder\.layer\.(\d+)\.(.+)$", k)
+        if not m:
+            unknown.append(k)
+            continue
+        i, rest = int(m.group(1)), m.group(2)
+        m2 = re.match(r"attention\.attention\.(query|key|value)\.(weight|bias)$", rest)
+        if m2:
+            qkv.setdefault((i, m2.group(2)), {})[m2.group(1)] = v
+        elif rest in _HF_BLOCK:
+            out[f"blocks.{i}.{_HF_BLOCK[rest]}"] = v
+        else:
+            unknown.append(k)
+    for (i, kind), parts in qkv.items():
+        if set(parts) != {"query", "key", "value"}:
+            raise CheckpointError(f"layer {i} {kind}: has {sorted(parts)}, needs query, key and value")
+        out[f"blocks.{i}.attn.qkv.{kind}"] = torch.cat([parts["query"], parts["key"], parts["value"]], 0)
+    if "mask_token" in out and out["mask_token"].dim() == 3:
+        out["mask_token"] = out["mask_token"].reshape(1, -1)
+    for k in unknown:  # kept so that the strict load reports them as unexpected
+        out[k] = sd[k]
+    return out
+
+
+def to_pagtm_state_dict(sd: Mapping[str, Tensor]) -> tuple[StateDict, str]:
+    """Any supported checkpoint -> (our state dict, detected format)."""
+    fmt, prefix = detect_format(sd)
+    sub = _strip(sd, prefix)
+    return (from_upstream(sub) if fmt == "upstream" else from_hf(sub)), fmt
+
+
+def infer_config(sd: Mapping[str, Tensor], **overrides) -> ViTConfig:
+    """Architecture implied by a state dict in our naming (head dim 64, as in every DINOv2 ViT)."""
+    dim = sd["cls_token"].shape[-1]
+    depth = 1 + max(int(m.group(1)) for k in sd if (m := re.match(r"blocks\.(\d+)\.", k)))
+    n_pos = sd["pos_embed"].shape[1] - 1
+    ffn = "swiglu" if "blocks.0.mlp.w12.weight" in sd else "mlp"
+    hidden = sd["blocks.0.mlp.fc1.weight"].shape[0] if ffn == "mlp" else None
+    cfg = ViTConfig(
+        embed_dim=dim,
+        depth=depth,
+        num_heads=dim // 64,
+        mlp_ratio=hidden / dim if hidden else 4.0,
+        patch_size=sd["patch_embed.proj.weight"].shape[-1],
+        pos_grid=int(math.isqrt(n_pos)),
+        num_register_tokens=sd["register_tokens"].shape[1] if "register_tokens" in sd else 0,
+        ffn=ffn,
+        layerscale="blocks.0.ls1.gamma" in sd,
+    )
+    return cfg.with_(**overrides) if overrides else cfg
+
+
+def load_strict(model: nn.Module, sd: Mapping[str, Tensor]) -> None:
+    """Load all of ``sd`` into ``model`` or raise listing missing/unexpected keys and shape clashes."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(sd))
+    # mask_token is unused at inference and absent from some exports: default it to zeros.
+    if missing == ["mask_token"]:
+        sd = dict(sd, mask_token=torch.zeros_like(own["mask_token"]))
+        missing = []
+    unexpected = sorted(set(sd) - set(own))
+    shapes = [
+        f"{k}: checkpoint {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in sorted(set(sd) & set(own))
+        if sd[k].shape != own[k].shape
+    ]
+    if missing or unexpected or shapes:
+        lines = ["checkpoint does not fit this DINOv2 architecture (pick the model name that matches it):"]
+        for title, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
+            if items:
+                shown = items[:12] + ([f"... {len(items) - 12} more"] if len(items) > 12 else [])
+                lines.append(f"  {title} ({len(items)}): " + ", ".join(shown))
+        raise CheckpointError("\n".join(lines))
+    model.load_state_dict(sd, strict=True)
