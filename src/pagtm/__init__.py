@@ -1,3 +1,15 @@
-"""pagtm: training-free token merging for DINOv2 visual place recognition."""
+"""pagtm: training-free token merging for DINOv2 visual place recognition.
+
+    import pagtm
+    model = pagtm.models.load("dinov2_vits14")     # embedded DINOv2 ViT-S/14, offline
+    pagtm.apply(model, method="pagtm", r=0.5)       # or "tome", "tofu"
+    feats = model.forward_features(images)          # fewer patch tokens
+    state = pagtm.last_state(model)                 # sizes, positions, source map
+    pagtm.remove(model)
+"""
+
+from . import merging, models
+from .merging import MergeConfig, apply, last_state, remove, unmerge, unmerge_to_grid
 
 __version__ = "0.1.0"
+__all__ = ["MergeConfig", "apply", "last_state", "merging", "models", "remove", "unmerge", "unmerge_to_grid"]

@@ -1,0 +1,36 @@
+"""Token reduction for DINOv2 ViTs: PAGTM, ToMe and ToFu on one schedule and one matching skeleton."""
+
+from __future__ import annotations
+
+from torch import nn
+
+from .config import METHODS, MergeConfig
+from .patch import apply_config, context, find_vit, last_state, remove
+from .schedule import check_feasible, protected_count, removals_per_layer
+from .state import TokenState, unmerge, unmerge_to_grid
+
+__all__ = [
+    "METHODS",
+    "MergeConfig",
+    "TokenState",
+    "apply",
+    "check_feasible",
+    "context",
+    "find_vit",
+    "last_state",
+    "protected_count",
+    "removals_per_layer",
+    "remove",
+    "unmerge",
+    "unmerge_to_grid",
+]
+
+
+def apply(model: nn.Module, method: str = "pagtm", r: float | None = 0.5, **options) -> nn.Module:
+    """Patch ``model`` in place to reduce tokens with ``method`` at ratio ``r``; returns it.
+
+    ``options`` are the fields of :class:`MergeConfig` (e.g. ``lambda_pos=0.3``,
+    ``use_protection=False``, ``tokens_per_layer=8``, ``prop_attn=True``). ``pagtm.remove``
+    undoes it. Works on pagtm's ViT and facebookresearch/dinov2's, also inside a wrapper.
+    """
+    return apply_config(model, MergeConfig.from_options(method, r, **options))

@@ -1,0 +1,97 @@
+"""What the three methods share: one reduction step between attention and MLP."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..models.attention import AttentionExtras
+from .config import MergeConfig
+from .matching import MergeFn, make_merge, select_pairs, split_candidates, weighted_mean
+from .schedule import protects
+from .state import TokenState
+
+
+def gather_tokens(t: Tensor, idx: Tensor) -> Tensor:
+    """t: [B, n, C], idx: [B, k] -> [B, k, C]."""
+    return t.gather(1, idx.unsqueeze(-1).expand(-1, -1, t.shape[-1]))
+
+
+def cosine_scores(keys: Tensor, src: Tensor, dst: Tensor) -> Tensor:
+    """Cosine similarity of head-averaged keys. keys: [B, n, D] -> [B, ns, nd]."""
+    k = keys / keys.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return gather_tokens(k, src) @ gather_tokens(k, dst).transpose(1, 2)
+
+
+class ReductionMethod:
+    """One method on the shared schedule. Subclasses define scores, protection and merge maths."""
+
+    name = "base"
+
+    def __init__(self, cfg: MergeConfig, depth: int):
+        self.cfg = cfg
+        self.depth = depth
+
+    # --- what subclasses change -------------------------------------------------------
+    def needs_importance(self, layer: int) -> bool:
+        return False
+
+    def scores(self, layer: int, keys: Tensor, importance: Tensor | None, state: TokenState,
+               src: Tensor, dst: Tensor) -> Tensor:
+        """[B, ns, nd] merging priority of every (source, destination) pair."""
+        return cosine_scores(keys, src, dst)
+
+    def merge_fn(self, layer: int) -> MergeFn:
+        return weighted_mean
+
+    # --- shared -----------------------------------------------------------------------
+    def attention_request(self, layer: int) -> dict[str, bool]:
+        """Side outputs the attention of block ``layer`` must return."""
+        imp = self.needs_importance(layer)
+        return {
+            "return_keys": True,
+            "return_probs": imp and self.cfg.importance == "mean",
+            "return_cls_probs": imp and self.cfg.importance == "cls",
+        }
+
+    def importance(self, extras: AttentionExtras, num_prefix: int) -> Tensor:
+        """[B, n] attention each patch token receives, averaged over heads and over all queries
+        (``importance="mean"``) or over heads for the CLS query only (``"cls"``)."""
+        if extras.probs is not None:
+            return extras.probs.mean(dim=(1, 2))[:, num_prefix:]
+        return extras.cls_probs.mean(dim=1)[:, num_prefix:]
+
+    def reduce(self, x: Tensor, extras: AttentionExtras, state: TokenState, layer: int, m: int, k: int) -> Tensor:
+        """Remove m patch tokens from x: [B, P + n, C] -> [B, P + n - m, C]; updates ``state``.
+
+        k: tokens to protect in this block when the method protects (PAGTM Eq. 1).
+        """
+        P = state.num_prefix
+        prefix, patches = x[:, :P], x[:, P:]
+        B, n, _ = patches.shape
+        keys = extras.keys[:, P:]
+        importance = self.importance(extras, P) if self.needs_importance(layer) else None
+        protected = None
+        if protects(self.cfg, layer) and k > 0:
+            top = importance.topk(k, dim=1).indices
+            protected = torch.zeros(B, n, dtype=torch.bool, device=x.device).scatter(1, top, True)
+        src_idx, dst_idx = split_candidates(n, B, x.device, protected, k if protected is not None else 0)
+        scores = self.scores(layer, keys, importance, state, src_idx, dst_idx)
+        src_pick, dst_pick = select_pairs(scores, m)
+        merge = make_merge(src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick), n)
+        weight = state.size if self.cfg.size_weighted else torch.ones_like(state.size)
+        patches = self.merge_fn(layer)(merge, patches, weight)
+        if self.cfg.record:
+            state.history.append({
+                "layer": layer + 1,
+                "pos": state.pos,
+                "importance": importance,
+                "protected": protected,
+                "src": merge.src,
+                "dst": merge.dst,
+            })
+        state.size = merge.take(merge.add_into_dst(state.size))
+        state.pos = merge.take(state.pos)
+        state.assign = merge.old_to_new.gather(1, state.assign)
+        state.merged = True
+        return torch.cat([prefix, patches], dim=1)

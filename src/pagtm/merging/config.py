@@ -1,0 +1,80 @@
+"""Configuration of one token-reduction method on the shared schedule."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+
+METHODS = ("pagtm", "tome", "tofu")
+
+# Defaults that differ by method: each paper's own choice.
+_METHOD_DEFAULTS = {
+    # ToMe (Bolya et al. 2023): size-weighted average and proportional attention.
+    "tome": {"size_weighted": True, "prop_attn": True},
+    # ToFu (Kim et al. 2024) builds on ToMe's matching, sizes and proportional attention.
+    "tofu": {"size_weighted": True, "prop_attn": True},
+    # PAGTM, Eq. 6: plain average of the pair, no proportional attention mentioned.
+    "pagtm": {"size_weighted": False, "prop_attn": False},
+}
+
+
+@dataclass
+class MergeConfig:
+    """What to merge, how many, and every knob of the three methods.
+
+    Schedule (paper III-E): ``r`` is the fraction of the N input patch tokens removed in
+    total; every one of the L blocks removes floor(floor(N * r) / L). ToMe's own form is
+    ``tokens_per_layer``: a constant per block, or a list with one entry per block.
+    """
+
+    method: str = "pagtm"
+    r: float | None = 0.5
+    tokens_per_layer: int | Sequence[int] | None = None
+    size_weighted: bool | None = None  # None: the method's default (see _METHOD_DEFAULTS)
+    prop_attn: bool | None = None
+    # PAGTM (paper III-B..F); defaults are the paper's.
+    lambda_feat: float = 0.6
+    lambda_pos: float = 0.2
+    lambda_att: float = 0.2
+    use_feat: bool = True
+    use_pos: bool = True
+    use_att_penalty: bool = True
+    use_protection: bool = True
+    attention_from_layer: int = 3  # 1-indexed: layers 1-2 use neither protection nor S_att
+    k_max_ratio: float = 0.2  # k_max = 20% of the input patch tokens
+    importance: str = "mean"  # "mean": over heads and all queries; "cls": over heads, CLS query
+    eps: float = 1e-6
+    # ToFu: how many leading blocks prune instead of merging (None: the first half).
+    prune_layers: int | None = None
+    # Keep per-layer importance and protection for figures (small cost).
+    record: bool = False
+    extra: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of: {', '.join(METHODS)}")
+        if self.tokens_per_layer is not None:
+            self.r = None
+            per = [self.tokens_per_layer] if isinstance(self.tokens_per_layer, int) else list(self.tokens_per_layer)
+            if any((not isinstance(t, int)) or t < 0 for t in per):
+                raise ValueError(f"tokens_per_layer must be non-negative integers, got {self.tokens_per_layer!r}")
+        elif self.r is None or not (isinstance(self.r, (int, float)) and 0 <= self.r < 1) or math.isnan(self.r):
+            raise ValueError(f"r must be a fraction in [0, 1) (0.5 removes half the patch tokens), got {self.r!r}")
+        for key, value in _METHOD_DEFAULTS[self.method].items():
+            if getattr(self, key) is None:
+                setattr(self, key, value)
+        if self.importance not in ("mean", "cls"):
+            raise ValueError(f"importance must be 'mean' or 'cls', got {self.importance!r}")
+        if self.attention_from_layer < 1:
+            raise ValueError("attention_from_layer is 1-indexed and must be >= 1")
+        if not 0 <= self.k_max_ratio <= 1:
+            raise ValueError(f"k_max_ratio must be in [0, 1], got {self.k_max_ratio}")
+
+    @classmethod
+    def from_options(cls, method: str, r: float | None, **options) -> "MergeConfig":
+        names = {f.name for f in fields(cls)} - {"method", "r", "extra"}
+        bad = sorted(set(options) - names)
+        if bad:
+            raise TypeError(f"unknown option(s) {', '.join(bad)} for pagtm.apply; valid: {', '.join(sorted(names))}")
+        return cls(method=method, r=r, **options)

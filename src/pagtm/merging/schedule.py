@@ -1,0 +1,78 @@
+"""How many tokens every block removes, and whether that is possible."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+from .config import MergeConfig
+
+
+def removals_per_layer(cfg: MergeConfig, num_patches: int, depth: int) -> list[int]:
+    """Tokens each block removes. Ratio form: M = floor(N r), m = floor(M / L) in every block."""
+    if cfg.tokens_per_layer is not None:
+        per = cfg.tokens_per_layer
+        if isinstance(per, int):
+            return [per] * depth
+        per = list(per)
+        if len(per) != depth:
+            raise ValueError(f"tokens_per_layer has {len(per)} entries but the model has {depth} blocks")
+        return per
+    total = math.floor(num_patches * cfg.r)
+    return [total // depth] * depth
+
+
+def effective_r(cfg: MergeConfig, num_patches: int, depth: int) -> float:
+    """r itself, or for ToMe's per-layer form the fraction of patch tokens it removes."""
+    if cfg.r is not None:
+        return cfg.r
+    return sum(removals_per_layer(cfg, num_patches, depth)) / max(num_patches, 1)
+
+
+def protected_count(cfg: MergeConfig, num_patches: int, depth: int) -> int:
+    """PAGTM Eq. 1: k = floor((1 - r) * k_max), k_max = floor(k_max_ratio * N)."""
+    k_max = math.floor(cfg.k_max_ratio * num_patches)
+    return math.floor((1 - effective_r(cfg, num_patches, depth)) * k_max)
+
+
+def protects(cfg: MergeConfig, layer: int) -> bool:
+    """Whether block ``layer`` (0-based) protects tokens."""
+    return cfg.method == "pagtm" and cfg.use_protection and layer + 1 >= cfg.attention_from_layer
+
+
+def _first_violation(cfg: MergeConfig, num_patches: int, depth: int):
+    plan = removals_per_layer(cfg, num_patches, depth)
+    k = protected_count(cfg, num_patches, depth)
+    n = num_patches
+    for layer, m in enumerate(plan):
+        kk = k if protects(cfg, layer) else 0
+        avail = max(n - kk, 0) // 2
+        if m > avail:
+            return plan, (layer, m, avail, n, kk)
+        n -= m
+    return plan, None
+
+
+def check_feasible(cfg: MergeConfig, num_patches: int, depth: int) -> list[int]:
+    """Removals per layer, after checking that every block has enough sources to merge.
+
+    Sources are half of the mergeable (unprotected) patch tokens, so a block with n patch
+    tokens and k protected can remove at most floor((n - k) / 2). Raises, naming the largest
+    r that would work, instead of silently merging fewer tokens.
+    """
+    plan, bad = _first_violation(cfg, num_patches, depth)
+    if bad is None:
+        return plan
+    layer, m, avail, n, kk = bad
+    hint = ""
+    if cfg.r is not None:
+        ok = [
+            x / 100
+            for x in range(100)
+            if _first_violation(replace(cfg, r=x / 100), num_patches, depth)[1] is None
+        ]
+        hint = f"; at this input size r <= {max(ok):.2f} works"
+    raise ValueError(
+        f"{cfg.method}: block {layer + 1} must remove {m} tokens but only {avail} of its {n} patch "
+        f"tokens can be sources ({kk} protected){hint}. Lower r or tokens_per_layer, or use a larger image."
+    )

@@ -1,0 +1,16 @@
+"""ToFu (Kim et al., WACV 2024): ToMe's matching; the first blocks prune the chosen sources,
+later blocks merge them with MLERP (norm-preserving average)."""
+
+from .base import ReductionMethod
+from .matching import MergeFn, mlerp, prune
+
+
+class ToFu(ReductionMethod):
+    name = "tofu"
+
+    @property
+    def prune_layers(self) -> int:
+        return self.depth // 2 if self.cfg.prune_layers is None else self.cfg.prune_layers
+
+    def merge_fn(self, layer: int) -> MergeFn:
+        return prune if layer < self.prune_layers else mlerp
