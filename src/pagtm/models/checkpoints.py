@@ -173,6 +173,19 @@ def infer_config(sd: Mapping[str, Tensor], **overrides) -> ViTConfig:
     return cfg.with_(**overrides) if overrides else cfg
 
 
+def _guess_name(sd: Mapping[str, Tensor]) -> str | None:
+    from .config import MODEL_CONFIGS
+
+    try:
+        cfg = infer_config(sd)
+    except (KeyError, ValueError):
+        return None
+    for name, known in MODEL_CONFIGS.items():
+        if (known.embed_dim, known.depth, known.num_register_tokens) == (cfg.embed_dim, cfg.depth, cfg.num_register_tokens):
+            return name
+    return f"a ViT with embed_dim={cfg.embed_dim}, depth={cfg.depth}"
+
+
 def load_strict(model: nn.Module, sd: Mapping[str, Tensor]) -> None:
     """Load all of ``sd`` into ``model`` or raise listing missing/unexpected keys and shape clashes."""
     own = model.state_dict()
@@ -182,13 +195,17 @@ def load_strict(model: nn.Module, sd: Mapping[str, Tensor]) -> None:
         sd = dict(sd, mask_token=torch.zeros_like(own["mask_token"]))
         missing = []
     unexpected = sorted(set(sd) - set(own))
+    top_first = lambda k: (k.startswith("blocks."), k)  # noqa: E731 - embeddings say most, list them first
     shapes = [
         f"{k}: checkpoint {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}"
-        for k in sorted(set(sd) & set(own))
+        for k in sorted(set(sd) & set(own), key=top_first)
         if sd[k].shape != own[k].shape
     ]
     if missing or unexpected or shapes:
         lines = ["checkpoint does not fit this DINOv2 architecture (pick the model name that matches it):"]
+        guess = _guess_name(sd)
+        if guess:
+            lines[0] += f" the checkpoint looks like {guess}"
         for title, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
             if items:
                 shown = items[:12] + ([f"... {len(items) - 12} more"] if len(items) > 12 else [])

@@ -1,0 +1,196 @@
+"""pagtm.apply on real DINOv2 weights: our ViT and facebookresearch/dinov2's class."""
+
+import pytest
+import torch
+from torch import nn
+
+import pagtm
+from pagtm.merging import removals_per_layer
+from tests.conftest import images
+
+METHODS = ["tome", "tofu", "pagtm"]
+
+
+@pytest.fixture()
+def ours(vits14):
+    yield vits14
+    pagtm.remove(vits14)
+
+
+@pytest.fixture()
+def upstream(upstream_vits14):
+    yield upstream_vits14
+    pagtm.remove(upstream_vits14)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("which", ["ours", "upstream"])
+def test_r0_reproduces_unpatched(method, which, request):
+    model = request.getfixturevalue(which)
+    x = images(seed=4, size=224)
+    with torch.no_grad():
+        ref = model.forward_features(x)
+        pagtm.apply(model, method, r=0.0)
+        got = model.forward_features(x)
+    for key in ("x_norm_clstoken", "x_norm_patchtokens"):
+        assert (got[key] - ref[key]).abs().max() <= 1e-6
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("r", [0.3, 0.5, 0.7])
+def test_schedule_sizes_and_prefix(ours, method, r):
+    x = images(seed=5, size=322)
+    pagtm.apply(ours, method, r=r, record=True)
+    with torch.no_grad():
+        f = ours.forward_features(x)
+    state = pagtm.last_state(ours)
+    N, L = 529, 12
+    m = (int(N * r)) // L
+    assert state.tokens_per_layer == [N - m * (i + 1) for i in range(L)]
+    assert f["x_norm_patchtokens"].shape == (2, N - m * L, 384)
+    assert f["x_prenorm"].shape[1] == 1 + N - m * L  # CLS survives
+    assert torch.equal(state.size.sum(1), torch.full((2,), float(N)))
+    assert state.assign.shape == (2, N) and int(state.assign.max()) == N - m * L - 1
+    # every original patch belongs to exactly the token whose size counts it
+    counts = torch.stack([torch.bincount(a, minlength=N - m * L) for a in state.assign]).float()
+    assert torch.equal(counts, state.size)
+    if method == "pagtm":
+        k = int((1 - r) * int(0.2 * N))
+        for rec in state.history:
+            if rec["layer"] <= 2:
+                assert rec["protected"] is None and rec["importance"] is None
+            else:
+                prot = rec["protected"]
+                assert prot.sum(1).tolist() == [k, k]
+                merged = torch.zeros_like(prot).scatter(1, rec["src"], True).scatter(1, rec["dst"], True)
+                assert not (merged & prot).any()
+
+
+def test_unmerge_to_grid(ours):
+    pagtm.apply(ours, "pagtm", r=0.5)
+    with torch.no_grad():
+        f = ours.forward_features(images(seed=6, size=322))
+    state = pagtm.last_state(ours)
+    tokens = f["x_norm_patchtokens"]
+    full = pagtm.unmerge(tokens, state.assign)
+    assert full.shape == (2, 529, 384)
+    for b in range(2):
+        for p in (0, 100, 528):
+            assert torch.equal(full[b, p], tokens[b, state.assign[b, p]])
+    grid = pagtm.unmerge_to_grid(tokens, state)
+    assert grid.shape == (2, 384, 23, 23)
+    assert torch.equal(grid[1, :, 4, 7], full[1, 4 * 23 + 7])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_batched_equals_one_by_one(ours, method):
+    x = images(seed=7, batch=3, size=224)
+    pagtm.apply(ours, method, r=0.5)
+    with torch.no_grad():
+        batched = ours.forward_features(x)["x_norm_patchtokens"]
+        assign = pagtm.last_state(ours).assign.clone()
+        for b in range(3):
+            single = ours.forward_features(x[b : b + 1])["x_norm_patchtokens"]
+            assert (single[0] - batched[b]).abs().max() <= 1e-4
+            assert torch.equal(pagtm.last_state(ours).assign[0], assign[b])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_upstream_class_matches_ours_when_patched(method, upstream, vits14_dinov2_interp):
+    x = images(seed=8, size=322)
+    try:
+        pagtm.apply(upstream, method, r=0.5)
+        pagtm.apply(vits14_dinov2_interp, method, r=0.5)
+        with torch.no_grad():
+            a = upstream.forward_features(x)["x_norm_patchtokens"]
+            b = vits14_dinov2_interp.forward_features(x)["x_norm_patchtokens"]
+        assert a.shape == b.shape == (2, 265, 384)
+        assert (a - b).abs().max() <= 1e-3
+    finally:
+        pagtm.remove(vits14_dinov2_interp)
+
+
+def test_upstream_chunked_blocks_and_wrapper(upstream_vits14):
+    """torch.hub-style models without chunks, block-chunked ones, and models inside a wrapper."""
+    vt = pytest.importorskip("dinov2.models.vision_transformer")
+    chunked = vt.vit_small(patch_size=14, img_size=518, init_values=1.0, block_chunks=1).eval()
+    sd = {(k.replace("blocks.", "blocks.0.", 1) if k.startswith("blocks.") else k): v for k, v in upstream_vits14.state_dict().items()}
+    chunked.load_state_dict(sd)
+
+    class Wrapper(nn.Module):  # like SALAD's backbone wrapper
+        def __init__(self, vit):
+            super().__init__()
+            self.model = vit
+
+    wrapped = Wrapper(chunked)
+    pagtm.apply(wrapped, "tome", r=0.5)
+    with torch.no_grad():
+        f = wrapped.model.forward_features(images(seed=9, size=224))
+    assert f["x_norm_patchtokens"].shape == (2, 256 - 10 * 12, 384)
+    assert pagtm.last_state(wrapped).tokens_per_layer[-1] == 136
+    pagtm.remove(wrapped)
+    assert "forward" not in wrapped.model.blocks[0][0].__dict__
+
+
+def test_registers_are_kept(vits14):
+    sd = dict(vits14.state_dict(), register_tokens=torch.randn(1, 4, 384))
+    model = pagtm.models.DinoVisionTransformer(pagtm.models.get_config("dinov2_vits14_reg")).eval()
+    model.load_state_dict(sd)
+    for method in METHODS:
+        pagtm.apply(model, method, r=0.5)
+        with torch.no_grad():
+            f = model.forward_features(images(seed=10, size=224))
+        assert f["x_norm_regtokens"].shape == (2, 4, 384)
+        assert f["x_norm_patchtokens"].shape == (2, 256 - 10 * 12, 384)
+        assert pagtm.last_state(model).num_prefix == 5
+
+
+def test_remove_restores_exactly(ours):
+    x = images(seed=11, size=224)
+    with torch.no_grad():
+        ref = ours(x)
+        pagtm.apply(ours, "pagtm", r=0.5)
+        assert not torch.equal(ours(x), ref)
+        pagtm.remove(ours)
+        assert torch.equal(ours(x), ref)
+
+
+def test_tome_per_layer_form(ours):
+    pagtm.apply(ours, "tome", r=None, tokens_per_layer=[8] * 6 + [0] * 6)
+    with torch.no_grad():
+        ours.forward_features(images(seed=12, size=224))
+    assert pagtm.last_state(ours).tokens_per_layer == [248, 240, 232, 224, 216, 208] + [208] * 6
+    assert removals_per_layer(pagtm.MergeConfig(method="tome", tokens_per_layer=5), 256, 12) == [5] * 12
+
+
+def test_proportional_attention_sdpa_equals_explicit():
+    from pagtm.models.attention import attend
+    from pagtm.models.vit import Attention
+
+    torch.manual_seed(0)
+    attn = Attention(32, 4).eval()
+    x = torch.randn(2, 10, 32)
+    bias = torch.rand(2, 10).log1p()
+    a, _ = attend(attn, x, bias)
+    b, extras = attend(attn, x, bias, return_probs=True)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(extras.probs.sum(-1), torch.ones(2, 4, 10))
+    c, _ = attend(attn, x, None)
+    assert not torch.allclose(a, c)  # the bias really changes attention
+    _, cls = attend(attn, x, bias, return_cls_probs=True)
+    torch.testing.assert_close(cls.cls_probs, extras.probs[:, :, 0])
+
+
+def test_bad_arguments(ours):
+    with pytest.raises(ValueError, match="unknown method 'tomee'; choose one of: pagtm, tome, tofu"):
+        pagtm.apply(ours, "tomee", r=0.5)
+    for r in (1.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match=r"r must be a fraction in \[0, 1\)"):
+            pagtm.apply(ours, "pagtm", r=r)
+    with pytest.raises(TypeError, match="cannot patch Linear: no DINOv2 ViT found"):
+        pagtm.apply(nn.Linear(3, 3), "tome", r=0.5)
+    with pytest.raises(TypeError, match="unknown option.*lambda_size"):
+        pagtm.apply(ours, "pagtm", r=0.5, lambda_size=0.1)
+    pagtm.apply(ours, "pagtm", r=0.95)
+    with pytest.raises(ValueError, match=r"block 12 must remove .* tokens but only .* r <= 0\.\d\d works"):
+        ours(images(size=224))

@@ -1,0 +1,163 @@
+"""Each method's reduction step against a slow, obviously-correct loop written here."""
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from pagtm.merging import MergeConfig
+from pagtm.merging.patch import METHOD_CLASSES
+from pagtm.merging.state import TokenState
+from pagtm.models.attention import AttentionExtras
+
+P = 1  # CLS only
+
+
+def _case(seed, n_side=6, C=8, heads=2, merged_layers=0):
+    g = torch.Generator().manual_seed(seed)
+    B, n = 2, n_side * n_side
+    x = torch.randn(B, P + n, C, generator=g)
+    keys = torch.randn(B, P + n, 4, generator=g)
+    probs = torch.randn(B, heads, P + n, P + n, generator=g).softmax(-1)
+    state = TokenState.start(B, (n_side, n_side), P, "cpu", torch.float32)
+    if merged_layers:  # tokens of unequal sizes at scattered positions
+        state.size = torch.randint(1, 4, (B, n), generator=g).float()
+        state.pos = torch.stack([torch.randperm(n, generator=g) for _ in range(B)])
+    return x, AttentionExtras(keys=keys, probs=probs), state
+
+
+def _reference(cfg, layer, m, k, x, extras, state, depth):
+    """Loops over images, tokens and pairs; follows the papers' text directly."""
+    outs = []
+    for b in range(x.shape[0]):
+        toks = [x[b, P + i] for i in range(x.shape[1] - P)]
+        n = len(toks)
+        keys = [extras.keys[b, P + i] for i in range(n)]
+        imp = [float(extras.probs[b, :, :, P + i].mean()) for i in range(n)]
+        size = [float(state.size[b, i]) for i in range(n)]
+        w = state.grid[1]
+        rc = [(int(state.pos[b, i]) // w, int(state.pos[b, i]) % w) for i in range(n)]
+        attn_on = cfg.method == "pagtm" and layer + 1 >= cfg.attention_from_layer
+        protected = set()
+        if attn_on and cfg.use_protection:
+            protected = set(sorted(range(n), key=lambda i: -imp[i])[:k])
+        cand = [i for i in range(n) if i not in protected]
+        dst, src = cand[0::2], cand[1::2]
+
+        def cos(i, j):
+            return float(keys[i] @ keys[j] / (keys[i].norm() * keys[j].norm()))
+
+        def score(i, j):
+            if cfg.method != "pagtm":
+                return cos(i, j)
+            d = {(a, c): math.dist(rc[a], rc[c]) for a in src for c in dst}
+            dmin, dmax = min(d.values()), max(d.values())
+            s = cfg.lambda_feat * cos(i, j) if cfg.use_feat else 0.0
+            if cfg.use_pos:
+                s += cfg.lambda_pos * (1 - (d[i, j] - dmin) / (dmax - dmin + cfg.eps))
+            if attn_on and cfg.use_att_penalty:
+                imin, imax = min(imp), max(imp)
+                s += cfg.lambda_att * (1 - ((imp[i] + imp[j]) / 2 - imin) / (imax - imin + cfg.eps))
+            return s
+
+        best = {i: max(dst, key=lambda j: score(i, j)) for i in src}
+        chosen = sorted(src, key=lambda i: -score(i, best[i]))[:m]
+        groups = {j: [j] for j in dst}
+        for i in chosen:
+            groups[best[i]].append(i)
+        new = list(toks)
+        for j, members in groups.items():
+            if len(members) == 1:
+                continue
+            wts = [size[i] if cfg.size_weighted else 1.0 for i in members]
+            mean = sum(wt * toks[i] for wt, i in zip(wts, members)) / sum(wts)
+            if cfg.method == "tofu":
+                prune = layer < (depth // 2 if cfg.prune_layers is None else cfg.prune_layers)
+                if prune:
+                    mean = toks[j]
+                else:
+                    mean = mean / mean.norm() * max(toks[i].norm() for i in members)
+            new[j] = mean
+        kept = [new[i] for i in range(n) if i not in chosen]
+        outs.append(torch.cat([x[b, :P], torch.stack(kept)]))
+    return torch.stack(outs)
+
+
+CASES = [
+    ("tome", {}, 0),
+    ("tome", {}, 4),
+    ("tofu", {}, 1),  # prune block
+    ("tofu", {}, 9),  # MLERP block
+    ("pagtm", {}, 0),  # layer 1: feature + position
+    ("pagtm", {}, 5),  # layer 6: + penalty + protection
+    ("pagtm", {"use_protection": False}, 5),
+    ("pagtm", {"use_pos": False, "use_att_penalty": False, "use_protection": False}, 5),
+    ("pagtm", {"size_weighted": True, "importance": "mean"}, 3),
+]
+
+
+@pytest.mark.parametrize("method,options,layer", CASES)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("r,m", [(0.3, 3), (0.5, 7)])
+def test_reduce_matches_loop_reference(method, options, layer, seed, r, m):
+    depth = 12
+    cfg = MergeConfig(method=method, r=r, **options)
+    x, extras, state = _case(seed, merged_layers=layer)
+    k = int((1 - r) * int(0.2 * 36))
+    want = _reference(cfg, layer, m, k, x, extras, state, depth)
+    got = METHOD_CLASSES[method](cfg, depth).reduce(x.clone(), extras, state, layer, m, k)
+    assert got.shape == (2, P + 36 - m, 8)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_state_updates_match_the_merge():
+    cfg = MergeConfig(method="pagtm", r=0.5, record=True)
+    x, extras, state = _case(3, merged_layers=4)
+    size_before, pos_before = state.size.clone(), state.pos.clone()
+    METHOD_CLASSES["pagtm"](cfg, 12).reduce(x, extras, state, 4, 6, 3)
+    rec = state.history[-1]
+    for b in range(2):
+        src, dst = rec["src"][b].tolist(), rec["dst"][b].tolist()
+        kept = [i for i in range(36) if i not in src]
+        assert state.pos[b].tolist() == [int(pos_before[b, i]) for i in kept]  # destinations keep their place
+        expect = size_before[b].clone()
+        for s, d in zip(src, dst):
+            expect[d] += size_before[b, s]
+        assert state.size[b].tolist() == [float(expect[i]) for i in kept]
+        # protected tokens take no part in this block's merges
+        prot = set(rec["protected"][b].nonzero().flatten().tolist())
+        assert len(prot) == 3 and not prot & (set(src) | set(dst))
+    assert torch.equal(state.size.sum(1), size_before.sum(1))
+
+
+def test_loop_reference_is_not_trivial():
+    """Guard: the reference really depends on position and attention (else it proves little)."""
+    x, extras, state = _case(0, merged_layers=5)
+    a = _reference(MergeConfig(method="pagtm", r=0.5), 5, 7, 3, x, extras, state, 12)
+    b = _reference(MergeConfig(method="pagtm", r=0.5, use_pos=False), 5, 7, 3, x, extras, state, 12)
+    c = _reference(MergeConfig(method="tome", r=0.5), 5, 7, 3, x, extras, state, 12)
+    assert not torch.allclose(a, b) and not torch.allclose(a, c)
+
+
+def test_split_alternates_like_tome():
+    from pagtm.merging.matching import split_candidates
+
+    src, dst = split_candidates(7, 1, "cpu")
+    assert src.tolist() == [[1, 3, 5]] and dst.tolist() == [[0, 2, 4, 6]]
+    prot = torch.tensor([[False, True, False, False, True, False, False]])
+    src, dst = split_candidates(7, 1, "cpu", prot, 2)
+    assert src.tolist() == [[2, 5]] and dst.tolist() == [[0, 3, 6]]
+
+
+def test_all_pairs_reference_agrees_with_select_pairs():
+    from pagtm.merging.matching import select_pairs
+
+    g = torch.Generator().manual_seed(5)
+    scores = torch.randn(3, 9, 10, generator=g)
+    src, dst = select_pairs(scores, 4)
+    for b in range(3):
+        best = {i: max(range(10), key=lambda j: float(scores[b, i, j])) for i in range(9)}
+        top = sorted(range(9), key=lambda i: -float(scores[b, i, best[i]]))[:4]
+        assert src[b].tolist() == top and dst[b].tolist() == [best[i] for i in top]
+    assert list(itertools.chain(src.shape)) == [3, 4]
