@@ -1,0 +1,72 @@
+"""SALAD (Izquierdo & Civera, CVPR 2024): optimal-transport assignment of tokens to clusters with
+a dust bin, plus a global-token branch. State-dict compatible with serizba/salad's aggregator;
+tokens are taken as a set, so merged tokens need no 2D grid (1x1 convs act per token)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..tokens import TokenSet
+
+
+def sinkhorn_log(scores: Tensor, log_a: Tensor, log_b: Tensor, iters: int) -> Tensor:
+    """Log-space Sinkhorn: scores [B, M, N], marginals log_a [B, M], log_b [B, N] -> log plan."""
+    u, v = torch.zeros_like(log_a), torch.zeros_like(log_b)
+    for _ in range(iters):
+        u = log_a - torch.logsumexp(scores + v.unsqueeze(1), dim=2)
+        v = log_b - torch.logsumexp(scores + u.unsqueeze(2), dim=1)
+    return scores + u.unsqueeze(2) + v.unsqueeze(1)
+
+
+def optimal_transport_with_dustbin(scores: Tensor, dust: Tensor, iters: int = 3) -> Tensor:
+    """scores: [B, m, n] cluster-token scores -> [B, m + 1, n] log assignment (scaled by m + n).
+
+    Clusters get mass 1 each, the dust bin n - m, tokens 1 each (all over m + n): this needs
+    more tokens than clusters.
+    """
+    b, m, n = scores.shape
+    if n <= m:
+        raise ValueError(
+            f"SALAD needs more tokens than clusters: {n} tokens for {m} clusters (the dust bin gets mass n - m). "
+            "Lower r, use a larger image, or an aggregator that takes few tokens"
+        )
+    couplings = torch.cat([scores, dust.to(scores).expand(b, 1, n)], dim=1)
+    norm = -math.log(m + n)
+    log_a = torch.full((b, m + 1), norm, device=scores.device, dtype=scores.dtype)
+    log_a[:, -1] = math.log(n - m) + norm
+    log_b = torch.full((b, n), norm, device=scores.device, dtype=scores.dtype)
+    return sinkhorn_log(couplings, log_a, log_b, iters) - norm
+
+
+class SALAD(nn.Module):
+    """SALAD head. Defaults are the released DINOv2 ViT-B/14 model (768 channels, 64 x 128 + 256)."""
+
+    name = "salad"
+
+    def __init__(self, num_channels: int = 768, num_clusters: int = 64, cluster_dim: int = 128,
+                 token_dim: int = 256, dropout: float = 0.3, sinkhorn_iters: int = 3):
+        super().__init__()
+        self.num_clusters, self.cluster_dim, self.sinkhorn_iters = num_clusters, cluster_dim, sinkhorn_iters
+        drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+        self.token_features = nn.Sequential(nn.Linear(num_channels, 512), nn.ReLU(), nn.Linear(512, token_dim))
+        self.cluster_features = nn.Sequential(nn.Conv2d(num_channels, 512, 1), drop, nn.ReLU(), nn.Conv2d(512, cluster_dim, 1))
+        self.score = nn.Sequential(nn.Conv2d(num_channels, 512, 1), drop, nn.ReLU(), nn.Conv2d(512, num_clusters, 1))
+        self.dust_bin = nn.Parameter(torch.tensor(1.0))
+
+    def aggregate(self, patches: Tensor, cls: Tensor) -> Tensor:
+        """patches: [B, n, C], cls: [B, C] -> [B, num_clusters * cluster_dim + token_dim]."""
+        x = patches.transpose(1, 2).unsqueeze(-1)  # [B, C, n, 1]: 1x1 convs act per token
+        f = self.cluster_features(x).flatten(2)  # [B, l, n]
+        p = self.score(x).flatten(2)  # [B, m, n]
+        t = self.token_features(cls)
+        p = optimal_transport_with_dustbin(p, self.dust_bin, self.sinkhorn_iters).exp()[:, :-1]  # drop dust bin
+        v = torch.einsum("bln,bmn->blm", f, p)  # [B, l, m]
+        v = F.normalize(v, dim=1).flatten(1)
+        return F.normalize(torch.cat([F.normalize(t, dim=-1), v], dim=-1), dim=-1)
+
+    def forward(self, tokens: TokenSet) -> Tensor:
+        return self.aggregate(tokens.patches, tokens.cls)

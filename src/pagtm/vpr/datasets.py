@@ -1,0 +1,148 @@
+"""VPR benchmarks as (database images, query images, positives per query).
+
+Three layouts:
+- index-aligned traversals (GardensPoint, Nordland-style): two folders whose sorted files show
+  the same places; query i matches database j when |i - j| <= tolerance;
+- gmberton/VPR-datasets-downloader: ``images/<split>/database`` and ``images/<split>/queries``
+  with UTM easting/northing in the ``@``-separated file names; positives within 25 m;
+- a ground-truth file per query (VPR-Bench ``ground_truth_new.npy``: rows ``[query, [refs]]``).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+@dataclass
+class VPRDataset:
+    """database / queries: image paths; positives[q]: database indices that match query q."""
+
+    name: str
+    database: list[Path]
+    queries: list[Path]
+    positives: list[np.ndarray]
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if len(self.positives) != len(self.queries):
+            raise ValueError(f"{self.name}: {len(self.positives)} positive lists for {len(self.queries)} queries")
+
+    def subset(self, limit: int | None) -> "VPRDataset":
+        """The first ``limit`` queries and database images (quick checks); None keeps all."""
+        if not limit:
+            return self
+        pos = [p[p < limit] for p in self.positives[:limit]]
+        return VPRDataset(self.name, self.database[:limit], self.queries[:limit], pos, {**self.info, "limit": limit})
+
+
+def _natural_key(path: Path):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
+
+
+def list_images(folder: str | Path, role: str = "image") -> list[Path]:
+    """Sorted (natural order) image files of a folder, with clear errors when missing or empty."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"{role} folder {folder} does not exist; check the dataset path")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"{role} folder {folder} is not a directory")
+    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS), key=_natural_key)
+    if not files:
+        raise ValueError(f"{role} folder {folder} holds no images ({', '.join(sorted(IMAGE_EXTS))})")
+    return files
+
+
+def index_aligned(database: str | Path, queries: str | Path, tolerance: int = 2, name: str | None = None) -> VPRDataset:
+    """Two traversals of one route, frame i of each showing the same place."""
+    db, qs = list_images(database, "database"), list_images(queries, "query")
+    if len(db) != len(qs):
+        raise ValueError(
+            f"index-aligned traversals need as many database as query images: {database} has {len(db)}, "
+            f"{queries} has {len(qs)}; use a ground-truth file for other layouts"
+        )
+    if tolerance < 0:
+        raise ValueError(f"tolerance must be >= 0 frames, got {tolerance}")
+    idx = np.arange(len(db))
+    positives = [idx[np.abs(idx - i) <= tolerance] for i in range(len(qs))]
+    return VPRDataset(name or Path(queries).parent.name, db, qs, positives, {"tolerance": tolerance})
+
+
+def gardens_point(root: str | Path, database: str = "day_left", queries: str = "day_right") -> VPRDataset:
+    """GardensPoint Walking: database day_left, queries day_right, positives within +-2 frames."""
+    root = Path(root)
+    return index_aligned(root / database, root / queries, tolerance=2, name=f"gardens_point:{queries}->{database}")
+
+
+def utm_from_name(path: Path) -> tuple[float, float]:
+    """(easting, northing) from a VPR-datasets-downloader name ``@easting@northing@...``."""
+    parts = path.name.split("@")
+    try:
+        return float(parts[1]), float(parts[2])
+    except (IndexError, ValueError):
+        raise ValueError(
+            f"{path.name}: no UTM coordinates; expected the VPR-datasets-downloader naming '@easting@northing@...'"
+        ) from None
+
+
+def utm_positives(db_utm: np.ndarray, q_utm: np.ndarray, radius: float) -> list[np.ndarray]:
+    """Database indices within ``radius`` metres of every query (exact, via faiss range search)."""
+    import faiss
+
+    index = faiss.IndexFlatL2(2)
+    index.add(db_utm.astype(np.float32))
+    lims, _, ids = index.range_search(q_utm.astype(np.float32), float(radius) ** 2)
+    return [np.sort(ids[lims[i] : lims[i + 1]]).astype(np.int64) for i in range(len(q_utm))]
+
+
+def utm_layout(root: str | Path, split: str = "test", radius: float = 25.0) -> VPRDataset:
+    """gmberton/VPR-datasets-downloader layout; positives within ``radius`` metres (25 by default)."""
+    base = Path(root) / "images" / split
+    db, qs = list_images(base / "database", "database"), list_images(base / "queries", "query")
+    db_utm = np.array([utm_from_name(p) for p in db])
+    q_utm = np.array([utm_from_name(p) for p in qs])
+    return VPRDataset(f"{Path(root).name}:{split}", db, qs, utm_positives(db_utm, q_utm, radius), {"radius_m": radius})
+
+
+def ground_truth_file(database: str | Path, queries: str | Path, gt: str | Path) -> VPRDataset:
+    """VPR-Bench style: ``gt`` is a .npy of rows ``[query_index, [database indices]]``."""
+    db, qs = list_images(database, "database"), list_images(queries, "query")
+    gt = Path(gt)
+    if not gt.is_file():
+        raise FileNotFoundError(f"ground-truth file {gt} does not exist")
+    rows = np.load(gt, allow_pickle=True)
+    positives: list[np.ndarray] = [np.zeros(0, dtype=np.int64) for _ in qs]
+    for row in rows:
+        q, refs = int(row[0]), np.atleast_1d(np.asarray(row[1], dtype=np.int64))
+        if not 0 <= q < len(qs):
+            raise ValueError(f"{gt}: query index {q} out of range for {len(qs)} query images")
+        if refs.size and (refs.min() < 0 or refs.max() >= len(db)):
+            raise ValueError(f"{gt}: query {q} lists database index {int(refs.max())}, but there are {len(db)} images")
+        positives[q] = np.sort(refs)
+    return VPRDataset(gt.parent.name, db, qs, positives, {"ground_truth": str(gt)})
+
+
+def open_dataset(spec: str, **kwargs) -> VPRDataset:
+    """A dataset from a command-line spec: a GardensPoint-like root with day_left/day_right,
+    a VPR-datasets-downloader root (has images/), or ``DB_DIR:QUERY_DIR[:GT.npy]``."""
+    path = Path(spec)
+    if path.is_dir() and (path / "images").is_dir():
+        return utm_layout(path, **kwargs)
+    if path.is_dir() and (path / "day_left").is_dir() and (path / "day_right").is_dir():
+        return gardens_point(path, **kwargs)
+    parts = spec.split(":")
+    if len(parts) in (2, 3):
+        if len(parts) == 3:
+            return ground_truth_file(parts[0], parts[1], parts[2])
+        return index_aligned(parts[0], parts[1], **kwargs)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset folder {path} does not exist")
+    raise ValueError(
+        f"cannot tell the layout of {spec}: give a folder with day_left/ and day_right/, a "
+        "VPR-datasets-downloader folder (images/test/database, images/test/queries), or DB_DIR:QUERY_DIR[:GT.npy]"
+    )
