@@ -1,0 +1,181 @@
+"""The ``pagtm`` command line: thin wrappers over the library."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import click
+
+DEFAULT_AGGS = "cls,gem,vlad"
+
+
+def _split(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def _floats(value: str) -> list[float]:
+    try:
+        return [float(v) for v in _split(value)]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated numbers, got {value!r}") from None
+
+
+def _parse_options(pairs: tuple[str, ...]) -> dict:
+    """``--opt lambda_pos=0.3 --opt use_protection=false`` -> dict with typed values."""
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise click.BadParameter(f"--opt takes KEY=VALUE, got {pair!r}")
+        key, raw = pair.split("=", 1)
+        low = raw.lower()
+        if low in ("true", "false"):
+            out[key] = low == "true"
+        elif low in ("none", "null"):
+            out[key] = None
+        else:
+            try:
+                out[key] = json.loads(raw)
+            except json.JSONDecodeError:
+                out[key] = raw
+    return out
+
+
+def common_options(f):
+    opts = [
+        click.option("--data", required=True, type=click.Path(), help="dataset: a folder with day_left/ and day_right/ "
+                     "(GardensPoint), a VPR-datasets-downloader folder, or DB_DIR:QUERY_DIR[:GT.npy]"),
+        click.option("--model", "model_name", default="dinov2_vits14", show_default=True, help="architecture"),
+        click.option("--weights", default=None, help="checkpoint path or 'hub' (default: embedded ViT-S/14 weights)"),
+        click.option("--size", "image_size", default=322, show_default=True, help="input side in pixels (multiple of 14)"),
+        click.option("--batch-size", default=8, show_default=True),
+        click.option("--agg", "aggregators", default=DEFAULT_AGGS, show_default=True, help="cls, mean, gem, vlad"),
+        click.option("--vlad-clusters", default=32, show_default=True),
+        click.option("--size-weighted", is_flag=True, help="weight tokens by how many patches they hold when pooling"),
+        click.option("--limit", default=None, type=int, help="use only the first N queries and database images"),
+        click.option("--out", default="runs", show_default=True, type=click.Path(), help="output folder"),
+        click.option("--no-cache", is_flag=True, help="recompute descriptors instead of reading the cache"),
+        click.option("--threads", default=None, type=int, help="torch CPU threads"),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
+               no_cache, threads, **_):
+    import torch
+
+    from . import models
+    from .models.embedded import cache_dir
+    from .vpr import Evaluator, Setup, open_dataset
+    from .vpr.evaluate import model_id
+
+    if threads:
+        torch.set_num_threads(threads)
+    if image_size % 14:
+        near = max(14, round(image_size / 14) * 14)
+        raise ValueError(f"--size {image_size} is not a multiple of the patch size 14; use --size {near}")
+    dataset = open_dataset(data).subset(limit)
+    model = models.load(model_name, weights)
+    setup = Setup(aggregators=_split(aggregators), image_size=image_size, batch_size=batch_size,
+                  vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
+                  cache_dir=None if no_cache else cache_dir())
+    click.echo(f"{dataset.name}: {len(dataset.queries)} queries, {len(dataset.database)} database images; "
+               f"{model_name} at {image_size}x{image_size}", err=True)
+    return Evaluator(model, dataset, setup)
+
+
+def _write(out: Path, stem: str, results, meta: dict, markdown_text: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [r.row() for r in results]
+    (out / f"{stem}.json").write_text(json.dumps({**meta, "rows": rows}, indent=2, default=str))
+    (out / f"{stem}.md").write_text(markdown_text + "\n")
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    with open(out / f"{stem}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, keys)
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: json.dumps(v) if isinstance(v, dict) else v for k, v in row.items()})
+    click.echo(f"wrote {out / stem}.md, .csv, .json", err=True)
+
+
+def _meta(ev, command: str) -> dict:
+    return {"command": command, "dataset": ev.dataset.name, "queries": len(ev.dataset.queries),
+            "database": len(ev.dataset.database), "model": ev.setup.model_id, "image_size": ev.setup.image_size,
+            "aggregators": ev.setup.aggregators}
+
+
+def _fail(exc: Exception) -> None:
+    raise click.ClickException(str(exc)) from exc
+
+
+@click.group()
+@click.version_option(package_name="pagtm")
+def main() -> None:
+    """pagtm: training-free token merging (PAGTM, ToMe, ToFu) for DINOv2 place recognition."""
+
+
+@main.command("eval")
+@common_options
+@click.option("--method", default="pagtm", show_default=True, help="none, tome, tofu or pagtm")
+@click.option("--r", "r", default=0.5, show_default=True, help="fraction of patch tokens removed")
+@click.option("--opt", "opts", multiple=True, help="method option KEY=VALUE (e.g. lambda_pos=0.3), repeatable")
+def eval_cmd(method, r, opts, out, **kw):
+    """Recall@N of one configuration."""
+    from .vpr.evaluate import markdown
+
+    try:
+        ev = _evaluator(**kw)
+        res = ev.run(method, r, **_parse_options(opts))
+    except (ValueError, TypeError, FileNotFoundError, NotADirectoryError) as exc:
+        _fail(exc)
+    text = markdown([res], ev.setup.aggregators, ns=(1, 5, 10, 20))
+    click.echo(text)
+    _write(Path(out), "eval", [res], _meta(ev, " ".join(sys.argv)), text)
+
+
+@main.command("table")
+@common_options
+@click.option("--methods", default="none,tome,tofu,pagtm", show_default=True)
+@click.option("--r", "rs", default="0.5", show_default=True, help="one or more ratios, comma-separated")
+def table_cmd(methods, rs, out, **kw):
+    """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
+    from .vpr.evaluate import markdown, table
+
+    try:
+        ev = _evaluator(**kw)
+        results = table(ev, _split(methods), _floats(rs))
+    except (ValueError, TypeError, FileNotFoundError, NotADirectoryError) as exc:
+        _fail(exc)
+    parts = []
+    base = [x for x in results if x.method == "none"]
+    for r in _floats(rs):
+        group = base + [x for x in results if x.method != "none" and x.r == r]
+        parts.append(f"Recall@1 / Recall@5 (%), r = {r:g}, {ev.dataset.name}\n\n" + markdown(group, ev.setup.aggregators))
+    text = "\n\n".join(parts)
+    click.echo(text)
+    _write(Path(out), "table", results, _meta(ev, " ".join(sys.argv)), text)
+
+
+@main.command("ablate")
+@common_options
+@click.option("--r", "r", default=0.5, show_default=True)
+def ablate_cmd(r, out, **kw):
+    """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection."""
+    from .vpr.evaluate import ablation, markdown
+
+    try:
+        ev = _evaluator(**kw)
+        results = [ev.run("none", 0.0, label="baseline")] + ablation(ev, r)
+    except (ValueError, TypeError, FileNotFoundError, NotADirectoryError) as exc:
+        _fail(exc)
+    text = f"PAGTM ablation, r = {r:g}, {ev.dataset.name}\n\n" + markdown(results, ev.setup.aggregators)
+    click.echo(text)
+    _write(Path(out), "ablation", results, _meta(ev, " ".join(sys.argv)), text)
+
+
+if __name__ == "__main__":
+    main()
