@@ -1,0 +1,46 @@
+"""Small end-to-end evaluations on the shared GardensPoint images."""
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+import pagtm
+from pagtm.cli import main
+from pagtm.vpr import Evaluator, Setup, gardens_point, markdown, table
+
+
+def test_small_table_end_to_end(gardens, vits14, tmp_path):
+    ds = gardens_point(gardens).subset(12)
+    ev = Evaluator(vits14, ds, Setup(aggregators=["cls", "gem", "vlad"], vlad_clusters=8, batch_size=6, cache_dir=tmp_path))
+    results = table(ev, ["none", "tome", "pagtm"], [0.5])
+    assert [r.method for r in results] == ["none", "tome", "pagtm"]
+    for res in results:
+        for agg in ("cls", "gem", "vlad"):
+            rec = res.recalls[agg]
+            assert 0 <= rec[1] <= rec[5] <= rec[10] <= 100
+    assert results[0].recalls["gem"][1] > 50  # DINOv2 features do find places
+    text = markdown(results, ["cls", "gem", "vlad"])
+    assert text.count("\n") == 4 and "| pagtm | 0.5 |" in text
+    # second run reads the descriptor cache
+    again = ev.run("pagtm", 0.5)
+    assert again.recalls == results[2].recalls and again.seconds < results[2].seconds
+    assert "forward" not in vits14.blocks[0].__dict__  # the evaluator leaves the model unpatched
+
+
+def test_cli_eval_and_errors(gardens, tmp_path, monkeypatch):
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    runner = CliRunner()
+    res = runner.invoke(main, ["eval", "--data", str(gardens), "--limit", "6", "--agg", "cls,mean", "--method", "tofu",
+                               "--r", "0.3", "--batch-size", "6", "--out", str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    data = json.loads((tmp_path / "out" / "eval.json").read_text())
+    assert data["rows"][0]["method"] == "tofu" and "cls_R@1" in data["rows"][0]
+    bad = runner.invoke(main, ["eval", "--data", str(tmp_path / "missing")])
+    assert bad.exit_code != 0 and "does not exist" in bad.output
+    bad = runner.invoke(main, ["eval", "--data", str(gardens), "--size", "320"])
+    assert "use --size 322" in bad.output
+    bad = runner.invoke(main, ["eval", "--data", str(gardens), "--limit", "4", "--method", "pagtm", "--r", "1.2"])
+    assert "r must be a fraction in [0, 1)" in bad.output
+    bad = runner.invoke(main, ["eval", "--data", str(gardens), "--limit", "4", "--agg", "netvlad"])
+    assert "unknown aggregator 'netvlad'" in bad.output
