@@ -194,3 +194,23 @@ def test_bad_arguments(ours):
     pagtm.apply(ours, "pagtm", r=0.95)
     with pytest.raises(ValueError, match=r"block 12 must remove .* tokens but only .* r <= 0\.\d\d works"):
         ours(images(size=224))
+
+
+def test_importance_path_equals_full_probabilities():
+    from pagtm.models import attention
+    from pagtm.models.vit import Attention
+
+    torch.manual_seed(1)
+    attn = Attention(64, 4).eval()
+    x = torch.randn(5, 30, 64)
+    bias = torch.rand(5, 30).log1p()
+    full_out, full = attention.attend(attn, x, bias, return_probs=True)
+    old = attention.EXPLICIT_CHUNK_BYTES
+    try:
+        attention.EXPLICIT_CHUNK_BYTES = 2 * 4 * 30 * 30 * 4  # chunks of 2 images: 2 + 2 + 1
+        out, extras = attention.attend(attn, x, bias, return_importance=True)
+    finally:
+        attention.EXPLICIT_CHUNK_BYTES = old
+    torch.testing.assert_close(out, full_out)
+    torch.testing.assert_close(extras.importance, full.probs.mean(dim=(1, 2)))
+    assert torch.allclose(extras.importance.sum(-1), torch.ones(5))  # each query spreads mass 1

@@ -7,14 +7,12 @@ from torch import Tensor
 
 from ..models.attention import AttentionExtras
 from .config import MergeConfig
-from .matching import MergeFn, make_merge, select_pairs, split_candidates, weighted_mean
+from .matching import MergeFn, batched_take, make_merge, select_pairs, split_candidates, weighted_mean
 from .schedule import protects
 from .state import TokenState
 
 
-def gather_tokens(t: Tensor, idx: Tensor) -> Tensor:
-    """t: [B, n, C], idx: [B, k] -> [B, k, C]."""
-    return t.gather(1, idx.unsqueeze(-1).expand(-1, -1, t.shape[-1]))
+gather_tokens = batched_take
 
 
 def cosine_scores(keys: Tensor, src: Tensor, dst: Tensor) -> Tensor:
@@ -50,16 +48,18 @@ class ReductionMethod:
         imp = self.needs_importance(layer)
         return {
             "return_keys": True,
-            "return_probs": imp and self.cfg.importance == "mean",
+            "return_importance": imp and self.cfg.importance == "mean",
             "return_cls_probs": imp and self.cfg.importance == "cls",
         }
 
     def importance(self, extras: AttentionExtras, num_prefix: int) -> Tensor:
         """[B, n] attention each patch token receives, averaged over heads and over all queries
         (``importance="mean"``) or over heads for the CLS query only (``"cls"``)."""
-        if extras.probs is not None:
+        if self.cfg.importance == "cls":
+            return extras.cls_probs.mean(dim=1)[:, num_prefix:]
+        if extras.importance is None:  # full probabilities given instead (tests, figures)
             return extras.probs.mean(dim=(1, 2))[:, num_prefix:]
-        return extras.cls_probs.mean(dim=1)[:, num_prefix:]
+        return extras.importance[:, num_prefix:]
 
     def reduce(self, x: Tensor, extras: AttentionExtras, state: TokenState, layer: int, m: int, k: int) -> Tensor:
         """Remove m patch tokens from x: [B, P + n, C] -> [B, P + n - m, C]; updates ``state``.
@@ -67,8 +67,7 @@ class ReductionMethod:
         k: tokens to protect in this block when the method protects (PAGTM Eq. 1).
         """
         P = state.num_prefix
-        prefix, patches = x[:, :P], x[:, P:]
-        B, n, _ = patches.shape
+        B, n = x.shape[0], x.shape[1] - P
         keys = extras.keys[:, P:]
         importance = self.importance(extras, P) if self.needs_importance(layer) else None
         protected = None
@@ -78,9 +77,9 @@ class ReductionMethod:
         src_idx, dst_idx = split_candidates(n, B, x.device, protected, k if protected is not None else 0)
         scores = self.scores(layer, keys, importance, state, src_idx, dst_idx)
         src_pick, dst_pick = select_pairs(scores, m)
-        merge = make_merge(src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick), n)
+        merge = make_merge(src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick), n, prefix=P)
         weight = state.size if self.cfg.size_weighted else torch.ones_like(state.size)
-        patches = self.merge_fn(layer)(merge, patches, weight)
+        x = self.merge_fn(layer)(merge, x, weight)
         if self.cfg.record:
             state.history.append({
                 "layer": layer + 1,
@@ -90,8 +89,8 @@ class ReductionMethod:
                 "src": merge.src,
                 "dst": merge.dst,
             })
-        state.size = merge.take(merge.add_into_dst(state.size))
+        state.size = merge.sum_into_dst(state.size)
         state.pos = merge.take(state.pos)
         state.assign = merge.old_to_new.gather(1, state.assign)
         state.merged = True
-        return torch.cat([prefix, patches], dim=1)
+        return x

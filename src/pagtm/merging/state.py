@@ -63,7 +63,9 @@ def unmerge(tokens: Tensor, assign: Tensor) -> Tensor:
     tokens: [B, n, C] current patch tokens; assign: [B, N] -> [B, N, C], every original patch
     carrying the token it was merged into.
     """
-    return tokens.gather(1, assign.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
+    from .matching import batched_take
+
+    return batched_take(tokens, assign)
 
 
 def unmerge_to_grid(tokens: Tensor, state: TokenState) -> Tensor:

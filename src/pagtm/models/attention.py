@@ -20,11 +20,34 @@ class AttentionExtras:
     keys: [B, N, D] keys averaged over heads (ToMe's similarity metric), or None.
     probs: [B, H, N, N] attention probabilities, or None.
     cls_probs: [B, H, N] attention of the CLS query (row 0) only, or None.
+    importance: [B, N] attention each token receives, averaged over heads and queries, or None.
     """
 
     keys: Tensor | None = None
     probs: Tensor | None = None
     cls_probs: Tensor | None = None
+    importance: Tensor | None = None
+
+
+# Batch chunk of the explicit attention path: its [b, H, N, N] probabilities stay within about
+# this many bytes, so they are still in cache when multiplied with V and summed. On the 2-core
+# CPU this is ~1.7x faster than one pass over the whole batch (benchmarks/profile_merging.py).
+EXPLICIT_CHUNK_BYTES = 8 << 20
+
+
+def _exporting() -> bool:
+    return torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()
+
+
+def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """softmax(q k^T * scale + mask) v and the probabilities' mean over heads and queries.
+
+    q, k, v: [b, H, N, D] -> ([b, H, N, D], [b, N])."""
+    logits = (q * scale) @ k.transpose(-2, -1)
+    if mask is not None:
+        logits = logits + mask
+    probs = logits.softmax(dim=-1)
+    return probs @ v, probs.mean(dim=(1, 2))
 
 
 def attend(
@@ -34,12 +57,14 @@ def attend(
     return_keys: bool = False,
     return_probs: bool = False,
     return_cls_probs: bool = False,
+    return_importance: bool = False,
 ) -> tuple[Tensor, AttentionExtras]:
     """Self-attention of ``attn`` (a module with ``qkv``, ``proj``, ``num_heads``) on x: [B, N, C].
 
     key_bias: [B, N] added to the logits of every query for each key (ToMe's proportional
-    attention passes log(size)). Uses SDPA unless the full probabilities are requested, in
-    which case the explicit softmax path computes them once and reuses them for the output.
+    attention passes log(size)). Uses SDPA unless probabilities are needed: the full tensor
+    (``return_probs``, for figures) or their mean received per token (``return_importance``,
+    PAGTM), both from one explicit softmax whose result also gives the output.
     """
     B, N, C = x.shape
     heads = attn.num_heads
@@ -55,6 +80,15 @@ def attend(
         probs = logits.softmax(dim=-1)
         out = probs @ v
         extras.probs = probs
+    elif return_importance:
+        chunk = B if _exporting() else max(1, EXPLICIT_CHUNK_BYTES // (heads * N * N * q.element_size()))
+        parts = [
+            _explicit(q[i : i + chunk], k[i : i + chunk], v[i : i + chunk], scale,
+                      None if mask is None else mask[i : i + chunk])
+            for i in range(0, B, chunk)
+        ]
+        out = torch.cat([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
+        extras.importance = torch.cat([p[1] for p in parts]) if len(parts) > 1 else parts[0][1]
     else:
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         if return_cls_probs:

@@ -51,9 +51,10 @@ class Attention(nn.Module):
         return_keys: bool = False,
         return_probs: bool = False,
         return_cls_probs: bool = False,
+        return_importance: bool = False,
     ) -> tuple[Tensor, AttentionExtras]:
         """x: [B, N, C] -> ([B, N, C], extras)."""
-        return attend(self, x, key_bias, return_keys, return_probs, return_cls_probs)
+        return attend(self, x, key_bias, return_keys, return_probs, return_cls_probs, return_importance)
 
 
 class LayerScale(nn.Module):
