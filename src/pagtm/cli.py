@@ -177,5 +177,66 @@ def ablate_cmd(r, out, **kw):
     _write(Path(out), "ablation", results, _meta(ev, " ".join(sys.argv)), text)
 
 
+@main.command("bench")
+@click.option("--model", "model_name", default="dinov2_vits14", show_default=True,
+              help="architecture; dinov2_vits14 uses the embedded weights, others random weights (cost only)")
+@click.option("--methods", default="none,tome,tofu,pagtm", show_default=True)
+@click.option("--r", "rs", default="0.3,0.5,0.7", show_default=True)
+@click.option("--size", "image_size", default=322, show_default=True)
+@click.option("--batch-size", default=8, show_default=True)
+@click.option("--repeats", default=5, show_default=True, help="timed forwards per configuration (interleaved)")
+@click.option("--device", default="cpu", show_default=True)
+@click.option("--fp16", is_flag=True, help="time under torch.autocast float16 (GPU)")
+@click.option("--no-time", is_flag=True, help="FLOPs and tokens only")
+@click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
+@click.option("--threads", default=None, type=int)
+@click.option("--out", default="runs/bench", show_default=True, type=click.Path())
+def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, fp16, no_time, memory, threads, out):
+    """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
+    import torch
+
+    from . import models
+    from .bench import Config, bench, markdown_table
+    from .bench.report import environment
+
+    if threads:
+        torch.set_num_threads(threads)
+    if image_size % 14:
+        raise click.ClickException(f"--size {image_size} is not a multiple of 14; use --size {round(image_size / 14) * 14}")
+    try:
+        model = models.load(model_name) if model_name == "dinov2_vits14" else models.create_model(model_name)
+        configs = [Config("none", 0.0)] if "none" in _split(methods) else []
+        configs += [Config(m, r) for r in _floats(rs) for m in _split(methods) if m != "none"]
+        for c in configs[1:]:
+            from .merging import MergeConfig
+
+            MergeConfig.from_options(c.method, c.r)
+    except (ValueError, TypeError) as exc:
+        _fail(exc)
+    model = model.to(device)
+    images = torch.randn(batch_size, 3, image_size, image_size, device=device)
+    rows = bench(model, configs, images, repeats=repeats, measure_time=not no_time,
+                 autocast_dtype=torch.float16 if fp16 else None)
+    if memory and device == "cpu":
+        from .bench.memory import peak_rss_mb
+
+        for row in rows:
+            row["peak_mem_mb"] = peak_rss_mb(model_name, row["method"], row["r"], image_size, batch_size)
+    env = environment()
+    title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device} "
+             f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}")
+    text = title + "\n\n" + markdown_table(rows)
+    if any(r.get("peak_mem_mb") for r in rows):
+        text += "\n\nPeak memory of one forward (MB): " + ", ".join(
+            f"{r['label']} {r['peak_mem_mb']:.0f}" for r in rows if r.get("peak_mem_mb"))
+    click.echo(text)
+    outp = Path(out)
+    outp.mkdir(parents=True, exist_ok=True)
+    (outp / "bench.md").write_text(text + "\n")
+    (outp / "bench.json").write_text(json.dumps({"command": " ".join(sys.argv), "env": env, "model": model_name,
+                                                 "image_size": image_size, "batch_size": batch_size, "rows": rows}, indent=2))
+    click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
+
+
 if __name__ == "__main__":
     main()

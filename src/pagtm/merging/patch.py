@@ -59,6 +59,7 @@ class MergeContext:
         self.state: TokenState | None = None
         self.plan: list[int] = []
         self.k = 0
+        self.merge_flops: int | None = None  # set to 0 by pagtm.bench.count_flops to count merging
         self._plans: dict[int, tuple[list[int], int]] = {}
 
     def begin(self, x: Tensor) -> TokenState:
@@ -97,7 +98,13 @@ def _merging_block_forward(self: nn.Module, x: Tensor) -> Tensor:
         bias = state.key_bias() if ctx.cfg.prop_attn and state.merged else None
         out, extras = attend(self.attn, self.norm1(x), bias, **request)
         x = x + self.ls1(out)
-        if m > 0:
+        if m > 0 and ctx.merge_flops is not None:
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as counter:  # nested: the outer counter sees these too
+                x = ctx.method.reduce(x, extras, state, layer, m, ctx.k)
+            ctx.merge_flops += int(counter.get_total_flops())
+        elif m > 0:
             x = ctx.method.reduce(x, extras, state, layer, m, ctx.k)
         x = x + self.ls2(self.mlp(self.norm2(x)))
     state.tokens_per_layer.append(x.shape[1] - state.num_prefix)

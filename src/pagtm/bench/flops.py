@@ -1,0 +1,86 @@
+"""FLOPs of a (patched) DINOv2 ViT, counted by ``torch.utils.flop_counter``.
+
+torch 2.13 on CPU runs SDPA as ``aten._scaled_dot_product_flash_attention_for_cpu``, which the
+flop counter has no formula for (it would report attention as free). We register the same
+formula torch uses for the other SDPA kernels: QK^T and PV, 2 FLOPs per multiply-accumulate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdpa_flop_count
+
+aten = torch.ops.aten
+_CPU_FLASH = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu", None)
+
+if _CPU_FLASH is not None:
+    from torch.utils.flop_counter import flop_registry
+
+    if _CPU_FLASH.default not in flop_registry and _CPU_FLASH not in flop_registry:
+
+        @register_flop_formula(_CPU_FLASH)
+        def _cpu_flash_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+            return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+_LINEAR_OPS = ("addmm", "mm")
+_CONV_OPS = ("convolution", "_convolution")
+
+
+@dataclass
+class FlopReport:
+    """FLOPs of one forward pass (2 per multiply-accumulate), split by where they happen.
+
+    linear: all nn.Linear layers (qkv, proj, MLP); patch_embed: the 14x14 convolution;
+    attention: Q K^T and P V (SDPA or the explicit path); merge: the token-reduction step
+    itself (similarity matrices); total: everything the counter sees.
+    """
+
+    total: int
+    linear: int
+    patch_embed: int
+    attention: int
+    merge: int
+    batch: int
+    by_op: dict = field(default_factory=dict)
+
+    def gflops(self) -> float:
+        """Full GFLOPs per image."""
+        return self.total / self.batch / 1e9
+
+    def paper_gmacs(self) -> float:
+        """GMACs per image of linear layers, patch embedding and merging, without the attention
+        matmuls: the convention that reproduces the paper's 45.82 for ViT-B/14 at 322x322
+        (fvcore-style counting, which skips fused attention kernels; see docs/efficiency.md)."""
+        return (self.linear + self.patch_embed + self.merge) / 2 / self.batch / 1e9
+
+
+def _op_name(op) -> str:
+    return str(op).split(".")[1] if "." in str(op) else str(op)
+
+
+@torch.no_grad()
+def count_flops(model: torch.nn.Module, images: torch.Tensor) -> FlopReport:
+    """Count one forward of ``model.forward_features(images)``, merging step included."""
+    from ..merging import context
+
+    ctx = context(model)
+    if ctx is not None:
+        ctx.merge_flops = 0
+    try:
+        with FlopCounterMode(display=False) as counter:
+            model.forward_features(images)
+    finally:
+        merge = ctx.merge_flops if ctx is not None else 0
+        if ctx is not None:
+            ctx.merge_flops = None
+    by_op: dict[str, int] = {}
+    for op, n in counter.get_flop_counts()["Global"].items():
+        by_op[_op_name(op)] = by_op.get(_op_name(op), 0) + int(n)
+    total = int(counter.get_total_flops())
+    linear = sum(by_op.get(k, 0) for k in _LINEAR_OPS)
+    conv = sum(by_op.get(k, 0) for k in _CONV_OPS)
+    return FlopReport(total=total, linear=linear, patch_embed=conv, attention=total - linear - conv - merge,
+                      merge=merge, batch=images.shape[0], by_op=by_op)

@@ -1,0 +1,92 @@
+"""Table III: FLOPs, throughput and tokens per layer for methods x r, as rows and Markdown."""
+
+from __future__ import annotations
+
+import platform
+
+import torch
+
+from .. import merging
+from .flops import count_flops
+from .throughput import Config, peak_memory, time_configs
+
+
+def tokens_per_layer(model: torch.nn.Module, cfg: Config, images: torch.Tensor) -> list[int]:
+    """Patch tokens after every block for ``cfg`` (N in every block for no reduction)."""
+    cfg.apply(model)
+    with torch.inference_mode():
+        feats = model.forward_features(images[:1])
+    ctx = merging.context(model)
+    counts = list(ctx.state.tokens_per_layer) if ctx is not None and ctx.state is not None else None
+    merging.remove(model)
+    if counts is None:
+        depth = len(merging.patch.vit_blocks(merging.find_vit(model)))
+        counts = [feats["x_norm_patchtokens"].shape[1]] * depth
+    return counts
+
+
+def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
+          measure_time: bool = True, autocast_dtype: torch.dtype | None = None) -> list[dict]:
+    """One row per config with FLOPs (full and paper convention), tokens, latency, throughput."""
+    rows = []
+    for cfg in configs:
+        cfg.apply(model)
+        f = count_flops(model, images[:1].float() if images.dtype != torch.float32 else images[:1])
+        merging.remove(model)
+        rows.append({
+            "method": cfg.method, "r": cfg.r, "label": cfg.label,
+            "gflops": f.gflops(), "paper_gmacs": f.paper_gmacs(),
+            "attention_gflops": f.attention / 1e9, "merge_gflops": f.merge / 1e9,
+            "tokens_per_layer": tokens_per_layer(model, cfg, images),
+        })
+    if measure_time:
+        timings = time_configs(model, configs, images, repeats=repeats, autocast_dtype=autocast_dtype)
+        for row, cfg in zip(rows, configs):
+            t = timings[cfg.label]
+            lo, hi = t.spread
+            row.update({"latency_ms": 1000 * t.median, "latency_min_ms": 1000 * lo, "latency_max_ms": 1000 * hi,
+                        "images_per_s": t.images_per_s, "peak_mem_mb": None})
+            mem = peak_memory(model, cfg, images)
+            row["peak_mem_mb"] = None if mem is None else mem / 2**20
+    base = next((r for r in rows if r["method"] == "none" or r["r"] == 0), None)
+    if base is not None:
+        for row in rows:
+            row["gflops_change_pct"] = 100 * (row["gflops"] / base["gflops"] - 1)
+            row["paper_gmacs_change_pct"] = 100 * (row["paper_gmacs"] / base["paper_gmacs"] - 1)
+            ideal = base["gflops"] / row["gflops"] - 1
+            row["ideal_gain_pct"] = 100 * ideal
+            if "images_per_s" in row:
+                gain = row["images_per_s"] / base["images_per_s"] - 1
+                row["throughput_change_pct"] = 100 * gain
+                row["gain_vs_ideal"] = gain / ideal if ideal > 0 else None
+    return rows
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None or abs(v) < 1e-9 else f"{v:+.1f}%"
+
+
+def markdown_table(rows: list[dict]) -> str:
+    timed = "images_per_s" in rows[0]
+    head = "| Method | r | GMACs, paper conv. | GFLOPs, full | Patch tokens, last block |"
+    sep = "|---|---|---|---|---|"
+    if timed:
+        head += " Latency ms (min-max) | Imgs/s | Gain / ideal |"
+        sep += "---|---|---|"
+    lines = [head, sep]
+    for r in rows:
+        line = (f"| {r['method']} | {r['r']:g} | {r['paper_gmacs']:.2f} ({_pct(r.get('paper_gmacs_change_pct'))}) | "
+                f"{r['gflops']:.2f} ({_pct(r.get('gflops_change_pct'))}) | {r['tokens_per_layer'][-1]} |")
+        if timed:
+            g = r.get("gain_vs_ideal")
+            line += (f" {r['latency_ms']:.0f} ({r['latency_min_ms']:.0f}-{r['latency_max_ms']:.0f}) | "
+                     f"{r['images_per_s']:.2f} ({_pct(r.get('throughput_change_pct'))}) | "
+                     f"{'-' if g is None else f'{100 * g:.0f}%'} |")
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def environment() -> dict:
+    return {"torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.machine(),
+            "processor": platform.processor() or platform.platform(),
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}

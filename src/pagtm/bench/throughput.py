@@ -1,0 +1,96 @@
+"""Throughput, latency and peak memory of token-reduction configurations, measured fairly:
+all configurations interleaved in every repeat, warm-up excluded, median and spread reported."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from .. import merging
+
+
+@dataclass
+class Config:
+    method: str  # "none", "tome", "tofu", "pagtm"
+    r: float
+    options: dict = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        return "none" if self.method == "none" else f"{self.method}@{self.r:g}"
+
+    def apply(self, model: torch.nn.Module) -> None:
+        if self.method == "none" or self.r == 0:
+            merging.remove(model)
+        else:
+            merging.apply(model, self.method, self.r, **self.options)
+
+
+@dataclass
+class Timing:
+    seconds: list[float]
+    batch: int
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.seconds)
+
+    @property
+    def spread(self) -> tuple[float, float]:
+        """(min, max) latency over the repeats."""
+        return min(self.seconds), max(self.seconds)
+
+    @property
+    def images_per_s(self) -> float:
+        return self.batch / self.median
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@torch.inference_mode()
+def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
+                 warmup: int = 1, autocast_dtype: torch.dtype | None = None) -> dict[str, Timing]:
+    """Latency of ``model.forward_features(images)`` per config, interleaved over repeats."""
+    device = images.device
+    times: dict[str, list[float]] = {c.label: [] for c in configs}
+
+    def forward():
+        if autocast_dtype is not None:
+            with torch.autocast(device.type, dtype=autocast_dtype):
+                return model.forward_features(images)
+        return model.forward_features(images)
+
+    for _ in range(repeats):
+        for cfg in configs:
+            cfg.apply(model)
+            for _ in range(warmup):
+                forward()
+            _sync(device)
+            start = time.perf_counter()
+            forward()
+            _sync(device)
+            times[cfg.label].append(time.perf_counter() - start)
+    merging.remove(model)
+    return {label: Timing(ts, images.shape[0]) for label, ts in times.items()}
+
+
+@torch.inference_mode()
+def peak_memory(model: torch.nn.Module, cfg: Config, images: torch.Tensor) -> int | None:
+    """Peak bytes allocated during one forward on CUDA (None on CPU, where torch keeps no
+    allocator statistics; ``benchmarks/memory_cpu.py`` measures peak RSS per process instead)."""
+    if images.device.type != "cuda":
+        return None
+    cfg.apply(model)
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats()
+    base = torch.cuda.memory_allocated()
+    model.forward_features(images)
+    torch.cuda.synchronize()
+    merging.remove(model)
+    return torch.cuda.max_memory_allocated() - base
