@@ -1,0 +1,61 @@
+import pytest
+import torch
+
+import pagtm
+from pagtm.bench import Config, bench, count_flops, markdown_table, time_configs
+
+
+@pytest.fixture(scope="module")
+def vitb():
+    return pagtm.models.create_model("dinov2_vitb14")
+
+
+def test_attention_is_counted(vitb):
+    f = count_flops(vitb, torch.randn(1, 3, 322, 322))
+    n, c = 530, 768
+    assert f.attention == 12 * 2 * (2 * n * n * c)  # QK^T and PV of 12 blocks, 2 FLOPs per MAC
+    assert f.linear == 12 * 2 * (12 * c * c * n)  # qkv + proj + MLP (4x)
+    assert f.merge == 0 and f.total == f.linear + f.patch_embed + f.attention
+
+
+@pytest.mark.parametrize("method", ["tome", "tofu", "pagtm"])
+def test_flops_fall_with_r_and_tokens_follow_schedule(method):
+    vitb = pagtm.models.create_model("dinov2_vits14")
+    x = torch.randn(1, 3, 322, 322)
+    previous = count_flops(vitb, x)
+    for r in (0.3, 0.5, 0.7):
+        pagtm.apply(vitb, method, r=r)
+        f = count_flops(vitb, x)
+        state = pagtm.last_state(vitb)
+        pagtm.remove(vitb)
+        m = int(529 * r) // 12
+        assert state.tokens_per_layer == [529 - m * (i + 1) for i in range(12)]
+        assert f.total < previous.total and f.paper_gmacs() < previous.paper_gmacs()
+        assert f.merge > 0  # the merging step is counted too
+        previous = f
+
+
+def test_paper_table3_relative_reduction(vitb):
+    """ViT-B/14 at 322: -15.2 / -25.7 / -35.0 % in the paper's convention, within 0.5 points."""
+    x = torch.randn(1, 3, 322, 322)
+    base = count_flops(vitb, x).paper_gmacs()
+    for r, paper in ((0.3, -15.2), (0.5, -25.7), (0.7, -35.0)):
+        pagtm.apply(vitb, "pagtm", r=r)
+        change = 100 * (count_flops(vitb, x).paper_gmacs() / base - 1)
+        pagtm.remove(vitb)
+        assert abs(change - paper) <= 0.5, (r, change)
+
+
+def test_bench_rows_and_table():
+    model = pagtm.models.create_model("dinov2_vits14")
+    configs = [Config("none", 0.0), Config("tome", 0.5), Config("pagtm", 0.5)]
+    rows = bench(model, configs, torch.randn(2, 3, 112, 112), repeats=2)
+    assert [r["label"] for r in rows] == ["none", "tome@0.5", "pagtm@0.5"]
+    assert rows[1]["tokens_per_layer"][-1] == 64 - 12 * 2
+    assert rows[0]["gflops_change_pct"] == 0 and rows[2]["gflops_change_pct"] < 0
+    assert all(r["images_per_s"] > 0 for r in rows)
+    text = markdown_table(rows)
+    assert text.count("\n") == 4 and "| pagtm | 0.5 |" in text
+    timings = time_configs(model, configs[:2], torch.randn(1, 3, 56, 56), repeats=3)
+    assert [len(t.seconds) for t in timings.values()] == [3, 3]
+    assert "forward" not in model.blocks[0].__dict__
