@@ -238,5 +238,62 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
 
 
+@main.group("plot")
+def plot_group() -> None:
+    """Figures from results."""
+
+
+@plot_group.command("curves")
+@click.option("--table", "table_path", required=True, type=click.Path(exists=True), help="table.json from pagtm table")
+@click.option("--bench", "bench_path", default=None, type=click.Path(exists=True),
+              help="bench.json from pagtm bench (same r values); default: count FLOPs now")
+@click.option("--metric", default="R@1", show_default=True, type=click.Choice(["R@1", "R@5", "R@10", "R@20"]))
+@click.option("--flops", "convention", default="paper", show_default=True, type=click.Choice(["paper", "full"]),
+              help="x axis: paper-convention GMACs or full GFLOPs")
+@click.option("--out", default="runs/curves.png", show_default=True, type=click.Path())
+def curves_cmd(table_path, bench_path, metric, convention, out):
+    """Recall vs GFLOPs, one curve per method, one panel per aggregator (Fig. 1)."""
+    from .viz.curves import flops_for, load_json, plot_curves
+
+    table = load_json(table_path)
+    arch = str(table.get("model", "dinov2_vits14")).split(":")[0]
+    try:
+        flops = flops_for(table, load_json(bench_path) if bench_path else None, arch, convention)
+        label = "GFLOPs per image (paper convention)" if convention == "paper" else "GFLOPs per image (full count)"
+        path = plot_curves(table, flops, out, metric, label)
+    except KeyError as exc:
+        raise click.ClickException(f"no FLOPs for {exc} in {bench_path}: run pagtm bench with the same methods and r") from exc
+    click.echo(f"wrote {path}")
+
+
+@main.command("show")
+@click.argument("image", type=click.Path(exists=True, dir_okay=False))
+@click.option("--method", "methods", default="tome,pagtm", show_default=True, help="one or more, comma-separated")
+@click.option("--r", "r", default=0.5, show_default=True)
+@click.option("--layers", default="3,6,12", show_default=True, help="layers whose PAGTM importance map to draw")
+@click.option("--size", "image_size", default=322, show_default=True)
+@click.option("--model", "model_name", default="dinov2_vits14", show_default=True)
+@click.option("--weights", default=None)
+@click.option("--opt", "opts", multiple=True, help="method option KEY=VALUE, repeatable")
+@click.option("--out", default="runs/show.png", show_default=True, type=click.Path())
+def show_cmd(image, methods, r, layers, image_size, model_name, weights, opts, out):
+    """Merge groups, intact tokens and importance maps of one image (Fig. 4, 5, 6)."""
+    from . import models
+    from .merging import MergeConfig
+    from .viz import show
+
+    try:
+        for m in _split(methods):
+            MergeConfig.from_options(m, r, **_parse_options(opts))
+        if image_size % 14:
+            raise ValueError(f"--size {image_size} is not a multiple of 14; use --size {round(image_size / 14) * 14}")
+        model = models.load(model_name, weights)
+        path = show(model, image, _split(methods), r, out, image_size,
+                    tuple(int(x) for x in _split(layers)), _parse_options(opts))
+    except (ValueError, TypeError) as exc:
+        _fail(exc)
+    click.echo(f"wrote {path}")
+
+
 if __name__ == "__main__":
     main()

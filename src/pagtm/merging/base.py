@@ -84,6 +84,7 @@ class ReductionMethod:
             state.history.append({
                 "layer": layer + 1,
                 "pos": state.pos,
+                "assign": state.assign,
                 "importance": importance,
                 "protected": protected,
                 "src": merge.src,
