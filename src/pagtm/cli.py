@@ -108,6 +108,11 @@ def _meta(ev, command: str) -> dict:
             "aggregators": ev.setup.aggregators}
 
 
+def _command_line() -> str:
+    """The command as the user typed it (program name without its install path)."""
+    return " ".join(["pagtm"] + sys.argv[1:])
+
+
 def _fail(exc: Exception) -> None:
     raise click.ClickException(str(exc)) from exc
 
@@ -134,7 +139,7 @@ def eval_cmd(method, r, opts, out, **kw):
         _fail(exc)
     text = markdown([res], ev.setup.aggregators, ns=(1, 5, 10, 20))
     click.echo(text)
-    _write(Path(out), "eval", [res], _meta(ev, " ".join(sys.argv)), text)
+    _write(Path(out), "eval", [res], _meta(ev, _command_line()), text)
 
 
 @main.command("table")
@@ -157,7 +162,7 @@ def table_cmd(methods, rs, out, **kw):
         parts.append(f"Recall@1 / Recall@5 (%), r = {r:g}, {ev.dataset.name}\n\n" + markdown(group, ev.setup.aggregators))
     text = "\n\n".join(parts)
     click.echo(text)
-    _write(Path(out), "table", results, _meta(ev, " ".join(sys.argv)), text)
+    _write(Path(out), "table", results, _meta(ev, _command_line()), text)
 
 
 @main.command("ablate")
@@ -174,7 +179,7 @@ def ablate_cmd(r, out, **kw):
         _fail(exc)
     text = f"PAGTM ablation, r = {r:g}, {ev.dataset.name}\n\n" + markdown(results, ev.setup.aggregators)
     click.echo(text)
-    _write(Path(out), "ablation", results, _meta(ev, " ".join(sys.argv)), text)
+    _write(Path(out), "ablation", results, _meta(ev, _command_line()), text)
 
 
 @main.command("bench")
@@ -233,7 +238,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
     (outp / "bench.md").write_text(text + "\n")
-    (outp / "bench.json").write_text(json.dumps({"command": " ".join(sys.argv), "env": env, "model": model_name,
+    (outp / "bench.json").write_text(json.dumps({"command": _command_line(), "env": env, "model": model_name,
                                                  "image_size": image_size, "batch_size": batch_size, "rows": rows}, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
 

@@ -1,0 +1,44 @@
+"""Assemble docs/results.md from the Markdown and JSON that `pagtm table` / `pagtm ablate` wrote,
+with the command that made each table above it. Commentary lives in docs/results_notes.md.
+
+    python benchmarks/results_page.py runs/gardens_r0307 runs/gardens_r05 runs/gardens_ablation --out docs/results.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("runs", nargs="+", help="output folders of pagtm table / ablate")
+    ap.add_argument("--notes", default="docs/results_notes.md")
+    ap.add_argument("--out", default="docs/results.md")
+    args = ap.parse_args()
+    parts = ["# Results\n", "Every table below was written by the command above it (numbers copied by "
+             "`benchmarks/results_page.py`, never by hand). Recall@N in %, database day_left, queries "
+             "day_right, positives within +-2 frames, 322x322, embedded DINOv2 ViT-S/14 (no VPR training).\n"]
+    for run in args.runs:
+        run = Path(run)
+        for stem in ("table", "ablation", "eval"):
+            md, js = run / f"{stem}.md", run / f"{stem}.json"
+            if md.is_file() and js.is_file():
+                meta = json.loads(js.read_text())
+                cmd = meta.get("command", "")
+                if cmd.startswith("/"):  # written before the CLI dropped its install path
+                    cmd = "pagtm " + cmd.split(" ", 1)[1]
+                seconds = sum(r.get("seconds", 0) for r in meta.get("rows", []))
+                parts.append(f"## `{cmd}`\n\n({meta['queries']} queries, {meta['database']} database images; "
+                             f"{seconds:.0f} s of encoding and retrieval on this machine, cached runs excluded)\n\n"
+                             + md.read_text().strip() + "\n")
+    notes = Path(args.notes)
+    if notes.is_file():
+        parts.append(notes.read_text())
+    Path(args.out).write_text("\n".join(parts))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
