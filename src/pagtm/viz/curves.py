@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from .save import save_figure
+
 STYLE = {"tome": ("tab:blue", "o", "ToMe"), "tofu": ("tab:red", "s", "ToFu"), "pagtm": ("tab:green", "^", "PAGTM (ours)")}
 
 
@@ -39,13 +41,7 @@ def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | P
     axes[0][0].legend(fontsize=8, loc="lower right")
     fig.suptitle(f"{table.get('dataset', '')}: {metric} vs compute ({table.get('model', '')})", fontsize=11)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    if out.suffix.lower() == ".png":
-        fig.savefig(out.with_suffix(".svg"))
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=120)
 
 
 def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", convention: str = "paper") -> dict:

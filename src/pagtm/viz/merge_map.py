@@ -11,6 +11,7 @@ from PIL import Image
 
 from .. import merging
 from ..models import preprocess
+from .save import save_figure
 
 
 def group_colors(n: int) -> np.ndarray:
@@ -116,10 +117,4 @@ def show(model, image_path: str | Path, methods: list[str], r: float, out: str |
             ax.set_yticks([])
     fig.suptitle(f"{Path(image_path).name}: merge groups after the last block", fontsize=11)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    if out.suffix.lower() == ".png":
-        fig.savefig(out.with_suffix(".svg"))
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=110)
