@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 METHODS = ("pagtm", "tome", "tofu")
 
@@ -49,7 +49,6 @@ class MergeConfig:
     prune_layers: int | None = None
     # Keep per-layer importance and protection for figures (small cost).
     record: bool = False
-    extra: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -73,7 +72,7 @@ class MergeConfig:
 
     @classmethod
     def from_options(cls, method: str, r: float | None, **options) -> "MergeConfig":
-        names = {f.name for f in fields(cls)} - {"method", "r", "extra"}
+        names = {f.name for f in fields(cls)} - {"method", "r"}
         bad = sorted(set(options) - names)
         if bad:
             raise TypeError(f"unknown option(s) {', '.join(bad)} for pagtm.apply; valid: {', '.join(sorted(names))}")

@@ -45,11 +45,6 @@ class TokenState:
     def num_patches(self) -> int:
         return self.grid[0] * self.grid[1]
 
-    def coords(self) -> Tensor:
-        """[B, n, 2] (row, col) of every current token, as float."""
-        w = self.grid[1]
-        return torch.stack([self.pos // w, self.pos % w], dim=-1).to(self.size.dtype)
-
     def key_bias(self) -> Tensor:
         """[B, num_prefix + n] log(size) for proportional attention (prefix tokens have size 1)."""
         b = self.size.shape[0]

@@ -101,7 +101,7 @@ class Evaluator:
             cfg_dict: dict = {}
         else:
             cfg = MergeConfig.from_options(method, r, **options)
-            cfg_dict = {k: v for k, v in asdict(cfg).items() if k != "extra"}
+            cfg_dict = asdict(cfg)
         aggregators = self._aggregators()
         vocab_id = None if self._vocab is None else float(np.abs(self._vocab).sum())
         keys = {
