@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import platform
+import statistics
 
 import torch
 
@@ -45,7 +46,8 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
             t = timings[cfg.label]
             lo, hi = t.spread
             row.update({"latency_ms": 1000 * t.median, "latency_min_ms": 1000 * lo, "latency_max_ms": 1000 * hi,
-                        "images_per_s": t.images_per_s, "peak_mem_mb": None})
+                        "images_per_s": t.images_per_s, "images_per_s_best": t.batch / lo,
+                        "latencies_ms": [1000 * x for x in t.seconds], "peak_mem_mb": None})
             mem = peak_memory(model, cfg, images)
             row["peak_mem_mb"] = None if mem is None else mem / 2**20
     base = next((r for r in rows if r["method"] == "none" or r["r"] == 0), None)
@@ -57,8 +59,22 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
             row["ideal_gain_pct"] = 100 * ideal
             if "images_per_s" in row:
                 gain = row["images_per_s"] / base["images_per_s"] - 1
+                best = row["images_per_s_best"] / base["images_per_s_best"] - 1
                 row["throughput_change_pct"] = 100 * gain
+                row["throughput_best_change_pct"] = 100 * best
                 row["gain_vs_ideal"] = gain / ideal if ideal > 0 else None
+                row["gain_vs_ideal_best"] = best / ideal if ideal > 0 else None
+                # Each repeat times every config back to back, so per-repeat ratios cancel the
+                # slow drifts of a shared machine; their median is the most stable estimate.
+                paired = statistics.median(b / c for b, c in zip(base["latencies_ms"], row["latencies_ms"]))
+                row["speedup_paired"] = paired
+                row["gain_vs_ideal_paired"] = (paired - 1) / ideal if ideal > 0 else None
+        tome = {r["r"]: r for r in rows if r["method"] == "tome" and "latencies_ms" in r}
+        for row in rows:
+            ref = tome.get(row["r"])
+            if ref is not None and "latencies_ms" in row:
+                # throughput relative to ToMe at the same r (1.0 = as fast as ToMe)
+                row["vs_tome_paired"] = statistics.median(c / t for c, t in zip(ref["latencies_ms"], row["latencies_ms"]))
     return rows
 
 
@@ -71,17 +87,18 @@ def markdown_table(rows: list[dict]) -> str:
     head = "| Method | r | GMACs, paper conv. | GFLOPs, full | Patch tokens, last block |"
     sep = "|---|---|---|---|---|"
     if timed:
-        head += " Latency ms (min-max) | Imgs/s | Gain / ideal |"
-        sep += "---|---|---|"
+        head += " Latency ms, median (min-max) | Imgs/s, median | Speed-up, paired | Gain / ideal gain | vs ToMe |"
+        sep += "---|---|---|---|---|"
     lines = [head, sep]
     for r in rows:
         line = (f"| {r['method']} | {r['r']:g} | {r['paper_gmacs']:.2f} ({_pct(r.get('paper_gmacs_change_pct'))}) | "
                 f"{r['gflops']:.2f} ({_pct(r.get('gflops_change_pct'))}) | {r['tokens_per_layer'][-1]} |")
         if timed:
-            g = r.get("gain_vs_ideal")
+            g, sp, vt = r.get("gain_vs_ideal_paired"), r.get("speedup_paired"), r.get("vs_tome_paired")
             line += (f" {r['latency_ms']:.0f} ({r['latency_min_ms']:.0f}-{r['latency_max_ms']:.0f}) | "
                      f"{r['images_per_s']:.2f} ({_pct(r.get('throughput_change_pct'))}) | "
-                     f"{'-' if g is None else f'{100 * g:.0f}%'} |")
+                     f"{'-' if sp is None or g is None else f'x{sp:.3f}'} | {'-' if g is None else f'{100 * g:.0f}%'} | "
+                     f"{'-' if vt is None else f'{100 * vt:.0f}%'} |")
         lines.append(line)
     return "\n".join(lines)
 
