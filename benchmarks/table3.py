@@ -26,6 +26,8 @@ def main() -> None:
     ap.add_argument("--rs", default="0.3,0.5,0.7")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--fp16", action="store_true")
+    ap.add_argument("--cls-importance", action="store_true",
+                    help="also time PAGTM with importance='cls' (CLS-row importance next to SDPA)")
     ap.add_argument("--out", default="runs/table3")
     args = ap.parse_args()
     out = Path(args.out)
@@ -36,7 +38,11 @@ def main() -> None:
     for name in args.models.split(","):
         model = pagtm.models.load(name) if name == "dinov2_vits14" else pagtm.models.create_model(name)
         model = model.to(args.device)
-        configs = [Config("none", 0.0)] + [Config(m, float(r)) for r in args.rs.split(",") for m in ("tome", "tofu", "pagtm")]
+        configs = [Config("none", 0.0)]
+        for r in args.rs.split(","):
+            configs += [Config(m, float(r)) for m in ("tome", "tofu", "pagtm")]
+            if args.cls_importance:
+                configs.append(Config("pagtm", float(r), {"importance": "cls"}))
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
         rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=torch.float16 if args.fp16 else None)
         title = f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device} ({env['cuda'] or env['processor']}, {env['threads']} threads)"

@@ -35,7 +35,7 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
         f = count_flops(model, images[:1].float() if images.dtype != torch.float32 else images[:1])
         merging.remove(model)
         rows.append({
-            "method": cfg.method, "r": cfg.r, "label": cfg.label,
+            "method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options,
             "gflops": f.gflops(), "paper_gmacs": f.paper_gmacs(),
             "attention_gflops": f.attention / 1e9, "merge_gflops": f.merge / 1e9,
             "tokens_per_layer": tokens_per_layer(model, cfg, images),
@@ -69,7 +69,7 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
                 paired = statistics.median(b / c for b, c in zip(base["latencies_ms"], row["latencies_ms"]))
                 row["speedup_paired"] = paired
                 row["gain_vs_ideal_paired"] = (paired - 1) / ideal if ideal > 0 else None
-        tome = {r["r"]: r for r in rows if r["method"] == "tome" and "latencies_ms" in r}
+        tome = {r["r"]: r for r in rows if r["label"] == f"tome@{r['r']:g}" and "latencies_ms" in r}
         for row in rows:
             ref = tome.get(row["r"])
             if ref is not None and "latencies_ms" in row:
@@ -91,7 +91,8 @@ def markdown_table(rows: list[dict]) -> str:
         sep += "---|---|---|---|---|"
     lines = [head, sep]
     for r in rows:
-        line = (f"| {r['method']} | {r['r']:g} | {r['paper_gmacs']:.2f} ({_pct(r.get('paper_gmacs_change_pct'))}) | "
+        name = r["label"].split("@")[0] + ("".join(" " + o for o in r["label"].split(",")[1:]))
+        line = (f"| {name} | {r['r']:g} | {r['paper_gmacs']:.2f} ({_pct(r.get('paper_gmacs_change_pct'))}) | "
                 f"{r['gflops']:.2f} ({_pct(r.get('gflops_change_pct'))}) | {r['tokens_per_layer'][-1]} |")
         if timed:
             g, sp, vt = r.get("gain_vs_ideal_paired"), r.get("speedup_paired"), r.get("vs_tome_paired")

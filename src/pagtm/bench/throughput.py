@@ -20,7 +20,10 @@ class Config:
 
     @property
     def label(self) -> str:
-        return "none" if self.method == "none" else f"{self.method}@{self.r:g}"
+        if self.method == "none":
+            return "none"
+        extra = "".join(f",{k}={v}" for k, v in sorted(self.options.items()))
+        return f"{self.method}@{self.r:g}{extra}"
 
     def apply(self, model: torch.nn.Module) -> None:
         if self.method == "none" or self.r == 0:
