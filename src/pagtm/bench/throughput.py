@@ -59,7 +59,8 @@ def _sync(device: torch.device) -> None:
 @torch.inference_mode()
 def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
                  warmup: int = 1, autocast_dtype: torch.dtype | None = None) -> dict[str, Timing]:
-    """Latency of ``model.forward_features(images)`` per config, interleaved over repeats."""
+    """Latency of ``model.forward_features(images)`` per config, interleaved over repeats: every
+    repeat runs each config once, so slow drifts of the machine hit all configs alike."""
     device = images.device
     times: dict[str, list[float]] = {c.label: [] for c in configs}
 
@@ -69,10 +70,10 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
                 return model.forward_features(images)
         return model.forward_features(images)
 
-    for _ in range(repeats):
+    for rep in range(repeats):
         for cfg in configs:
             cfg.apply(model)
-            for _ in range(warmup):
+            for _ in range(warmup if rep == 0 else 0):  # warm-up runs once per config, untimed
                 forward()
             _sync(device)
             start = time.perf_counter()
