@@ -22,9 +22,10 @@ def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | P
     for ax, agg in zip(axes[0], aggs):
         key = f"{agg}_{metric}"
         for method, (color, marker, label) in STYLE.items():
-            pts = sorted((flops[(method, r["r"])], r[key], r["r"]) for r in rows if r["method"] == method)
+            pts = [(flops[(method, r["r"])], r[key], r["r"]) for r in rows if r["method"] == method]
             if base is not None and pts:
-                pts = [(flops[("none", 0.0)], base[key], 0.0)] + pts
+                pts.append((flops[("none", 0.0)], base[key], 0.0))
+            pts.sort()
             if not pts:
                 continue
             xs, ys, rs = zip(*pts)
@@ -38,9 +39,11 @@ def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | P
         ax.set_xlabel(flops_label)
         ax.set_ylabel(f"Recall@{metric.split('@')[1]} (%)")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8, loc="lower right")
-    fig.suptitle(f"{table.get('dataset', '')}: {metric} vs compute ({table.get('model', '')})", fontsize=11)
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=9, frameon=False)
+    model = str(table.get("model", "")).split(":")[0]
+    fig.suptitle(f"{table.get('dataset', '')}: {metric} vs compute ({model}, {table.get('image_size', '')} px)", fontsize=11)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     return save_figure(fig, out, dpi=120)
 
 
