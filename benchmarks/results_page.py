@@ -31,7 +31,7 @@ def main() -> None:
                     cmd = "pagtm " + cmd.split(" ", 1)[1]
                 seconds = sum(r.get("seconds", 0) for r in meta.get("rows", []))
                 parts.append(f"## `{cmd}`\n\n({meta['queries']} queries, {meta['database']} database images; "
-                             f"{seconds:.0f} s of encoding and retrieval on this machine, cached runs excluded)\n\n"
+                             f"{seconds:.0f} s of encoding and retrieval on this machine; rows read from the descriptor cache count only their retrieval)\n\n"
                              + md.read_text().strip() + "\n")
     notes = Path(args.notes)
     if notes.is_file():
