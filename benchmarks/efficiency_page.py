@@ -11,6 +11,8 @@ import argparse
 import json
 from pathlib import Path
 
+from _page import write_page
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
@@ -57,11 +59,7 @@ def main() -> None:
         parts.append("## On a GPU\n")
         for md in sorted(gpu.glob("*/table3.md")):
             parts.append(f"`benchmarks/gpu_table3.sh` ({md.parent.name}):\n\n" + md.read_text())
-    notes = Path(args.notes)
-    if notes.is_file():
-        parts.append(notes.read_text())
-    Path(args.out).write_text("\n".join(parts))
-    print(f"wrote {args.out}")
+    write_page(parts, args.notes, args.out)
 
 
 if __name__ == "__main__":

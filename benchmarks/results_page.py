@@ -10,6 +10,8 @@ import argparse
 import json
 from pathlib import Path
 
+from _page import write_page
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
@@ -33,11 +35,7 @@ def main() -> None:
                 parts.append(f"## `{cmd}`\n\n({meta['queries']} queries, {meta['database']} database images; "
                              f"{seconds:.0f} s of encoding and retrieval on this machine; rows read from the descriptor cache count only their retrieval)\n\n"
                              + md.read_text().strip() + "\n")
-    notes = Path(args.notes)
-    if notes.is_file():
-        parts.append(notes.read_text())
-    Path(args.out).write_text("\n".join(parts))
-    print(f"wrote {args.out}")
+    write_page(parts, args.notes, args.out)
 
 
 if __name__ == "__main__":
