@@ -66,15 +66,15 @@ class Merge:
 
     def take(self, t: Tensor) -> Tensor:
         """Surviving entries of a per-patch tensor t: [B, n, ...] -> [B, n - m, ...]."""
-        return _gather(t, self.keep)
+        return batched_take(t, self.keep)
 
     def take_tokens(self, x: Tensor) -> Tensor:
         """Surviving tokens of x: [B, prefix + n, C] -> [B, prefix + n - m, C]."""
         if self.prefix == 0:
-            return _gather(x, self.keep)
+            return batched_take(x, self.keep)
         b = x.shape[0]
         head = torch.arange(self.prefix, device=x.device).unsqueeze(0).expand(b, self.prefix)
-        return _gather(x, torch.cat([head, self.keep + self.prefix], dim=1))
+        return batched_take(x, torch.cat([head, self.keep + self.prefix], dim=1))
 
     def sum_into_dst(self, t: Tensor) -> Tensor:
         """Per-patch t: [B, n] with every source's value added to its destination, survivors only."""
@@ -92,7 +92,6 @@ def batched_take(t: Tensor, idx: Tensor) -> Tensor:
     return t.reshape(b * n, *t.shape[2:]).index_select(0, flat).reshape(b, idx.shape[1], *t.shape[2:])
 
 
-_gather = batched_take
 
 
 def make_merge(src: Tensor, dst: Tensor, n: int, prefix: int = 0) -> Merge:
@@ -111,7 +110,7 @@ def make_merge(src: Tensor, dst: Tensor, n: int, prefix: int = 0) -> Merge:
 
 def _src_dst_rows(merge: Merge, x: Tensor) -> tuple[Tensor, Tensor]:
     p = merge.prefix
-    return _gather(x, merge.src + p), _gather(x, merge.dst + p)
+    return batched_take(x, merge.src + p), batched_take(x, merge.dst + p)
 
 
 def weighted_mean(merge: Merge, x: Tensor, weight: Tensor) -> Tensor:
