@@ -214,3 +214,17 @@ def test_importance_path_equals_full_probabilities():
     torch.testing.assert_close(out, full_out)
     torch.testing.assert_close(extras.importance, full.probs.mean(dim=(1, 2)))
     assert torch.allclose(extras.importance.sum(-1), torch.ones(5))  # each query spreads mass 1
+
+
+def test_non_square_input_keeps_the_grid(vits14):
+    x = torch.randn(1, 3, 224, 322)  # 16 x 23 patches
+    pagtm.apply(vits14, "pagtm", r=0.5)
+    try:
+        with torch.no_grad():
+            f = vits14.forward_features(x)
+        state = pagtm.last_state(vits14)
+    finally:
+        pagtm.remove(vits14)
+    assert state.grid == (16, 23)
+    assert f["x_norm_patchtokens"].shape[1] == 368 - (int(368 * 0.5) // 12) * 12
+    assert pagtm.unmerge_to_grid(f["x_norm_patchtokens"], state).shape == (1, 384, 16, 23)
