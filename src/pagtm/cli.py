@@ -43,6 +43,14 @@ def _parse_options(pairs: tuple[str, ...]) -> dict:
     return out
 
 
+def _check_size(image_size: int) -> None:
+    """Refuse a --size that is not a multiple of the patch size, naming the nearest that is."""
+    from .models.preprocess import nearest_multiple
+
+    if image_size % 14:
+        raise ValueError(f"--size {image_size} is not a multiple of the patch size 14; use --size {nearest_multiple(image_size)}")
+
+
 def common_options(f):
     opts = [
         click.option("--data", required=True, type=click.Path(), help="dataset: a folder with day_left/ and day_right/ "
@@ -75,9 +83,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
 
     if threads:
         torch.set_num_threads(threads)
-    if image_size % 14:
-        near = max(14, round(image_size / 14) * 14)
-        raise ValueError(f"--size {image_size} is not a multiple of the patch size 14; use --size {near}")
+    _check_size(image_size)
     dataset = open_dataset(data).subset(limit)
     model = models.load(model_name, weights)
     setup = Setup(aggregators=_split(aggregators), image_size=image_size, batch_size=batch_size,
@@ -206,8 +212,10 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
 
     if threads:
         torch.set_num_threads(threads)
-    if image_size % 14:
-        raise click.ClickException(f"--size {image_size} is not a multiple of 14; use --size {round(image_size / 14) * 14}")
+    try:
+        _check_size(image_size)
+    except ValueError as exc:
+        _fail(exc)
     try:
         model = models.load(model_name) if model_name == "dinov2_vits14" else models.create_model(model_name)
         configs = [Config("none", 0.0)] if "none" in _split(methods) else []
@@ -290,8 +298,7 @@ def show_cmd(image, methods, r, layers, image_size, model_name, weights, opts, o
     try:
         for m in _split(methods):
             MergeConfig.from_options(m, r, **_parse_options(opts))
-        if image_size % 14:
-            raise ValueError(f"--size {image_size} is not a multiple of 14; use --size {round(image_size / 14) * 14}")
+        _check_size(image_size)
         model = models.load(model_name, weights)
         path = show(model, image, _split(methods), r, out, image_size,
                     tuple(int(x) for x in _split(layers)), _parse_options(opts))

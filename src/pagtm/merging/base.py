@@ -12,13 +12,10 @@ from .schedule import protects
 from .state import TokenState
 
 
-gather_tokens = batched_take
-
-
 def cosine_scores(keys: Tensor, src: Tensor, dst: Tensor) -> Tensor:
     """Cosine similarity of head-averaged keys. keys: [B, n, D] -> [B, ns, nd]."""
     k = keys / keys.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return gather_tokens(k, src) @ gather_tokens(k, dst).transpose(1, 2)
+    return batched_take(k, src) @ batched_take(k, dst).transpose(1, 2)
 
 
 class ReductionMethod:

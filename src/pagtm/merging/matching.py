@@ -1,8 +1,8 @@
 """The matching skeleton shared by ToMe, ToFu and PAGTM (bipartite, as in ToMe's merge.py).
 
 Pure functions on tensors. The caller supplies which tokens may merge and a score for every
-(source, destination) pair; this module picks the pairs and returns a closure that merges any
-per-token tensor accordingly. Only gather/scatter_add/sort are used (no scatter_reduce 'mean'),
+(source, destination) pair; this module picks the pairs and returns a ``Merge`` whose methods
+and the merge functions below apply it to any per-token tensor. Only gather/scatter_add/sort are used (no scatter_reduce 'mean'),
 so the merge exports to ONNX.
 """
 
@@ -15,6 +15,17 @@ import torch
 from torch import Tensor
 
 
+def unmasked_in_order(mask: Tensor, count: int) -> Tensor:
+    """Indices of the ``count`` unmasked entries of every row, in their original order.
+
+    mask: [B, n] bool (the same number of True in every row) -> [B, count]. One integer sort
+    of ``mask * n + index``, so it does not rely on sort stability and exports to ONNX.
+    """
+    n = mask.shape[1]
+    order = torch.arange(n, device=mask.device).unsqueeze(0)
+    return (mask.long() * n + order).sort(dim=1).values[:, :count] % n
+
+
 def split_candidates(
     n: int, batch: int, device, protected: Tensor | None = None, k: int = 0
 ) -> tuple[Tensor, Tensor]:
@@ -25,11 +36,10 @@ def split_candidates(
     destinations and the odd-ranked ones sources, as ToMe's split falls for a CLS-only ViT
     (CLS sits at index 0 of ToMe's source set, so patch 0 is a destination).
     """
-    order = torch.arange(n, device=device).unsqueeze(0).expand(batch, n)
-    if protected is not None:
-        # Stable "unprotected first" ordering without relying on sort stability.
-        key = protected.long() * n + order
-        order = key.sort(dim=1).values[:, : n - k] % n
+    if protected is None:
+        order = torch.arange(n, device=device).unsqueeze(0).expand(batch, n)
+    else:
+        order = unmasked_in_order(protected, n - k)
     return order[:, 1::2], order[:, 0::2]
 
 
@@ -92,15 +102,12 @@ def batched_take(t: Tensor, idx: Tensor) -> Tensor:
     return t.reshape(b * n, *t.shape[2:]).index_select(0, flat).reshape(b, idx.shape[1], *t.shape[2:])
 
 
-
-
 def make_merge(src: Tensor, dst: Tensor, n: int, prefix: int = 0) -> Merge:
     """Bookkeeping of a merge of patch indices src -> dst among n patch tokens."""
     b, m = src.shape
     device = src.device
-    arange = torch.arange(n, device=device).unsqueeze(0).expand(b, n)
-    removed = torch.zeros(b, n, device=device, dtype=torch.long).scatter(1, src, 1)
-    keep = (removed * n + arange).sort(dim=1).values[:, : n - m] % n
+    removed = torch.zeros(b, n, device=device, dtype=torch.bool).scatter(1, src, True)
+    keep = unmasked_in_order(removed, n - m)
     old_to_new = torch.zeros(b, n, device=device, dtype=torch.long)
     new_idx = torch.arange(n - m, device=device).unsqueeze(0).expand(b, n - m)
     old_to_new = old_to_new.scatter(1, keep, new_idx)

@@ -40,6 +40,12 @@ def find_vit(model: nn.Module) -> nn.Module:
     )
 
 
+def patch_size_of(vit: nn.Module) -> int:
+    """Side of a patch (upstream stores it as a tuple, some code as an int)."""
+    ps = vit.patch_embed.patch_size
+    return int(ps[0] if isinstance(ps, tuple) else ps)
+
+
 def vit_blocks(vit: nn.Module) -> list[nn.Module]:
     """Blocks in execution order (also through upstream BlockChunk lists padded with Identity)."""
     return [m for m in vit.blocks.modules() if _is_block(m)]
@@ -53,8 +59,7 @@ class MergeContext:
         self.depth = depth
         self.method = METHOD_CLASSES[cfg.method](cfg, depth)
         self.num_prefix = getattr(vit, "num_prefix_tokens", 1 + int(getattr(vit, "num_register_tokens", 0) or 0))
-        ps = vit.patch_embed.patch_size
-        self.patch_size = ps[0] if isinstance(ps, tuple) else int(ps)
+        self.patch_size = patch_size_of(vit)
         self.grid: tuple[int, int] | None = None
         self.state: TokenState | None = None
         self.plan: list[int] = []

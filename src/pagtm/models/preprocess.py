@@ -12,6 +12,11 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def nearest_multiple(size: int, patch_size: int = 14) -> int:
+    """The multiple of the patch size closest to ``size`` (at least one patch)."""
+    return max(patch_size, round(size / patch_size) * patch_size)
+
+
 def fit_to_patch(size: tuple[int, int], patch_size: int = 14, on_mismatch: str = "resize") -> tuple[int, int]:
     """Check (H, W) against the patch size.
 
@@ -21,7 +26,7 @@ def fit_to_patch(size: tuple[int, int], patch_size: int = 14, on_mismatch: str =
     h, w = size
     if h % patch_size == 0 and w % patch_size == 0:
         return h, w
-    near = tuple(max(patch_size, round(s / patch_size) * patch_size) for s in (h, w))
+    near = (nearest_multiple(h, patch_size), nearest_multiple(w, patch_size))
     if on_mismatch == "error":
         raise ValueError(
             f"image size {h}x{w} is not a multiple of the patch size {patch_size}; use "

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 from .attention import AttentionExtras, attend
 from .config import ViTConfig
 from .pos_embed import interpolate_pos_embed
+from .preprocess import nearest_multiple
 
 
 class PatchEmbed(nn.Module):
@@ -31,7 +32,7 @@ class PatchEmbed(nn.Module):
         if H % p or W % p:
             raise ValueError(
                 f"image size {H}x{W} is not a multiple of the patch size {p}; resize to "
-                f"{max(p, round(H / p) * p)}x{max(p, round(W / p) * p)} "
+                f"{nearest_multiple(H, p)}x{nearest_multiple(W, p)} "
                 "(pagtm.models.preprocess(..., on_mismatch='resize') does it)"
             )
         return self.proj(x).flatten(2).transpose(1, 2)

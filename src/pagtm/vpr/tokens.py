@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..merging import context, unmerge_to_grid
+from ..merging import context, find_vit, unmerge_to_grid
+from ..merging.patch import patch_size_of
 from ..merging.state import TokenState
 
 
@@ -41,8 +42,7 @@ def encode_tokens(model: nn.Module, images: Tensor) -> TokenSet:
     """Run a (possibly patched) DINOv2 ViT on images [B, 3, H, W] and collect its TokenSet."""
     feats = model.forward_features(images)
     p = feats["x_prenorm"].shape[1] - feats["x_norm_patchtokens"].shape[1]
-    ps = model.patch_embed.patch_size
-    ps = ps[0] if isinstance(ps, tuple) else ps
+    ps = patch_size_of(find_vit(model))
     grid = (images.shape[-2] // ps, images.shape[-1] // ps)
     ctx = context(model)
     state = ctx.state if ctx is not None else None
