@@ -1,34 +1,115 @@
-"""The ``pagtm`` command line: thin wrappers over the library."""
+"""The ``pagtm`` command line: thin wrappers over the library.
+
+Every argument is checked before any model runs: a bad value ends with one line naming it and
+the fix, and exit code 1 or 2, never a traceback (``pagtm --debug ...`` shows one).
+"""
 
 from __future__ import annotations
 
 import csv
 import json
+import math
+import os
 import sys
+import traceback
+import warnings
 from pathlib import Path
 
 import click
 
 DEFAULT_AGGS = "cls,gem,vlad"
+PATCH = 14
+REDUCTION_METHODS = ("tome", "tofu", "pagtm")
 
 
+# -- values ----------------------------------------------------------------------------------------
 def _split(value: str) -> list[str]:
     return [v.strip() for v in value.split(",") if v.strip()]
 
 
-def _floats(value: str) -> list[float]:
+def _names(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
+    items = _split(value)
+    if not items:
+        raise click.BadParameter(f"needs at least one of: {', '.join(allowed)}", param_hint=option)
+    bad = [v for v in items if v not in allowed]
+    if bad:
+        raise click.BadParameter(f"unknown {', '.join(map(repr, bad))}; choose from: {', '.join(allowed)}",
+                                 param_hint=option)
+    dup = sorted({v for v in items if items.count(v) > 1})
+    if dup:
+        raise click.BadParameter(f"{', '.join(dup)} given twice; list each once", param_hint=option)
+    return items
+
+
+def _methods_cb(ctx, param, value):
+    return _names("--methods", value, ("none",) + REDUCTION_METHODS)
+
+
+def _method_list_cb(ctx, param, value):
+    return _names("--method", value, REDUCTION_METHODS)
+
+
+def _aggs_cb(ctx, param, value):
+    from .vpr.aggregators import TRAINING_FREE
+
+    return _names("--agg", value, TRAINING_FREE)
+
+
+def _ratio(text: str, option: str) -> float:
     try:
-        return [float(v) for v in _split(value)]
+        r = float(text)
     except ValueError:
-        raise click.BadParameter(f"expected comma-separated numbers, got {value!r}") from None
+        raise click.BadParameter(f"{text!r} is not a number", param_hint=option) from None
+    if math.isnan(r) or not 0 <= r < 1:
+        raise click.BadParameter(f"{text} is not a fraction in [0, 1) (0.5 removes half the patch tokens)",
+                                 param_hint=option)
+    return r
 
 
-def _parse_options(pairs: tuple[str, ...]) -> dict:
+def _ratios_cb(ctx, param, value):
+    items = _split(value)
+    if not items:
+        raise click.BadParameter("needs at least one ratio, e.g. --r 0.3,0.5,0.7", param_hint="--r")
+    rs = [_ratio(v, "--r") for v in items]
+    if len(set(rs)) != len(rs):
+        raise click.BadParameter(f"{value!r} lists a ratio twice", param_hint="--r")
+    return rs
+
+
+def _ratio_cb(ctx, param, value):
+    return _ratio(str(value), "--r")
+
+
+def _size_cb(ctx, param, value):
+    from .models.preprocess import nearest_multiple
+
+    if value < PATCH:
+        raise click.BadParameter(f"{value} is smaller than one patch ({PATCH} px); use --size 322 (the paper's)",
+                                 param_hint="--size")
+    if value % PATCH:
+        raise click.BadParameter(f"{value} is not a multiple of the patch size {PATCH}; use --size "
+                                 f"{nearest_multiple(value)}", param_hint="--size")
+    return value
+
+
+def _layers_cb(ctx, param, value):
+    items = _split(value)
+    try:
+        layers = tuple(int(v) for v in items)
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: expected comma-separated block numbers, e.g. 3,6,12",
+                                 param_hint="--layers") from None
+    if not layers:
+        raise click.BadParameter("needs at least one block number, e.g. 3,6,12", param_hint="--layers")
+    return layers
+
+
+def _opts_cb(ctx, param, pairs):
     """``--opt lambda_pos=0.3 --opt use_protection=false`` -> dict with typed values."""
     out = {}
     for pair in pairs:
         if "=" not in pair:
-            raise click.BadParameter(f"--opt takes KEY=VALUE, got {pair!r}")
+            raise click.BadParameter(f"takes KEY=VALUE, got {pair!r}", param_hint="--opt")
         key, raw = pair.split("=", 1)
         low = raw.lower()
         if low in ("true", "false"):
@@ -43,29 +124,119 @@ def _parse_options(pairs: tuple[str, ...]) -> dict:
     return out
 
 
-def _check_size(image_size: int) -> None:
-    """Refuse a --size that is not a multiple of the patch size, naming the nearest that is."""
-    from .models.preprocess import nearest_multiple
+def _weights_cb(ctx, param, value):
+    if value is None or value == "hub":
+        return value
+    p = Path(value)
+    if not p.exists():
+        raise click.BadParameter(f"{value} does not exist; pass a checkpoint file, or 'hub' (needs internet), "
+                                 "or leave it out for the embedded ViT-S/14", param_hint="--weights")
+    if p.is_dir():
+        raise click.BadParameter(f"{value} is a directory; pass the checkpoint file in it (.pth, .pt, .ckpt, "
+                                 ".safetensors)", param_hint="--weights")
+    if p.stat().st_size == 0:
+        raise click.BadParameter(f"{value} is empty (0 bytes); download the checkpoint again", param_hint="--weights")
+    return value
 
-    if image_size % 14:
-        raise ValueError(f"--size {image_size} is not a multiple of the patch size 14; use --size {nearest_multiple(image_size)}")
+
+def _figure_path_cb(ctx, param, value):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    kinds = Figure().canvas.get_supported_filetypes()
+    suffix = Path(value).suffix.lower().lstrip(".")
+    if suffix not in kinds:
+        shown = ", ".join(f".{k}" for k in ("png", "pdf", "svg", "jpg"))
+        what = f"has the unknown extension .{suffix}" if suffix else "has no file extension"
+        raise click.BadParameter(f"{value} {what}; name the figure file, e.g. {Path(value).stem or 'figure'}.png "
+                                 f"({shown})", param_hint="--out")
+    return value
 
 
+POSITIVE = click.IntRange(min=1)
+
+
+def _check_writable(folder: Path, what: str) -> None:
+    from .vpr.cache import check_writable
+
+    check_writable(folder, what)
+
+
+def _check_model(model_name: str) -> None:
+    from .models import MODEL_CONFIGS
+
+    if model_name not in MODEL_CONFIGS:
+        raise click.BadParameter(f"unknown model {model_name!r}; choose from: {', '.join(MODEL_CONFIGS)}",
+                                 param_hint="--model")
+
+
+def _check_configs(methods: list[str], rs: list[float], options: dict, image_size: int, depth: int) -> None:
+    """Every (method, r) is a valid config the schedule can run at this size, before any work."""
+    from .merging import MergeConfig, check_feasible
+
+    n = (image_size // PATCH) ** 2
+    for m in methods:
+        if m == "none":
+            continue
+        for r in rs:
+            check_feasible(MergeConfig.from_options(m, r, **options), n, depth)
+
+
+# -- errors ----------------------------------------------------------------------------------------
+_EXPECTED = (ValueError, TypeError, LookupError, OSError, RuntimeError)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    if isinstance(exc, _EXPECTED) and type(exc).__module__.startswith(("pagtm", "builtins")):
+        return text
+    return f"{type(exc).__name__}: {text} (run `pagtm --debug ...` for the traceback)"
+
+
+class _Main(click.Group):
+    """Turns any error into one line and exit code 1 (``--debug`` re-raises), and prints warnings
+    as ``warning: ...`` lines."""
+
+    def invoke(self, ctx: click.Context):
+        debug = bool(ctx.params.get("debug")) or os.environ.get("PAGTM_DEBUG") == "1"
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            warnings.showwarning = lambda message, category, *a, **k: click.echo(f"warning: {message}", err=True)
+            try:
+                return super().invoke(ctx)
+            except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
+                raise
+            except KeyboardInterrupt:
+                raise click.Abort() from None
+            except Exception as exc:
+                if debug:
+                    traceback.print_exc()
+                raise click.ClickException(_one_line(exc)) from None
+
+
+# -- shared options --------------------------------------------------------------------------------
 def common_options(f):
     opts = [
-        click.option("--data", required=True, type=click.Path(), help="dataset: a folder with day_left/ and day_right/ "
-                     "(GardensPoint), a VPR-datasets-downloader folder, or DB_DIR:QUERY_DIR[:GT.npy]"),
+        click.option("--data", required=True, help="a dataset name (gardens-point, corridor: a local copy, else "
+                     "downloaded), a folder with day_left/ and day_right/ (GardensPoint), a VPR-datasets-downloader "
+                     "folder, a VPR-Bench folder, or DB_DIR:QUERY_DIR[:GT.npy]"),
         click.option("--model", "model_name", default="dinov2_vits14", show_default=True, help="architecture"),
-        click.option("--weights", default=None, help="checkpoint path or 'hub' (default: embedded ViT-S/14 weights)"),
-        click.option("--size", "image_size", default=322, show_default=True, help="input side in pixels (multiple of 14)"),
-        click.option("--batch-size", default=8, show_default=True),
-        click.option("--agg", "aggregators", default=DEFAULT_AGGS, show_default=True, help="cls, mean, gem, vlad"),
-        click.option("--vlad-clusters", default=32, show_default=True),
+        click.option("--weights", default=None, callback=_weights_cb,
+                     help="checkpoint path or 'hub' (default: embedded ViT-S/14 weights)"),
+        click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb,
+                     help="input side in pixels (multiple of 14)"),
+        click.option("--batch-size", default=8, show_default=True, type=POSITIVE),
+        click.option("--agg", "aggregators", default=DEFAULT_AGGS, show_default=True, callback=_aggs_cb,
+                     help="cls, mean, gem, vlad"),
+        click.option("--vlad-clusters", default=32, show_default=True, type=POSITIVE),
         click.option("--size-weighted", is_flag=True, help="weight tokens by how many patches they hold when pooling"),
-        click.option("--limit", default=None, type=int, help="use only the first N queries and database images"),
-        click.option("--out", default="runs", show_default=True, type=click.Path(), help="output folder"),
+        click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images"),
+        click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False),
+                     help="output folder"),
         click.option("--no-cache", is_flag=True, help="recompute descriptors instead of reading the cache"),
-        click.option("--threads", default=None, type=int, help="torch CPU threads"),
+        click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads"),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -73,20 +244,27 @@ def common_options(f):
 
 
 def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
-               no_cache, threads, **_):
+               no_cache, threads, out, methods, rs, options):
+    """Check everything that can be checked, then build the Evaluator (hashes the images)."""
     import torch
 
     from . import models
     from .models.embedded import cache_dir
     from .vpr import Evaluator, Setup, open_dataset
+    from .vpr.download import resolve
     from .vpr.evaluate import model_id
 
+    _check_model(model_name)
+    depth = models.get_config(model_name).depth
+    _check_configs(methods, rs, options, image_size, depth)
+    _check_writable(Path(out), "output folder --out")
+    if not no_cache:
+        _check_writable(cache_dir(), "cache folder ($PAGTM_CACHE)")
     if threads:
         torch.set_num_threads(threads)
-    _check_size(image_size)
-    dataset = open_dataset(data).subset(limit)
+    dataset = open_dataset(resolve(data)).subset(limit)
     model = models.load(model_name, weights)
-    setup = Setup(aggregators=_split(aggregators), image_size=image_size, batch_size=batch_size,
+    setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
                   cache_dir=None if no_cache else cache_dir())
     click.echo(f"{dataset.name}: {len(dataset.queries)} queries, {len(dataset.database)} database images; "
@@ -108,8 +286,8 @@ def _write(out: Path, stem: str, results, meta: dict, markdown_text: str) -> Non
     click.echo(f"wrote {out / stem}.md, .csv, .json", err=True)
 
 
-def _meta(ev, command: str) -> dict:
-    return {"command": command, "dataset": ev.dataset.name, "queries": len(ev.dataset.queries),
+def _meta(ev, command: str, kind: str) -> dict:
+    return {"kind": kind, "command": command, "dataset": ev.dataset.name, "queries": len(ev.dataset.queries),
             "database": len(ev.dataset.database), "model": ev.setup.model_id, "image_size": ev.setup.image_size,
             "aggregators": ev.setup.aggregators}
 
@@ -119,89 +297,83 @@ def _command_line() -> str:
     return " ".join(["pagtm"] + sys.argv[1:])
 
 
-def _fail(exc: Exception) -> None:
-    raise click.ClickException(str(exc)) from exc
+NOTE = ("R@N: share of queries (%) whose N nearest database images include a true match; bold: the best "
+        "reduction method per column; '(merges nothing)': the schedule removes no token at this size.")
 
 
-@click.group()
+@click.group(cls=_Main)
+@click.option("--debug", is_flag=True, help="show the full traceback of an error")
 @click.version_option(package_name="pagtm")
-def main() -> None:
+def main(debug: bool) -> None:
     """pagtm: training-free token merging (PAGTM, ToMe, ToFu) for DINOv2 place recognition."""
 
 
 @main.command("eval")
 @common_options
-@click.option("--method", default="pagtm", show_default=True, help="none, tome, tofu or pagtm")
-@click.option("--r", "r", default=0.5, show_default=True, help="fraction of patch tokens removed")
-@click.option("--opt", "opts", multiple=True, help="method option KEY=VALUE (e.g. lambda_pos=0.3), repeatable")
-def eval_cmd(method, r, opts, out, **kw):
+@click.option("--method", default="pagtm", show_default=True, type=click.Choice(("none",) + REDUCTION_METHODS))
+@click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb, help="fraction of patch tokens removed")
+@click.option("--opt", "opts", multiple=True, callback=_opts_cb,
+              help="method option KEY=VALUE (e.g. lambda_pos=0.3), repeatable")
+def eval_cmd(method, r, opts, **kw):
     """Recall@N of one configuration."""
     from .vpr.evaluate import markdown
 
-    try:
-        ev = _evaluator(**kw)
-        res = ev.run(method, r, **_parse_options(opts))
-    except (ValueError, TypeError, FileNotFoundError, NotADirectoryError) as exc:
-        _fail(exc)
+    ev = _evaluator(**kw, methods=[method], rs=[r], options=opts)
+    res = ev.run(method, r, **opts)
     text = markdown([res], ev.setup.aggregators, ns=(1, 5, 10, 20))
     click.echo(text)
-    _write(Path(out), "eval", [res], _meta(ev, _command_line()), text)
+    _write(Path(kw["out"]), "eval", [res], _meta(ev, _command_line(), "eval"), text)
 
 
 @main.command("table")
 @common_options
-@click.option("--methods", default="none,tome,tofu,pagtm", show_default=True)
-@click.option("--r", "rs", default="0.5", show_default=True, help="one or more ratios, comma-separated")
-def table_cmd(methods, rs, out, **kw):
+@click.option("--methods", default="none,tome,tofu,pagtm", show_default=True, callback=_methods_cb)
+@click.option("--r", "rs", default="0.5", show_default=True, callback=_ratios_cb,
+              help="one or more ratios, comma-separated")
+def table_cmd(methods, rs, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
     from .vpr.evaluate import markdown, table
 
-    try:
-        ev = _evaluator(**kw)
-        results = table(ev, _split(methods), _floats(rs))
-    except (ValueError, TypeError, FileNotFoundError, NotADirectoryError) as exc:
-        _fail(exc)
+    ev = _evaluator(**kw, methods=methods, rs=rs, options={})
+    results = table(ev, methods, rs)
     parts = []
     base = [x for x in results if x.method == "none"]
-    for r in _floats(rs):
+    for r in rs:
         group = base + [x for x in results if x.method != "none" and x.r == r]
         parts.append(f"Recall@1 / Recall@5 (%), r = {r:g}, {ev.dataset.name}\n\n" + markdown(group, ev.setup.aggregators))
-    text = "\n\n".join(parts)
+    text = "\n\n".join(parts) + "\n\n" + NOTE
     click.echo(text)
-    _write(Path(out), "table", results, _meta(ev, _command_line()), text)
+    _write(Path(kw["out"]), "table", results, _meta(ev, _command_line(), "table"), text)
 
 
 @main.command("ablate")
 @common_options
-@click.option("--r", "r", default=0.5, show_default=True)
-def ablate_cmd(r, out, **kw):
+@click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
+def ablate_cmd(r, **kw):
     """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection."""
     from .vpr.evaluate import ablation, markdown
 
-    try:
-        ev = _evaluator(**kw)
-        results = [ev.run("none", 0.0, label="baseline")] + ablation(ev, r)
-    except (ValueError, TypeError, FileNotFoundError, NotADirectoryError) as exc:
-        _fail(exc)
-    text = f"PAGTM ablation, r = {r:g}, {ev.dataset.name}\n\n" + markdown(results, ev.setup.aggregators)
+    ev = _evaluator(**kw, methods=["pagtm"], rs=[r], options={})
+    results = [ev.run("none", 0.0, label="baseline")] + ablation(ev, r)
+    text = f"PAGTM ablation, r = {r:g}, {ev.dataset.name}\n\n" + markdown(results, ev.setup.aggregators) + "\n\n" + NOTE
     click.echo(text)
-    _write(Path(out), "ablation", results, _meta(ev, _command_line()), text)
+    _write(Path(kw["out"]), "ablation", results, _meta(ev, _command_line(), "ablation"), text)
 
 
 @main.command("bench")
 @click.option("--model", "model_name", default="dinov2_vits14", show_default=True,
               help="architecture; dinov2_vits14 uses the embedded weights, others random weights (cost only)")
-@click.option("--methods", default="none,tome,tofu,pagtm", show_default=True)
-@click.option("--r", "rs", default="0.3,0.5,0.7", show_default=True)
-@click.option("--size", "image_size", default=322, show_default=True)
-@click.option("--batch-size", default=8, show_default=True)
-@click.option("--repeats", default=5, show_default=True, help="timed forwards per configuration (interleaved)")
-@click.option("--device", default="cpu", show_default=True)
+@click.option("--methods", default="none,tome,tofu,pagtm", show_default=True, callback=_methods_cb)
+@click.option("--r", "rs", default="0.3,0.5,0.7", show_default=True, callback=_ratios_cb)
+@click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb)
+@click.option("--batch-size", default=8, show_default=True, type=POSITIVE)
+@click.option("--repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per configuration (interleaved)")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N")
 @click.option("--fp16", is_flag=True, help="time under torch.autocast float16 (GPU)")
 @click.option("--no-time", is_flag=True, help="FLOPs and tokens only")
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
-@click.option("--threads", default=None, type=int)
-@click.option("--out", default="runs/bench", show_default=True, type=click.Path())
+@click.option("--threads", default=None, type=POSITIVE)
+@click.option("--out", default="runs/bench", show_default=True, type=click.Path(file_okay=False))
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, fp16, no_time, memory, threads, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     import torch
@@ -210,27 +382,30 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     from .bench import Config, bench, markdown_table
     from .bench.report import environment
 
+    _check_model(model_name)
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise click.BadParameter(f"{device!r} is not a device; use cpu or cuda", param_hint="--device") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise click.BadParameter(f"{device}: this torch build has no CUDA device ({torch.__version__}); use --device cpu",
+                                 param_hint="--device")
+    if dev.type not in ("cpu", "cuda"):
+        raise click.BadParameter(f"{device}: only cpu and cuda are supported", param_hint="--device")
+    if fp16 and dev.type != "cuda":
+        raise click.BadParameter("float16 autocast is for GPUs; on this CPU leave --fp16 out", param_hint="--fp16")
+    _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
+    _check_writable(Path(out), "output folder --out")
     if threads:
         torch.set_num_threads(threads)
-    try:
-        _check_size(image_size)
-    except ValueError as exc:
-        _fail(exc)
-    try:
-        model = models.load(model_name) if model_name == "dinov2_vits14" else models.create_model(model_name)
-        configs = [Config("none", 0.0)] if "none" in _split(methods) else []
-        configs += [Config(m, r) for r in _floats(rs) for m in _split(methods) if m != "none"]
-        for c in configs[1:]:
-            from .merging import MergeConfig
-
-            MergeConfig.from_options(c.method, c.r)
-    except (ValueError, TypeError) as exc:
-        _fail(exc)
-    model = model.to(device)
-    images = torch.randn(batch_size, 3, image_size, image_size, device=device)
+    model = models.load(model_name) if model_name == "dinov2_vits14" else models.create_model(model_name)
+    configs = [Config("none", 0.0)] if "none" in methods else []
+    configs += [Config(m, r) for r in rs for m in methods if m != "none"]
+    model = model.to(dev)
+    images = torch.randn(batch_size, 3, image_size, image_size, device=dev)
     rows = bench(model, configs, images, repeats=repeats, measure_time=not no_time,
                  autocast_dtype=torch.float16 if fp16 else None)
-    if memory and device == "cpu":
+    if memory and dev.type == "cpu":
         from .bench.memory import peak_rss_mb
 
         for row in rows:
@@ -244,10 +419,10 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
             f"{r['label']} {r['peak_mem_mb']:.0f}" for r in rows if r.get("peak_mem_mb"))
     click.echo(text)
     outp = Path(out)
-    outp.mkdir(parents=True, exist_ok=True)
     (outp / "bench.md").write_text(text + "\n")
-    (outp / "bench.json").write_text(json.dumps({"command": _command_line(), "env": env, "model": model_name,
-                                                 "image_size": image_size, "batch_size": batch_size, "rows": rows}, indent=2))
+    (outp / "bench.json").write_text(json.dumps({"kind": "bench", "command": _command_line(), "env": env,
+                                                 "model": model_name, "image_size": image_size,
+                                                 "batch_size": batch_size, "rows": rows}, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
 
 
@@ -257,54 +432,117 @@ def plot_group() -> None:
 
 
 @plot_group.command("curves")
-@click.option("--table", "table_path", required=True, type=click.Path(exists=True), help="table.json from pagtm table")
-@click.option("--bench", "bench_path", default=None, type=click.Path(exists=True),
+@click.option("--table", "table_path", required=True, type=click.Path(exists=True, dir_okay=False),
+              help="table.json from pagtm table")
+@click.option("--bench", "bench_path", default=None, type=click.Path(exists=True, dir_okay=False),
               help="bench.json from pagtm bench (same r values); default: count FLOPs now")
 @click.option("--metric", default="R@1", show_default=True, type=click.Choice(["R@1", "R@5", "R@10", "R@20"]))
 @click.option("--flops", "convention", default="paper", show_default=True, type=click.Choice(["paper", "full"]),
               help="x axis: paper-convention GMACs or full GFLOPs")
-@click.option("--out", default="runs/curves.png", show_default=True, type=click.Path())
+@click.option("--out", default="runs/curves.png", show_default=True, callback=_figure_path_cb)
 def curves_cmd(table_path, bench_path, metric, convention, out):
-    """Recall vs GFLOPs, one curve per method, one panel per aggregator (Fig. 1)."""
-    from .viz.curves import flops_for, load_json, plot_curves
+    """Recall vs compute, one curve per method, one panel per aggregator (Fig. 1)."""
+    from .viz.curves import axis_label, flops_for, load_table, plot_curves
 
-    table = load_json(table_path)
+    table = load_table(table_path)
+    bench = load_table(bench_path, kind="bench") if bench_path else None
     arch = str(table.get("model", "dinov2_vits14")).split(":")[0]
+    _check_writable(Path(out).parent, "output folder of --out")
     try:
-        flops = flops_for(table, load_json(bench_path) if bench_path else None, arch, convention)
-        label = "GFLOPs per image (paper convention)" if convention == "paper" else "GFLOPs per image (full count)"
-        path = plot_curves(table, flops, out, metric, label)
+        flops = flops_for(table, bench, arch, convention)
     except KeyError as exc:
-        raise click.ClickException(f"no FLOPs for {exc} in {bench_path}: run pagtm bench with the same methods and r") from exc
+        raise click.ClickException(f"no FLOPs for {exc} in {bench_path}: run pagtm bench with the same methods and r") from None
+    path = plot_curves(table, flops, out, metric, axis_label(convention))
     click.echo(f"wrote {path}")
 
 
 @main.command("show")
 @click.argument("image", type=click.Path(exists=True, dir_okay=False))
-@click.option("--method", "methods", default="tome,pagtm", show_default=True, help="one or more, comma-separated")
-@click.option("--r", "r", default=0.5, show_default=True)
-@click.option("--layers", default="3,6,12", show_default=True, help="layers whose PAGTM importance map to draw")
-@click.option("--size", "image_size", default=322, show_default=True)
+@click.option("--method", "methods", default="tome,pagtm", show_default=True, callback=_method_list_cb,
+              help="one or more of tome, tofu, pagtm, comma-separated")
+@click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
+@click.option("--layers", default="3,6,12", show_default=True, callback=_layers_cb,
+              help="blocks (1-indexed) whose PAGTM importance map (or merge groups for other methods) to draw")
+@click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb,
+              help="input height in pixels; the width follows the image's aspect ratio")
+@click.option("--square", is_flag=True, help="resize to size x size, as pagtm eval does")
 @click.option("--model", "model_name", default="dinov2_vits14", show_default=True)
-@click.option("--weights", default=None)
-@click.option("--opt", "opts", multiple=True, help="method option KEY=VALUE, repeatable")
-@click.option("--out", default="runs/show.png", show_default=True, type=click.Path())
-def show_cmd(image, methods, r, layers, image_size, model_name, weights, opts, out):
+@click.option("--weights", default=None, callback=_weights_cb)
+@click.option("--opt", "opts", multiple=True, callback=_opts_cb, help="method option KEY=VALUE, repeatable")
+@click.option("--out", default="runs/show.png", show_default=True, callback=_figure_path_cb)
+def show_cmd(image, methods, r, layers, image_size, square, model_name, weights, opts, out):
     """Merge groups, intact tokens and importance maps of one image (Fig. 4, 5, 6)."""
     from . import models
-    from .merging import MergeConfig
     from .viz import show
+    from .viz.merge_map import input_size, open_image
 
-    try:
-        for m in _split(methods):
-            MergeConfig.from_options(m, r, **_parse_options(opts))
-        _check_size(image_size)
-        model = models.load(model_name, weights)
-        path = show(model, image, _split(methods), r, out, image_size,
-                    tuple(int(x) for x in _split(layers)), _parse_options(opts))
-    except (ValueError, TypeError) as exc:
-        _fail(exc)
+    _check_model(model_name)
+    depth = models.get_config(model_name).depth
+    bad = [x for x in layers if not 1 <= x <= depth]
+    if bad:
+        raise click.BadParameter(f"{', '.join(map(str, bad))}: {model_name} has blocks 1 to {depth}",
+                                 param_hint="--layers")
+    pil = open_image(image)
+    hw = input_size(pil.size, image_size, square)
+    n = (hw[0] // PATCH) * (hw[1] // PATCH)
+    from .merging import MergeConfig, check_feasible
+
+    for m in methods:
+        check_feasible(MergeConfig.from_options(m, r, **opts), n, depth)
+    _check_writable(Path(out).parent, "output folder of --out")
+    model = models.load(model_name, weights)
+    path = show(model, image, methods, r, out, image_size, layers, opts, square=square)
     click.echo(f"wrote {path}")
+
+
+# -- data and cache ----------------------------------------------------------------------------------
+@main.command("download")
+@click.argument("name", type=click.Choice(["gardens-point", "corridor"]))
+@click.argument("folder", type=click.Path(file_okay=False))
+def download_cmd(name, folder):
+    """Fetch a public benchmark into FOLDER, verified by checksum (resumable)."""
+    from .vpr.download import DATASETS, download
+
+    path = download(name, folder)
+    click.echo(f"{name} is in {path} (cite: {DATASETS[name].citation}); use --data {path}")
+
+
+@main.group("cache")
+def cache_group() -> None:
+    """The descriptor and weights cache ($PAGTM_CACHE, default ~/.cache/pagtm)."""
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
+@cache_group.command("info")
+def cache_info_cmd():
+    """Where the cache is, what it holds and how big it is."""
+    from .models.embedded import cache_dir
+    from .vpr.cache import CACHE_FORMAT, cache_summary, package_version
+
+    s = cache_summary(cache_dir())
+    click.echo(f"location: {s['location']}{'' if s['exists'] else ' (empty: nothing cached yet)'}")
+    click.echo(f"keys: image contents + settings + pagtm {package_version()} + cache format {CACHE_FORMAT}")
+    for kind, k in sorted(s["kinds"].items()):
+        click.echo(f"  {kind}: {k['entries']} entries, {_mb(k['bytes'])}")
+    for w in s["weights"]:
+        click.echo(f"  weights {w['file']}: {_mb(w['bytes'])}")
+    if s["other_bytes"]:
+        click.echo(f"  other (downloaded datasets, ...): {_mb(s['other_bytes'])}")
+    click.echo(f"total: {_mb(s['total_bytes'])}; `pagtm cache clear` removes descriptors and converted weights")
+
+
+@cache_group.command("clear")
+@click.option("--data", "include_data", is_flag=True, help="also delete datasets downloaded into the cache")
+def cache_clear_cmd(include_data):
+    """Delete cached descriptors and converted weights (recomputed when next needed)."""
+    from .models.embedded import cache_dir
+    from .vpr.cache import clear_cache
+
+    freed = clear_cache(cache_dir(), include_data)
+    click.echo(f"cleared {cache_dir()}: freed {_mb(freed)}")
 
 
 if __name__ == "__main__":

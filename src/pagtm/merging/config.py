@@ -50,7 +50,31 @@ class MergeConfig:
     # Keep per-layer importance and protection for figures (small cost).
     record: bool = False
 
+    def _check_types(self) -> None:
+        """Refuse values of the wrong type up front (e.g. ``lambda_pos="abc"`` from a command line),
+        instead of an obscure failure inside the first forward."""
+        for f in fields(self):
+            value, kind = getattr(self, f.name), str(f.type)
+            if value is None and "None" in kind:
+                continue
+            if f.name in ("r", "tokens_per_layer", "method"):
+                continue  # checked with their own messages below
+            if kind.startswith("bool"):
+                ok = isinstance(value, bool)
+            elif kind.startswith("float"):
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            elif kind.startswith("int"):
+                ok = isinstance(value, int) and not isinstance(value, bool)
+            elif kind.startswith("str"):
+                ok = isinstance(value, str)
+            else:
+                ok = True
+            if not ok:
+                want = kind.split(" ")[0].replace("|", "")
+                raise ValueError(f"option {f.name}={value!r} must be a {want} (default {f.default!r})")
+
     def __post_init__(self) -> None:
+        self._check_types()
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; choose one of: {', '.join(METHODS)}")
         if self.tokens_per_layer is not None:
@@ -58,13 +82,18 @@ class MergeConfig:
             per = [self.tokens_per_layer] if isinstance(self.tokens_per_layer, int) else list(self.tokens_per_layer)
             if any((not isinstance(t, int)) or t < 0 for t in per):
                 raise ValueError(f"tokens_per_layer must be non-negative integers, got {self.tokens_per_layer!r}")
-        elif self.r is None or not (isinstance(self.r, (int, float)) and 0 <= self.r < 1) or math.isnan(self.r):
+        elif (self.r is None or isinstance(self.r, bool) or not isinstance(self.r, (int, float))
+              or math.isnan(self.r) or not 0 <= self.r < 1):
             raise ValueError(f"r must be a fraction in [0, 1) (0.5 removes half the patch tokens), got {self.r!r}")
         for key, value in _METHOD_DEFAULTS[self.method].items():
             if getattr(self, key) is None:
                 setattr(self, key, value)
         if self.importance not in ("mean", "cls"):
             raise ValueError(f"importance must be 'mean' or 'cls', got {self.importance!r}")
+        if self.prune_layers is not None and self.prune_layers < 0:
+            raise ValueError(f"prune_layers must be >= 0, got {self.prune_layers}")
+        if self.eps <= 0:
+            raise ValueError(f"eps must be > 0, got {self.eps}")
         if self.attention_from_layer < 1:
             raise ValueError("attention_from_layer is 1-indexed and must be >= 1")
         if not 0 <= self.k_max_ratio <= 1:

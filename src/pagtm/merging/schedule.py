@@ -32,7 +32,7 @@ def effective_r(cfg: MergeConfig, num_patches: int, depth: int) -> float:
 def protected_count(cfg: MergeConfig, num_patches: int, depth: int) -> int:
     """PAGTM Eq. 1: k = floor((1 - r) * k_max), k_max = floor(k_max_ratio * N)."""
     k_max = math.floor(cfg.k_max_ratio * num_patches)
-    return math.floor((1 - effective_r(cfg, num_patches, depth)) * k_max)
+    return max(0, math.floor((1 - effective_r(cfg, num_patches, depth)) * k_max))
 
 
 def protects(cfg: MergeConfig, layer: int) -> bool:
@@ -53,6 +53,13 @@ def _first_violation(cfg: MergeConfig, num_patches: int, depth: int):
     return plan, None
 
 
+def _per_layer_hint(cfg: MergeConfig, num_patches: int, depth: int) -> str:
+    """'; at this input size tokens_per_layer <= T works' for the largest constant T that does."""
+    ok = [t for t in range(num_patches // depth + 1)
+          if t * depth < num_patches and _first_violation(replace(cfg, tokens_per_layer=t), num_patches, depth)[1] is None]
+    return f"; at this input size tokens_per_layer <= {max(ok)} works" if ok else ""
+
+
 def check_feasible(cfg: MergeConfig, num_patches: int, depth: int) -> list[int]:
     """Removals per layer, after checking that every block has enough sources to merge.
 
@@ -60,11 +67,17 @@ def check_feasible(cfg: MergeConfig, num_patches: int, depth: int) -> list[int]:
     tokens and k protected can remove at most floor((n - k) / 2). Raises, naming the largest
     r that would work, instead of silently merging fewer tokens.
     """
+    plan = removals_per_layer(cfg, num_patches, depth)
+    if sum(plan) >= num_patches:
+        raise ValueError(
+            f"{cfg.method}: tokens_per_layer={cfg.tokens_per_layer!r} removes {sum(plan)} tokens over {depth} blocks, "
+            f"but the input has only {num_patches} patch tokens{_per_layer_hint(cfg, num_patches, depth)}"
+        )
     plan, bad = _first_violation(cfg, num_patches, depth)
     if bad is None:
         return plan
     layer, m, avail, n, kk = bad
-    hint = ""
+    hint = "" if cfg.r is not None else _per_layer_hint(cfg, num_patches, depth)
     if cfg.r is not None:
         ok = [
             x / 100

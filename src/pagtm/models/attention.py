@@ -81,11 +81,11 @@ def attend(
         out = probs @ v
         extras.probs = probs
     elif return_importance:
-        chunk = B if _exporting() else max(1, EXPLICIT_CHUNK_BYTES // (heads * N * N * q.element_size()))
+        chunk = max(B, 1) if _exporting() else max(1, EXPLICIT_CHUNK_BYTES // (heads * N * N * q.element_size()))
         parts = [
             _explicit(q[i : i + chunk], k[i : i + chunk], v[i : i + chunk], scale,
                       None if mask is None else mask[i : i + chunk])
-            for i in range(0, B, chunk)
+            for i in range(0, max(B, 1), chunk)  # one (empty) chunk for an empty batch
         ]
         out = torch.cat([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
         extras.importance = torch.cat([p[1] for p in parts]) if len(parts) > 1 else parts[0][1]

@@ -34,13 +34,23 @@ class CheckpointError(ValueError):
 def read_checkpoint(path: str | Path) -> StateDict:
     """Load a state dict from .safetensors, .pth/.pt/.ckpt (plain, ``state_dict`` or ``model`` nested)."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a directory; pass the checkpoint file in it (.pth, .pt, .ckpt, .safetensors)")
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+        raise FileNotFoundError(f"checkpoint {path} does not exist; pass the path of a DINOv2 checkpoint file")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {path} is empty (0 bytes); download it again")
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
 
-        return load_file(str(path))
-    obj = torch.load(str(path), map_location="cpu", weights_only=False)
+            return load_file(str(path))
+        obj = torch.load(str(path), map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch/pickle/zip/safetensors each raise their own types for a damaged file
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}. The file is damaged, truncated or "
+            "not a PyTorch/safetensors checkpoint; download it again"
+        ) from exc
     for key in ("state_dict", "model", "model_state_dict"):
         if isinstance(obj, Mapping) and key in obj and isinstance(obj[key], Mapping):
             obj = obj[key]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import re
+import warnings
 from pathlib import Path
 
 import torch
@@ -103,12 +104,18 @@ def embedded_state_dict(cache: Path | None = None) -> tuple[StateDict, bool]:
     if target.is_file():
         from safetensors import safe_open
 
-        with safe_open(str(target), "pt") as f:
-            if (f.metadata() or {}) == stamp:
+        try:
+            with safe_open(str(target), "pt") as f:
+                fresh = (f.metadata() or {}) == stamp
+            if fresh:
                 return load_file(str(target)), True
+        except Exception as exc:  # safetensors raises its own error types for damaged files
+            warnings.warn(f"damaged weights cache {target} ({exc}); converting the embedded weights again",
+                          stacklevel=2)
+            target.unlink(missing_ok=True)
     sd = convert_onnx(src)
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(".tmp")
+    tmp = target.with_suffix(f".{os.getpid()}.tmp")
     save_file(sd, str(tmp), metadata=stamp)
     tmp.replace(target)
     return sd, False

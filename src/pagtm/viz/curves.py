@@ -7,38 +7,69 @@ from pathlib import Path
 
 from .save import save_figure
 
-STYLE = {"tome": ("tab:blue", "o", "ToMe"), "tofu": ("tab:red", "s", "ToFu"), "pagtm": ("tab:green", "^", "PAGTM (ours)")}
+STYLE = {"tome": ("tab:blue", "o", "ToMe"), "tofu": ("tab:red", "s", "ToFu"), "pagtm": ("tab:green", "^", "PAGTM")}
+_EXTRA = [("tab:purple", "D"), ("tab:orange", "v"), ("tab:brown", "P"), ("tab:pink", "X"), ("tab:olive", "*")]
+MIN_SPAN = 10.0  # recall points: a panel's y-axis never zooms in so far that 1 point looks like a cliff
+
+
+def style_of(method: str, index: int) -> tuple[str, str, str]:
+    """(colour, marker, label) of a method; methods without an entry get their own, never none."""
+    if method in STYLE:
+        return STYLE[method]
+    color, marker = _EXTRA[index % len(_EXTRA)]
+    return color, marker, method
+
+
+def axis_label(convention: str) -> str:
+    if convention == "paper":
+        return "GMACs per image (paper convention: linear layers, patch embedding, merging)"
+    return "GFLOPs per image (full count, attention included)"
+
+
+def _y_limits(values: list[float]) -> tuple[float, float]:
+    lo, hi = min(values), max(values)
+    if hi - lo < MIN_SPAN:
+        mid = (hi + lo) / 2
+        lo, hi = mid - MIN_SPAN / 2, mid + MIN_SPAN / 2
+    pad = 0.08 * (hi - lo)
+    return max(0.0, lo - pad), min(100.0, hi + pad)
 
 
 def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | Path, metric: str = "R@1",
-                flops_label: str = "GFLOPs per image") -> Path:
-    """table: ``pagtm table`` JSON; flops: (method, r) -> GFLOPs (r = 0 for the baseline)."""
+                flops_label: str = "GMACs per image") -> Path:
+    """table: ``pagtm table`` JSON; flops: (method, r) -> compute per image (r = 0 for the baseline).
+
+    One shared y-axis of at least ``MIN_SPAN`` points, so panels compare at a glance."""
     import matplotlib.pyplot as plt
 
     rows = table["rows"]
     aggs = table.get("aggregators") or sorted({k.split("_R@")[0] for r in rows for k in r if "_R@" in k})
-    fig, axes = plt.subplots(1, len(aggs), figsize=(4.6 * len(aggs), 3.9), squeeze=False)
+    methods = list(dict.fromkeys(r["method"] for r in rows if r["method"] != "none"))
+    fig, axes = plt.subplots(1, len(aggs), figsize=(4.6 * len(aggs), 4.1), squeeze=False, sharey=True)
     base = next((r for r in rows if r["method"] == "none"), None)
+    ys_all = [r[f"{a}_{metric}"] for r in rows for a in aggs]
     for ax, agg in zip(axes[0], aggs):
         key = f"{agg}_{metric}"
-        for method, (color, marker, label) in STYLE.items():
+        for i, method in enumerate(methods):
+            color, marker, label = style_of(method, i)
             pts = [(flops[(method, r["r"])], r[key], r["r"]) for r in rows if r["method"] == method]
             if base is not None and pts:
                 pts.append((flops[("none", 0.0)], base[key], 0.0))
             pts.sort()
-            if not pts:
-                continue
             xs, ys, rs = zip(*pts)
             ax.plot(xs, ys, marker=marker, color=color, label=label, linewidth=1.6, markersize=5)
-            if method == "pagtm":
+            if i == len(methods) - 1:
                 for x, y, r in pts:
-                    ax.annotate(f"r={r:g}", (x, y), textcoords="offset points", xytext=(4, -11), fontsize=7, color="0.35")
+                    ax.annotate(f"r={r:g}", (x, y), textcoords="offset points", xytext=(3, -11), fontsize=7,
+                                color="0.35", annotation_clip=False)
         if base is not None:
             ax.axhline(base[key], color="0.6", linestyle=":", linewidth=1, label="no reduction")
         ax.set_title(f"{agg.upper()} aggregator", fontsize=11)
-        ax.set_xlabel(flops_label)
-        ax.set_ylabel(f"Recall@{metric.split('@')[1]} (%)")
+        ax.set_xlabel(flops_label, fontsize=8)
+        ax.margins(x=0.12)
         ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel(f"Recall@{metric.split('@')[1]} (%)")
+    axes[0][0].set_ylim(*_y_limits(ys_all))
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=9, frameon=False)
     model = str(table.get("model", "")).split(":")[0]
@@ -75,3 +106,33 @@ def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", conv
 
 def load_json(path: str | Path) -> dict:
     return json.loads(Path(path).read_text())
+
+
+def load_table(path: str | Path, kind: str = "table") -> dict:
+    """A ``pagtm table`` (or ``bench``) JSON file, checked: a clear ValueError for anything else."""
+    produced_by = "pagtm table" if kind == "table" else "pagtm bench"
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(f"{path} is not a JSON file ({exc}); pass the {kind}.json written by {produced_by}") from None
+    rows = data.get("rows") if isinstance(data, dict) else None
+    if not isinstance(rows, list) or not rows or not all(isinstance(r, dict) and "method" in r and "r" in r for r in rows):
+        raise ValueError(f"{path} holds no result rows; pass the {kind}.json written by {produced_by}")
+    found = data.get("kind")
+    if not found:  # files written before "kind" existed: the command line says
+        words = str(data.get("command", "")).split()
+        found = words[1] if len(words) > 1 else None
+    if kind == "table":
+        if found in ("eval", "bench"):
+            raise ValueError(f"{path} was written by pagtm {found}, not pagtm table; plot curves needs a table.json "
+                             "(pagtm table --r 0.3,0.5,0.7)")
+        if not any("_R@" in k for k in rows[0]):
+            raise ValueError(f"{path} has no Recall columns; pass the table.json written by pagtm table")
+        reduced = [r for r in rows if r["method"] != "none"]
+        has_base = any(r["method"] == "none" for r in rows)
+        if not reduced or (not has_base and len({r["r"] for r in reduced}) < 2):
+            raise ValueError(f"{path} has a single point per method, no curve to draw; run pagtm table with the "
+                             "baseline (--methods none,...) or several --r values")
+    elif not all("gflops" in r and "paper_gmacs" in r for r in rows):
+        raise ValueError(f"{path} has no FLOP counts; pass the bench.json written by pagtm bench")
+    return data

@@ -62,59 +62,100 @@ def run_merge(model, image: torch.Tensor, method: str, r: float, **options):
     return state
 
 
+def open_image(path: str | Path) -> Image.Image:
+    """The RGB image at ``path``, or a ValueError naming the file when it cannot be decoded."""
+    try:
+        with Image.open(path) as img:
+            return img.convert("RGB")
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"cannot read image {path}: {exc}; pass a JPEG/PNG image file") from None
+
+
+def input_size(wh: tuple[int, int], size: int, square: bool = False, patch: int = 14) -> tuple[int, int]:
+    """(H, W) the model sees: size x size, or height ``size`` with the width that keeps the aspect
+    ratio (rounded to a multiple of the patch size)."""
+    from ..models.preprocess import nearest_multiple
+
+    if square:
+        return size, size
+    w, h = wh
+    return size, nearest_multiple(int(round(size * w / h)), patch)
+
+
 def show(model, image_path: str | Path, methods: list[str], r: float, out: str | Path, size: int = 322,
-         layers: tuple[int, ...] = (3, 6, 12), options: dict | None = None) -> Path:
-    """One row per method: input | merge groups | tokens kept intact | PAGTM importance maps."""
+         layers: tuple[int, ...] = (3, 6, 12), options: dict | None = None, square: bool = False) -> Path:
+    """One row per method: input | merge groups | tokens kept intact | one panel per layer in
+    ``layers``: PAGTM's attention importance (protected tokens outlined), or for the other
+    methods the merge groups entering that block."""
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
     options = options or {}
-    pil = Image.open(image_path).convert("RGB")
-    tensor = preprocess(pil, size=size)
-    h, w = tensor.shape[1] // 14, tensor.shape[2] // 14
+    pil = open_image(image_path)
+    hw = input_size(pil.size, size, square)
+    tensor = preprocess(pil, size=hw)
+    h, w = hw[0] // 14, hw[1] // 14
     shown = np.asarray(pil.resize((w * 14, h * 14), Image.BICUBIC)).astype(np.float32) / 255
-    n_imp = len(layers) if "pagtm" in methods else 0
-    cols = 3 + n_imp
-    fig, axes = plt.subplots(len(methods), cols, figsize=(3.2 * cols, 3.3 * len(methods)), squeeze=False)
+    cols = 3 + len(layers)
+    aspect = w / h
+    fig, axes = plt.subplots(len(methods), cols, figsize=(2.9 * aspect * cols + 0.6, 3.1 * len(methods) + 0.7),
+                             squeeze=False)
     for row, method in zip(axes, methods):
         state = run_merge(model, tensor, method, r, **options)
         assign = state.assign[0].numpy()
         grid_ids = assign.reshape(h, w)
         left = int(state.size.shape[1])
-        colors = _upsample(merge_map_rgb(assign, (h, w)), 14).astype(np.float32) / 255
-        overlay = 0.45 * shown + 0.55 * colors
-        overlay[_borders(_upsample(grid_ids, 14))] = 0.0
         intact = (state.size[0] == 1).numpy()[grid_ids]  # patches whose token holds only them
         kept = shown * np.where(_upsample(intact, 14)[..., None], 1.0, 0.25)
         row[0].imshow(shown)
         row[0].set_title("input", fontsize=10)
-        row[1].imshow(overlay)
+        row[1].imshow(_groups(shown, grid_ids))
         row[1].set_title(f"{method}, r={r:g}: {left} tokens", fontsize=10)
         row[2].imshow(kept)
         row[2].set_title(f"kept intact: {int(intact.sum())} patches", fontsize=10)
         records = {rec["layer"]: rec for rec in state.history}
-        for j, layer in enumerate(layers):
-            ax = row[3 + j] if n_imp else None
-            if ax is None:
-                continue
+        for ax, layer in zip(row[3:], layers):
             rec = records.get(layer)
-            if method != "pagtm" or rec is None or rec["importance"] is None:
-                ax.axis("off")
-                ax.text(0.5, 0.5, "no importance\n(layers 1-2 or not PAGTM)" if method == "pagtm" else "",
-                        ha="center", va="center", fontsize=9, transform=ax.transAxes)
+            if rec is None:  # this block removed nothing (schedule) or is past the last merge
+                ax.imshow(shown * 0.35)
+                ax.set_title(f"block {layer}: no merge", fontsize=10)
+                continue
+            if method != "pagtm" or rec["importance"] is None:
+                ax.imshow(_groups(shown, rec["assign"][0].numpy().reshape(h, w)))
+                ax.set_title(f"groups entering block {layer}", fontsize=10)
                 continue
             imp = rec["importance"][0][rec["assign"][0]].reshape(h, w).numpy()
             ax.imshow(shown)
-            ax.imshow(_upsample(imp, 14), cmap="inferno", alpha=0.6)
+            im = ax.imshow(_upsample(imp, 14), cmap="inferno", alpha=0.6)
+            bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+            bar.ax.tick_params(labelsize=6)
             prot = rec["protected"]
-            title = f"importance, layer {layer}"
+            title = f"importance, block {layer}"
             if prot is not None:
-                title += f" ({int(prot[0].sum())} protected)"
+                title += f" ({int(prot[0].sum())} prot.)"
                 mask = prot[0][rec["assign"][0]].reshape(h, w).numpy()
                 ax.contour(_upsample(mask, 14).astype(float), levels=[0.5], colors="cyan", linewidths=0.6)
             ax.set_title(title, fontsize=10)
         for ax in row:
             ax.set_xticks([])
             ax.set_yticks([])
-    fig.suptitle(f"{Path(image_path).name}: merge groups after the last block", fontsize=11)
-    fig.tight_layout()
+    legend = [
+        Patch(facecolor="0.5", edgecolor="black", label="merge groups: one colour per token, black borders"),
+        Patch(facecolor="0.15", label="kept intact: dimmed patches were merged with others"),
+        Line2D([], [], color="cyan", linewidth=1.2, label="protected tokens (PAGTM, top attention)"),
+        Patch(facecolor="#f3a45b", label="importance: attention received (colour bar, per panel)"),
+    ]
+    fig.legend(handles=legend, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.suptitle(f"{Path(image_path).name} at {hw[0]}x{hw[1]}: merge groups after the last block", fontsize=11)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     return save_figure(fig, out, dpi=110)
+
+
+def _groups(shown: np.ndarray, grid_ids: np.ndarray) -> np.ndarray:
+    """The image tinted by merge group, group borders in black."""
+    h, w = grid_ids.shape
+    colors = _upsample(merge_map_rgb(grid_ids.reshape(-1), (h, w)), 14).astype(np.float32) / 255
+    overlay = 0.45 * shown + 0.55 * colors
+    overlay[_borders(_upsample(grid_ids, 14))] = 0.0
+    return overlay

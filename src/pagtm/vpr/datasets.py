@@ -131,18 +131,30 @@ def open_dataset(spec: str, **kwargs) -> VPRDataset:
     """A dataset from a command-line spec: a GardensPoint-like root with day_left/day_right,
     a VPR-datasets-downloader root (has images/), or ``DB_DIR:QUERY_DIR[:GT.npy]``."""
     path = Path(spec)
+    if path.is_dir() and (path / "ref").is_dir() and (path / "query").is_dir():
+        gt = path / "ground_truth_new.npy"
+        if not gt.is_file():
+            raise FileNotFoundError(f"VPR-Bench folder {path} has ref/ and query/ but no ground_truth_new.npy")
+        ds = ground_truth_file(path / "ref", path / "query", gt)
+        ds.name = path.name
+        return ds
     if path.is_dir() and (path / "images").is_dir():
         return utm_layout(path, **kwargs)
     if path.is_dir() and (path / "day_left").is_dir() and (path / "day_right").is_dir():
         return gardens_point(path, **kwargs)
     parts = spec.split(":")
-    if len(parts) in (2, 3):
+    if len(parts) in (2, 3) and all(parts):
         if len(parts) == 3:
             return ground_truth_file(parts[0], parts[1], parts[2])
         return index_aligned(parts[0], parts[1], **kwargs)
     if not path.exists():
-        raise FileNotFoundError(f"dataset folder {path} does not exist")
+        raise FileNotFoundError(
+            f"dataset folder {path} does not exist; pass an existing folder, or a dataset name "
+            "(--data gardens-point uses $PAGTM_DATA or ../shared/data when present and downloads it otherwise; "
+            "`pagtm download gardens-point DIR` fetches it into DIR)"
+        )
     raise ValueError(
         f"cannot tell the layout of {spec}: give a folder with day_left/ and day_right/, a "
-        "VPR-datasets-downloader folder (images/test/database, images/test/queries), or DB_DIR:QUERY_DIR[:GT.npy]"
+        "VPR-datasets-downloader folder (images/test/database, images/test/queries), a VPR-Bench folder "
+        "(ref/, query/, ground_truth_new.npy), DB_DIR:QUERY_DIR[:GT.npy], or a name (gardens-point, corridor)"
     )

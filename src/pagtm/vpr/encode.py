@@ -1,9 +1,7 @@
-"""Images -> descriptors for several aggregators in one backbone pass, with a disk cache."""
+"""Images -> descriptors for several aggregators in one backbone pass."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
@@ -57,37 +55,3 @@ def encode_images(
             for name, agg in aggregators.items():
                 out[name].append(agg(tokens).float().cpu().numpy())
     return {name: np.concatenate(parts) for name, parts in out.items()}
-
-
-def files_fingerprint(paths: Sequence[Path]) -> str:
-    """Hash of the file names, sizes and modification times (changes when the images do)."""
-    h = hashlib.sha1()
-    for p in paths:
-        st = Path(p).stat()
-        h.update(f"{Path(p).resolve()}|{st.st_size}|{int(st.st_mtime)}\n".encode())
-    return h.hexdigest()[:16]
-
-
-class DescriptorCache:
-    """npz files under ``root`` keyed by a hash of everything that changes the descriptors."""
-
-    def __init__(self, root: Path | None):
-        self.root = Path(root) if root else None
-
-    @staticmethod
-    def key(**parts) -> str:
-        return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:20]
-
-    def get(self, key: str) -> np.ndarray | None:
-        if self.root is None:
-            return None
-        path = self.root / f"{key}.npy"
-        return np.load(path) if path.is_file() else None
-
-    def put(self, key: str, value: np.ndarray) -> None:
-        if self.root is None:
-            return
-        self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.root / f"{key}.tmp.npy"
-        np.save(tmp, value)
-        tmp.replace(self.root / f"{key}.npy")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -11,10 +12,12 @@ from torch import nn
 
 from .. import merging
 from ..merging import MergeConfig
+from ..merging.patch import patch_size_of, vit_blocks
 from ..models import embedded
 from . import aggregators as aggs
 from .datasets import VPRDataset
-from .encode import DescriptorCache, encode_images, files_fingerprint
+from .cache import DescriptorCache, array_digest, combine, file_digest
+from .encode import encode_images
 from .retrieval import RECALL_VALUES, evaluate_descriptors
 
 ABLATION = {
@@ -39,6 +42,10 @@ class Setup:
     vlad_max_tokens: int = 100_000
 
 
+class NothingMergedWarning(UserWarning):
+    """A configuration whose schedule removes no token at the given input size."""
+
+
 @dataclass
 class Result:
     method: str
@@ -47,9 +54,18 @@ class Result:
     recalls: dict[str, dict[int, float]]
     seconds: float
     label: str = ""
+    tokens_removed: int = 0  # patch tokens the schedule removes over all blocks
+    num_patches: int = 0
+
+    @property
+    def merges_nothing(self) -> bool:
+        """A reduction row whose schedule removed no token (r too small for the input size)."""
+        return self.method != "none" and self.tokens_removed == 0
 
     def row(self) -> dict:
-        out = {"label": self.label or self.method, "method": self.method, "r": self.r, "options": self.options, "seconds": round(self.seconds, 2)}
+        out = {"label": self.label or self.method, "method": self.method, "r": self.r, "options": self.options,
+               "tokens_removed": self.tokens_removed, "num_patches": self.num_patches,
+               "merges_nothing": self.merges_nothing, "seconds": round(self.seconds, 2)}
         for agg, rec in self.recalls.items():
             for n, v in rec.items():
                 out[f"{agg}_R@{n}"] = round(v, 2)
@@ -62,17 +78,35 @@ class Evaluator:
     def __init__(self, model: nn.Module, dataset: VPRDataset, setup: Setup):
         self.model, self.dataset, self.setup = model, dataset, setup
         self.cache = DescriptorCache(setup.cache_dir / "descriptors" if setup.cache_dir else None)
-        self.fingerprint = files_fingerprint(dataset.database + dataset.queries)
+        # Image identity is content: a replaced file never returns the old descriptors.
+        db = [file_digest(p) for p in dataset.database]
+        qs = [file_digest(p) for p in dataset.queries]
+        self.db_fingerprint, self.fingerprint = combine(db), combine(db + qs)
         self._vocab: np.ndarray | None = None
         for name in setup.aggregators:
             aggs.build(name, vocabulary=np.zeros((1, 1)))  # fail early on an unknown name
+        vit = merging.find_vit(model)
+        self.depth = len(vit_blocks(vit))
+        side = setup.image_size // patch_size_of(vit)
+        self.num_patches = side * side
+
+    def plan(self, method: str, r: float, **options) -> tuple[MergeConfig | None, list[int]]:
+        """(config, tokens removed per block) of one configuration, checked before any work:
+        an unknown option or an r the schedule cannot reach at this size raises here."""
+        if method == "none":
+            return None, [0] * self.depth
+        cfg = MergeConfig.from_options(method, r, **options)
+        return cfg, merging.check_feasible(cfg, self.num_patches, self.depth)
 
     # -- VLAD vocabulary: database patch tokens of the unreduced model ---------------------
     def vocabulary(self) -> np.ndarray:
         if self._vocab is not None:
             return self._vocab
-        key = self.cache.key(kind="vlad_vocab", model=self.setup.model_id, size=self.setup.image_size,
-                             k=self.setup.vlad_clusters, files=files_fingerprint(self.dataset.database))
+        # Every setting that changes the fitted centroids: the token sample depends on the batch size.
+        parts = dict(kind="vlad_vocab", model=self.setup.model_id, size=self.setup.image_size,
+                     k=self.setup.vlad_clusters, batch_size=self.setup.batch_size,
+                     max_tokens=self.setup.vlad_max_tokens, seed=0, files=self.db_fingerprint)
+        key = self.cache.key(**parts)
         vocab = self.cache.get(key)
         if vocab is None:
             collected: list[np.ndarray] = []
@@ -87,7 +121,7 @@ class Evaluator:
             encode_images(self.model, self.dataset.database, {}, self.setup.image_size, self.setup.batch_size,
                           desc="VLAD vocabulary (database, unreduced)", on_tokens=take)
             vocab = aggs.fit_vocabulary(np.concatenate(collected), self.setup.vlad_clusters)
-            self.cache.put(key, vocab)
+            self.cache.put(key, vocab, **parts)
         self._vocab = vocab
         return vocab
 
@@ -97,19 +131,25 @@ class Evaluator:
 
     def run(self, method: str, r: float, label: str = "", **options) -> Result:
         """One configuration: ``method`` "none" is the unreduced model."""
-        if method == "none":
-            cfg_dict: dict = {}
-        else:
-            cfg = MergeConfig.from_options(method, r, **options)
-            cfg_dict = asdict(cfg)
+        cfg, plan = self.plan(method, r, **options)
+        removed = sum(plan)
+        if cfg is not None and removed == 0:
+            warnings.warn(
+                f"{label or method} r={r:g}: at {self.setup.image_size}x{self.setup.image_size} the ViT has "
+                f"{self.num_patches} patch tokens and {self.depth} blocks, so the schedule removes 0 tokens per "
+                "block: this row is the unreduced model (marked in the table). Use a larger r or --size.",
+                NothingMergedWarning, stacklevel=2)
+        cfg_dict = {} if cfg is None else asdict(cfg)
         aggregators = self._aggregators()
-        vocab_id = None if self._vocab is None else float(np.abs(self._vocab).sum())
-        keys = {
-            name: self.cache.key(kind="desc", model=self.setup.model_id, size=self.setup.image_size, method=method,
-                                 cfg=cfg_dict, agg=name, size_weighted=self.setup.size_weighted,
-                                 vocab=vocab_id if name == "vlad" else None, files=self.fingerprint)
+        vocab_id = None if self._vocab is None else array_digest(self._vocab)
+        parts = {
+            name: dict(kind="desc", model=self.setup.model_id, size=self.setup.image_size, method=method,
+                       cfg=cfg_dict, agg=name, size_weighted=self.setup.size_weighted,
+                       batch_size=self.setup.batch_size, vocab=vocab_id if name == "vlad" else None,
+                       files=self.fingerprint)
             for name in aggregators
         }
+        keys = {name: self.cache.key(**p) for name, p in parts.items()}
         start = time.perf_counter()
         cached = {name: self.cache.get(k) for name, k in keys.items()}
         if any(v is None for v in cached.values()):
@@ -124,18 +164,22 @@ class Evaluator:
             finally:
                 merging.remove(self.model)
             for name, k in keys.items():
-                self.cache.put(k, desc[name])
+                self.cache.put(k, desc[name], **parts[name])
                 cached[name] = desc[name]
         n_db = len(self.dataset.database)
         recalls = {
             name: evaluate_descriptors(d[:n_db], d[n_db:], self.dataset.positives, RECALL_VALUES)
             for name, d in cached.items()
         }
-        return Result(method, r if method != "none" else 0.0, options, recalls, time.perf_counter() - start, label)
+        return Result(method, r if method != "none" else 0.0, options, recalls, time.perf_counter() - start, label,
+                      removed, self.num_patches)
 
 
 def table(evaluator: Evaluator, methods: list[str], rs: list[float]) -> list[Result]:
     """Table I: the unreduced baseline once, then every method at every r."""
+    for r in rs:  # every configuration checked before the first one runs
+        for m in methods:
+            evaluator.plan(m, r)
     results = []
     if "none" in methods:
         results.append(evaluator.run("none", 0.0, label="baseline"))
@@ -148,6 +192,8 @@ def table(evaluator: Evaluator, methods: list[str], rs: list[float]) -> list[Res
 
 def ablation(evaluator: Evaluator, r: float) -> list[Result]:
     """Table II: PAGTM's four configurations, each adding one component."""
+    for opts in ABLATION.values():
+        evaluator.plan("pagtm", r, **opts)
     return [evaluator.run("pagtm", r, label=label, **opts) for label, opts in ABLATION.items()]
 
 
@@ -156,16 +202,17 @@ def markdown(results: list[Result], aggregators: list[str], ns=(1, 5)) -> str:
     head = "| Method | r | " + " | ".join(f"{a.upper()} R@{n}" for a in aggregators for n in ns) + " |"
     sep = "|---|---|" + "---|" * (len(aggregators) * len(ns))
     lines = [head, sep]
-    best = {(a, n): max(res.recalls[a][n] for res in results if res.method != "none") for a in aggregators for n in ns
-            if any(res.method != "none" for res in results)}
+    reduced = [res for res in results if res.method != "none" and not res.merges_nothing]
+    best = {(a, n): max(res.recalls[a][n] for res in reduced) for a in aggregators for n in ns} if reduced else {}
     for res in results:
         cells = []
         for a in aggregators:
             for n in ns:
                 v = res.recalls[a][n]
-                bold = res.method != "none" and abs(v - best.get((a, n), -1)) < 1e-9
+                bold = res in reduced and abs(v - best.get((a, n), -1)) < 1e-9
                 cells.append(f"**{v:.2f}**" if bold else f"{v:.2f}")
-        lines.append(f"| {res.label or res.method} | {res.r:g} | " + " | ".join(cells) + " |")
+        mark = " (merges nothing)" if res.merges_nothing else ""
+        lines.append(f"| {res.label or res.method}{mark} | {res.r:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -174,10 +221,9 @@ def model_id(name: str, weights: str | None) -> str:
     if weights is None:
         return f"{name}:embedded:{embedded.CONVERTER_VERSION}"
     p = Path(weights)
-    if p.is_file():
-        st = p.stat()
-        return f"{name}:{p.resolve()}:{st.st_size}:{int(st.st_mtime)}"
+    if p.is_file():  # content, not name or mtime: a re-trained checkpoint at the same path is new
+        return f"{name}:{p.name}:{file_digest(p)}"
     return f"{name}:{weights}"
 
 
-__all__ = ["ABLATION", "Evaluator", "Result", "Setup", "ablation", "markdown", "model_id", "table"]
+__all__ = ["ABLATION", "Evaluator", "NothingMergedWarning", "Result", "Setup", "ablation", "markdown", "model_id", "table"]

@@ -1,0 +1,274 @@
+"""Public VPR benchmarks by name: find a local copy, or download, verify and unpack one.
+
+- ``gardens-point``: GardensPoint Walking (Glover 2014), published on Zenodo,
+  doi 10.5281/zenodo.4590133. The record's API lists its archive with an md5 checksum; the
+  archive is streamed (resumable with HTTP Range), verified and unpacked into
+  ``DIR/day_left``, ``DIR/day_right`` (and ``DIR/night_right``), the layout ``--data`` reads.
+- ``corridor``: Corridor (Milford 2013) as committed in VPR-Bench (MIT), at a pinned commit:
+  ``DIR/ref``, ``DIR/query``, ``DIR/ground_truth_new.npy``. Every file is checked against its
+  git blob hash; files already present and intact are not fetched again.
+
+Base URLs can be pointed at a mirror with ``PAGTM_ZENODO_API``, ``PAGTM_GITHUB_API`` and
+``PAGTM_GITHUB_RAW`` (the tests serve a small archive from 127.0.0.1 this way).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tarfile
+import urllib.error
+import urllib.request
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+ZENODO_API = "https://zenodo.org/api"
+GITHUB_API = "https://api.github.com"
+GITHUB_RAW = "https://raw.githubusercontent.com"
+VPR_BENCH_REPO = "MubarizZaffar/VPR-Bench"
+VPR_BENCH_COMMIT = "1f78cf83661886840ba4ef9ac3d66a01db2f1458"
+MARKER = ".pagtm-dataset.json"
+_TIMEOUT = 30
+
+
+class DownloadError(RuntimeError):
+    """A dataset could not be fetched, verified or unpacked."""
+
+
+@dataclass(frozen=True)
+class NamedDataset:
+    name: str
+    folder: str  # folder name under a data root
+    citation: str
+    source: str  # where it comes from, for messages
+
+    def is_complete(self, root: Path) -> bool:
+        if self.name == "gardens-point":
+            return (root / "day_left").is_dir() and (root / "day_right").is_dir()
+        return (root / "ref").is_dir() and (root / "query").is_dir() and (root / "ground_truth_new.npy").is_file()
+
+
+DATASETS = {
+    "gardens-point": NamedDataset("gardens-point", "gardens_point_walking",
+                                  "Glover, 'Day and Night, Left and Right', Zenodo 2014", "https://doi.org/10.5281/zenodo.4590133"),
+    "corridor": NamedDataset("corridor", "corridor", "Milford, 'Vision-based place recognition: how low can you go?', "
+                             "IJRR 2013", f"https://github.com/{VPR_BENCH_REPO} (datasets/corridor)"),
+}
+
+
+def _env(name: str, default: str) -> str:
+    return os.environ.get(name, default).rstrip("/")
+
+
+def data_roots() -> list[Path]:
+    """Where local copies are looked for, in order: $PAGTM_DATA, ../shared/data, the cache."""
+    from ..models.embedded import cache_dir
+
+    roots = []
+    if os.environ.get("PAGTM_DATA"):
+        roots.append(Path(os.environ["PAGTM_DATA"]))
+    roots += [Path.cwd().parent / "shared" / "data", cache_dir() / "data"]
+    return roots
+
+
+def find_local(name: str) -> Path | None:
+    """A complete local copy of a named dataset, or None."""
+    ds = DATASETS[name]
+    for root in data_roots():
+        for cand in (root / ds.folder, root):
+            if cand.is_dir() and ds.is_complete(cand):
+                return cand
+    return None
+
+
+def resolve(spec: str, download_missing: bool = True) -> str:
+    """``--data`` value -> a folder: a named dataset's local copy (downloaded into the cache
+    when there is none), or the spec unchanged."""
+    if spec not in DATASETS:
+        return spec
+    local = find_local(spec)
+    if local is not None:
+        return str(local)
+    if not download_missing:
+        raise FileNotFoundError(f"no local copy of {spec}; run `pagtm download {spec} DIR` or set PAGTM_DATA")
+    from ..models.embedded import cache_dir
+
+    target = cache_dir() / "data" / DATASETS[spec].folder
+    return str(download(spec, target))
+
+
+# -- HTTP ------------------------------------------------------------------------------------------
+def _open(url: str, headers: dict | None = None):
+    req = urllib.request.Request(url, headers={"User-Agent": "pagtm", **(headers or {})})
+    try:
+        return urllib.request.urlopen(req, timeout=_TIMEOUT)  # noqa: S310 - https URLs (or a mirror) only
+    except urllib.error.HTTPError as exc:
+        raise DownloadError(f"{url}: HTTP {exc.code} {exc.reason}") from None
+    except (urllib.error.URLError, OSError) as exc:
+        reason = getattr(exc, "reason", exc)
+        raise DownloadError(f"cannot reach {url} ({reason}); check the internet connection (or HTTPS_PROXY)") from None
+
+
+def _json(url: str):
+    with _open(url, {"Accept": "application/json"}) as resp:
+        try:
+            return json.loads(resp.read().decode())
+        except ValueError as exc:
+            raise DownloadError(f"{url} did not return JSON ({exc})") from None
+
+
+def _fetch(url: str, target: Path, size: int | None, desc: str) -> None:
+    """Stream ``url`` to ``target``, continuing a ``target.part`` left by an interrupted run."""
+    part = target.with_name(target.name + ".part")
+    have = part.stat().st_size if part.is_file() else 0
+    if size is not None and have > size:
+        part.unlink()
+        have = 0
+    headers = {"Range": f"bytes={have}-"} if have else {}
+    resp = _open(url, headers)
+    with resp:
+        resumed = have and getattr(resp, "status", 200) == 206
+        mode = "ab" if resumed else "wb"
+        start = have if resumed else 0
+        total = size if size is not None else (start + int(resp.headers.get("Content-Length", 0)) or None)
+        with open(part, mode) as f, tqdm(total=total, initial=start, unit="B", unit_scale=True, desc=desc,
+                                         leave=False) as bar:
+            try:
+                while chunk := resp.read(1 << 16):
+                    f.write(chunk)
+                    bar.update(len(chunk))
+            except (OSError, ValueError) as exc:  # connection dropped: keep the .part for the next run
+                raise DownloadError(f"download of {url} was interrupted ({exc}); run the same command again to "
+                                    f"resume from {part.stat().st_size if part.exists() else 0} bytes") from None
+    part.replace(target)
+
+
+def _digest(path: Path, algo: str) -> str:
+    if algo == "gitsha1":  # git's blob id: sha1 of "blob <size>\0" + content
+        h = hashlib.sha1(f"blob {path.stat().st_size}\0".encode())
+    else:
+        h = hashlib.new(algo)
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _verify(path: Path, checksum: str) -> bool:
+    algo, _, want = checksum.partition(":")
+    return _digest(path, algo) == want.lower()
+
+
+def _fetch_verified(url: str, target: Path, size: int | None, checksum: str, desc: str) -> None:
+    if target.is_file() and _verify(target, checksum):
+        return  # already here and intact
+    target.unlink(missing_ok=True)
+    _fetch(url, target, size, desc)
+    if not _verify(target, checksum):
+        target.unlink()
+        raise DownloadError(f"{url}: checksum mismatch (expected {checksum}); the damaged file was removed, "
+                            "run the command again")
+
+
+# -- GardensPoint (Zenodo) ---------------------------------------------------------------------------
+ZENODO_RECORD = "4590133"
+_ARCHIVES = (".zip", ".tar.gz", ".tgz", ".tar")
+
+
+def _zenodo_files(record: dict) -> list[dict]:
+    files = record.get("files")
+    if isinstance(files, dict):  # some API versions nest the list under "entries"
+        files = files.get("entries", [])
+    out = []
+    for f in files or []:
+        key = f.get("key") or f.get("filename")
+        links = f.get("links", {})
+        url = links.get("content") or links.get("download") or links.get("self")
+        if key and url and key.lower().endswith(_ARCHIVES):
+            out.append({"key": key, "url": url, "size": f.get("size") or f.get("filesize"), "checksum": f.get("checksum")})
+    if not out:
+        raise DownloadError(f"Zenodo record {ZENODO_RECORD} lists no archive file")
+    return out
+
+
+def _unpack(archive: Path, into: Path) -> None:
+    try:
+        if archive.name.lower().endswith(".zip"):
+            with zipfile.ZipFile(archive) as z:
+                z.extractall(into)
+        else:
+            with tarfile.open(archive) as t:
+                t.extractall(into, filter="data")
+    except (zipfile.BadZipFile, tarfile.TarError, OSError) as exc:
+        raise DownloadError(f"cannot unpack {archive} ({exc}); delete it and run the command again") from None
+
+
+def _download_gardens_point(target: Path) -> None:
+    api = _env("PAGTM_ZENODO_API", ZENODO_API)
+    record = _json(f"{api}/records/{ZENODO_RECORD}")
+    staging = target / ".download"
+    staging.mkdir(parents=True, exist_ok=True)
+    unpacked = staging / "unpacked"
+    for f in _zenodo_files(record):
+        if not f["checksum"] or ":" not in str(f["checksum"]):
+            raise DownloadError(f"Zenodo lists no checksum for {f['key']}; refusing an unverifiable download")
+        archive = staging / f["key"]
+        _fetch_verified(f["url"], archive, f["size"], f["checksum"], f["key"])
+        _unpack(archive, unpacked)
+    for name in ("day_left", "day_right", "night_right"):
+        found = sorted(p for p in unpacked.rglob(name) if p.is_dir())
+        if found and not (target / name).exists():
+            shutil.move(str(found[0]), str(target / name))
+    if not DATASETS["gardens-point"].is_complete(target):
+        raise DownloadError(f"the GardensPoint archive holds no day_left/ and day_right/ folders (unpacked in {unpacked})")
+    shutil.rmtree(staging)
+
+
+# -- Corridor (VPR-Bench on GitHub) --------------------------------------------------------------------
+def _github_listing(path: str) -> list[dict]:
+    api = _env("PAGTM_GITHUB_API", GITHUB_API)
+    entries = _json(f"{api}/repos/{VPR_BENCH_REPO}/contents/{path}?ref={VPR_BENCH_COMMIT}")
+    if not isinstance(entries, list):
+        raise DownloadError(f"GitHub did not list the folder {path} of {VPR_BENCH_REPO}")
+    files = []
+    for e in entries:
+        if e.get("type") == "dir":
+            files += _github_listing(e["path"])
+        elif e.get("type") == "file":
+            files.append(e)
+    return files
+
+
+def _download_corridor(target: Path) -> None:
+    raw = _env("PAGTM_GITHUB_RAW", GITHUB_RAW)
+    prefix = "datasets/corridor/"
+    files = _github_listing(prefix.rstrip("/"))
+    for e in tqdm(files, desc="corridor", unit="file", leave=False):
+        rel = e["path"][len(prefix):]
+        dest = target / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        url = f"{raw}/{VPR_BENCH_REPO}/{VPR_BENCH_COMMIT}/{e['path']}"
+        _fetch_verified(url, dest, e.get("size"), f"gitsha1:{e['sha']}", rel)
+
+
+def download(name: str, target: str | Path) -> Path:
+    """Fetch the named dataset into ``target`` (resumable; a complete copy is left alone)."""
+    if name not in DATASETS:
+        raise ValueError(f"unknown dataset {name!r}; choose one of: {', '.join(DATASETS)}")
+    ds = DATASETS[name]
+    target = Path(target)
+    if ds.is_complete(target) and (target / MARKER).is_file():
+        return target
+    from .cache import check_writable
+
+    check_writable(target, "dataset folder")
+    (_download_gardens_point if name == "gardens-point" else _download_corridor)(target)
+    if not ds.is_complete(target):
+        raise DownloadError(f"{name}: the download finished but {target} is incomplete")
+    (target / MARKER).write_text(json.dumps({"name": name, "source": ds.source, "cite": ds.citation}))
+    return target
