@@ -52,8 +52,16 @@ def test_bench_rows_and_table():
     rows = bench(model, configs, torch.randn(2, 3, 112, 112), repeats=2)
     assert [r["label"] for r in rows] == ["none", "tome@0.5", "pagtm@0.5"]
     assert rows[1]["tokens_per_layer"][-1] == 64 - 12 * 2
-    assert rows[0]["gflops_change_pct"] == 0 and rows[2]["gflops_change_pct"] < 0
-    assert all(r["images_per_s"] > 0 for r in rows)
+    base = rows[0]
+    for row in rows[1:]:  # each change is against the unreduced row, and merging lowers the count
+        assert row["gflops_change_pct"] == pytest.approx(100 * (row["gflops"] / base["gflops"] - 1))
+        assert row["gflops"] < base["gflops"] and row["paper_gmacs"] < base["paper_gmacs"]
+    for row in rows:  # throughput is the batch over the median of the recorded latencies
+        lat = sorted(row["latencies_ms"])
+        assert len(lat) == 2 and row["images_per_s"] == pytest.approx(2 / (sum(lat) / 2 / 1000))
+    assert rows[2]["speedup_paired"] == pytest.approx(
+        sorted(b / c for b, c in zip(base["latencies_ms"], rows[2]["latencies_ms"]))[0] / 2
+        + sorted(b / c for b, c in zip(base["latencies_ms"], rows[2]["latencies_ms"]))[1] / 2)
     text = markdown_table(rows)
     assert text.count("\n") == 4 and "| pagtm | 0.5 |" in text
     timings = time_configs(model, configs[:2], torch.randn(1, 3, 56, 56), repeats=3)

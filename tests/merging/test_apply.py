@@ -32,8 +32,38 @@ def test_r0_reproduces_unpatched(method, which, request):
         ref = model.forward_features(x)
         pagtm.apply(model, method, r=0.0)
         got = model.forward_features(x)
+    for key in ("x_norm_clstoken", "x_norm_patchtokens"):  # the bypass branch: bit for bit
+        assert torch.equal(got[key], ref[key])
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("which", ["ours", "upstream"])
+def test_r0_through_the_merge_path(method, which, request, monkeypatch):
+    """The general block path (pagtm's attention call, no reduction as m = 0) with every token
+    of size 1 computes what the unpatched block does: not only the bypass branch is right."""
+    from pagtm.merging import patch as patch_mod
+    from pagtm.merging.state import TokenState
+
+    model = request.getfixturevalue(which)
+    x = images(seed=4, size=224)
+    start = TokenState.start
+
+    def merged_start(*a, **k):  # pretend a merge happened: the bypass never applies
+        state = start(*a, **k)
+        state.merged = True
+        return state
+
+    calls = []
+    real_attend = patch_mod.attend
+    monkeypatch.setattr(TokenState, "start", staticmethod(merged_start))
+    monkeypatch.setattr(patch_mod, "attend", lambda *a, **k: calls.append(1) or real_attend(*a, **k))
+    with torch.no_grad():
+        ref = model.forward_features(x)
+        pagtm.apply(model, method, r=0.0)
+        got = model.forward_features(x)
+    assert len(calls) == 12  # every block went through the merge path
     for key in ("x_norm_clstoken", "x_norm_patchtokens"):
-        assert (got[key] - ref[key]).abs().max() <= 1e-6
+        assert (got[key] - ref[key]).abs().max() <= 5e-5  # SDPA vs upstream attention: float rounding
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -40,15 +40,32 @@ def test_show_renders(gardens, vits14, tmp_path):
     assert "forward" not in vits14.blocks[0].__dict__
 
 
-def test_curves_from_a_real_small_run(gardens, vits14, tmp_path):
-    from pagtm.vpr import Evaluator, Setup, gardens_point, table
-
-    ds = gardens_point(gardens).subset(6)
-    ev = Evaluator(vits14, ds, Setup(aggregators=["cls", "mean"], batch_size=6, image_size=322))
-    results = table(ev, ["none", "tome", "pagtm"], [0.3, 0.6])
-    tab = {"dataset": ds.name, "model": "dinov2_vits14", "image_size": 322, "aggregators": ["cls", "mean"],
-           "rows": [r.row() for r in results]}
-    flops = flops_for(json.loads(json.dumps(tab)), None, "dinov2_vits14")
+def test_curves_from_a_table(tmp_path):
+    """A table as pagtm table writes it (hand-made values): FLOPs are counted, every method gets
+    a curve, and the y-axis spans at least 10 points even when recalls differ by 1."""
+    rows = [{"method": "none", "r": 0.0, "options": {}, "cls_R@1": 60.0, "mean_R@1": 62.0}]
+    for m, shift in (("tome", 0.0), ("pagtm", 0.5), ("newmethod", 1.0)):
+        rows += [{"method": m, "r": r, "options": {}, "cls_R@1": 60.0 - 2 * r + shift, "mean_R@1": 61.0 - r}
+                 for r in (0.3, 0.6)]
+    tab = {"kind": "table", "dataset": "hand-made", "model": "dinov2_vits14", "image_size": 322,
+           "aggregators": ["cls", "mean"], "rows": rows}
+    known = dict(tab, rows=[r for r in rows if r["method"] != "newmethod"])
+    flops = flops_for(known, None, "dinov2_vits14")
     assert flops[("none", 0.0)] > flops[("pagtm", 0.3)] > flops[("pagtm", 0.6)]
-    out = plot_curves(tab, flops, tmp_path / "curves.png")
+    flops.update({("newmethod", r): flops[("tome", r)] for r in (0.3, 0.6)})  # a method without a style entry
+    import matplotlib.pyplot as plt
+
+    saved = {}
+    real_close = plt.close
+    plt.close = lambda fig=None: saved.setdefault("fig", fig)
+    try:
+        out = plot_curves(tab, flops, tmp_path / "curves.png")
+    finally:
+        plt.close = real_close
     _not_blank(out)
+    ax = saved["fig"].axes[0]
+    labels = {line.get_label() for line in ax.get_lines()}
+    assert {"ToMe", "PAGTM", "newmethod", "no reduction"} <= labels  # no method silently dropped
+    lo, hi = ax.get_ylim()
+    assert hi - lo >= 10
+    real_close(saved["fig"])

@@ -22,9 +22,18 @@ def test_small_table_end_to_end(gardens, vits14, tmp_path):
     assert results[0].recalls["gem"][1] > 50  # DINOv2 features do find places
     text = markdown(results, ["cls", "gem", "vlad"])
     assert text.count("\n") == 4 and "| pagtm | 0.5 |" in text
-    # second run reads the descriptor cache
-    again = ev.run("pagtm", 0.5)
-    assert again.recalls == results[2].recalls and again.seconds < results[2].seconds
+    # second run reads the descriptor cache: no image is encoded again
+    import pagtm.vpr.evaluate as evaluate_mod
+
+    def refuse(*a, **k):
+        raise AssertionError("encoded again although every descriptor is cached")
+
+    real, evaluate_mod.encode_images = evaluate_mod.encode_images, refuse
+    try:
+        again = ev.run("pagtm", 0.5)
+    finally:
+        evaluate_mod.encode_images = real
+    assert again.recalls == results[2].recalls
     assert "forward" not in vits14.blocks[0].__dict__  # the evaluator leaves the model unpatched
 
 
@@ -36,11 +45,5 @@ def test_cli_eval_and_errors(gardens, tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     data = json.loads((tmp_path / "out" / "eval.json").read_text())
     assert data["rows"][0]["method"] == "tofu" and "cls_R@1" in data["rows"][0]
-    bad = runner.invoke(main, ["eval", "--data", str(tmp_path / "missing")])
-    assert bad.exit_code != 0 and "does not exist" in bad.output
-    bad = runner.invoke(main, ["eval", "--data", str(gardens), "--size", "320"])
-    assert "use --size 322" in bad.output
-    bad = runner.invoke(main, ["eval", "--data", str(gardens), "--limit", "4", "--method", "pagtm", "--r", "1.2"])
-    assert "r must be a fraction in [0, 1)" in bad.output
-    bad = runner.invoke(main, ["eval", "--data", str(gardens), "--limit", "4", "--agg", "netvlad"])
-    assert "unknown aggregator 'netvlad'" in bad.output
+    assert data["kind"] == "eval" and data["rows"][0]["tokens_removed"] == 12 * (int(529 * 0.3) // 12)
+    # bad input: tests/test_cli.py

@@ -143,8 +143,13 @@ def _fetch(url: str, target: Path, size: int | None, desc: str) -> None:
                     f.write(chunk)
                     bar.update(len(chunk))
             except (OSError, ValueError) as exc:  # connection dropped: keep the .part for the next run
-                raise DownloadError(f"download of {url} was interrupted ({exc}); run the same command again to "
-                                    f"resume from {part.stat().st_size if part.exists() else 0} bytes") from None
+                error = str(exc)
+            else:
+                error = None
+    got = part.stat().st_size
+    if error is not None or (total is not None and got < total):
+        raise DownloadError(f"download of {url} was interrupted at {got} of {total or '?'} bytes"
+                            f"{f' ({error})' if error else ''}; run the same command again to resume")
     part.replace(target)
 
 

@@ -129,8 +129,9 @@ class Evaluator:
         vocab = self.vocabulary() if "vlad" in self.setup.aggregators else None
         return {a: aggs.build(a, self.setup.size_weighted, vocab) for a in self.setup.aggregators}
 
-    def run(self, method: str, r: float, label: str = "", **options) -> Result:
-        """One configuration: ``method`` "none" is the unreduced model."""
+    def descriptors(self, method: str, r: float, label: str = "", **options) -> tuple[dict[str, np.ndarray], int]:
+        """({aggregator: [database + queries, D]}, tokens removed) of one configuration, from the
+        cache when every key part matches, else computed and cached."""
         cfg, plan = self.plan(method, r, **options)
         removed = sum(plan)
         if cfg is not None and removed == 0:
@@ -138,7 +139,7 @@ class Evaluator:
                 f"{label or method} r={r:g}: at {self.setup.image_size}x{self.setup.image_size} the ViT has "
                 f"{self.num_patches} patch tokens and {self.depth} blocks, so the schedule removes 0 tokens per "
                 "block: this row is the unreduced model (marked in the table). Use a larger r or --size.",
-                NothingMergedWarning, stacklevel=2)
+                NothingMergedWarning, stacklevel=3)
         cfg_dict = {} if cfg is None else asdict(cfg)
         aggregators = self._aggregators()
         vocab_id = None if self._vocab is None else array_digest(self._vocab)
@@ -150,7 +151,6 @@ class Evaluator:
             for name in aggregators
         }
         keys = {name: self.cache.key(**p) for name, p in parts.items()}
-        start = time.perf_counter()
         cached = {name: self.cache.get(k) for name, k in keys.items()}
         if any(v is None for v in cached.values()):
             if method == "none":
@@ -166,10 +166,16 @@ class Evaluator:
             for name, k in keys.items():
                 self.cache.put(k, desc[name], **parts[name])
                 cached[name] = desc[name]
+        return cached, removed
+
+    def run(self, method: str, r: float, label: str = "", **options) -> Result:
+        """One configuration: ``method`` "none" is the unreduced model."""
+        start = time.perf_counter()
+        desc, removed = self.descriptors(method, r, label, **options)
         n_db = len(self.dataset.database)
         recalls = {
             name: evaluate_descriptors(d[:n_db], d[n_db:], self.dataset.positives, RECALL_VALUES)
-            for name, d in cached.items()
+            for name, d in desc.items()
         }
         return Result(method, r if method != "none" else 0.0, options, recalls, time.perf_counter() - start, label,
                       removed, self.num_patches)
