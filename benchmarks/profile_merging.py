@@ -1,6 +1,7 @@
 """Where the time goes: torch.profiler breakdown of one forward per method (CPU).
 
     python benchmarks/profile_merging.py --model dinov2_vitb14 --batch-size 8 --out runs/profile.json
+    python benchmarks/profile_merging.py --model dinov2_vits14 --bf16 --variants --out runs/profile_bf16.json
 """
 
 from __future__ import annotations
@@ -23,14 +24,23 @@ def main() -> None:
     ap.add_argument("--r", type=float, default=0.5)
     ap.add_argument("--top", type=int, default=8)
     ap.add_argument("--out", default="runs/profile.json")
+    ap.add_argument("--bf16", action="store_true", help="profile under torch.autocast bfloat16")
+    ap.add_argument("--variants", action="store_true", help="also PAGTM without some terms (where the time goes)")
     args = ap.parse_args()
     model = pagtm.models.create_model(args.model)
     x = torch.randn(args.batch_size, 3, args.size, args.size)
+    configs = {m: (m, {}) for m in ("none", "tome", "tofu", "pagtm")}
+    if args.variants:
+        configs.update({
+            "pagtm feat": ("pagtm", {"use_pos": False, "use_att_penalty": False, "use_protection": False}),
+            "pagtm feat+pos": ("pagtm", {"use_att_penalty": False, "use_protection": False}),
+            "pagtm importance=cls": ("pagtm", {"importance": "cls"}),
+        })
     report = {}
-    for method in ("none", "tome", "tofu", "pagtm"):
-        if method != "none":
-            pagtm.apply(model, method, r=args.r)
-        with torch.inference_mode():
+    for method, (name, options) in configs.items():
+        if name != "none":
+            pagtm.apply(model, name, r=args.r, **options)
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
             model.forward_features(x)  # warm-up
             with profile(activities=[ProfilerActivity.CPU]) as prof:
                 model.forward_features(x)

@@ -25,7 +25,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--rs", default="0.3,0.5,0.7")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--fp16", action="store_true")
+    ap.add_argument("--fp16", action="store_true", help="float16 autocast (GPU)")
+    ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast (AMX CPUs, GPUs)")
     ap.add_argument("--cls-importance", action="store_true",
                     help="also time PAGTM with importance='cls' (CLS-row importance next to SDPA)")
     ap.add_argument("--out", default="runs/table3")
@@ -44,7 +45,7 @@ def main() -> None:
             if args.cls_importance:
                 configs.append(Config("pagtm", float(r), {"importance": "cls"}))
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
-        rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=torch.float16 if args.fp16 else None)
+        rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None)
         title = f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device} ({env['cuda'] or env['processor']}, {env['threads']} threads)"
         table = markdown_table(rows)
         print(f"\n{title}\n\n{table}")

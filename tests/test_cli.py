@@ -60,6 +60,7 @@ EVAL_CASES = [
     (["--r", "0.95"], "at this input size r <= "),
     (["--model", "dinov2_vitx14"], "unknown model 'dinov2_vitx14'"),
     (["--model", "dinov2_vitb14"], "no embedded weights for 'dinov2_vitb14'"),
+    (["--dtype", "fp16"], "use --dtype bf16"),
 ]
 
 
@@ -185,7 +186,8 @@ BENCH_CASES = [
     (["--r", "1"], "--r: 1 is not a fraction"),
     (["--methods", "none,foo"], "unknown 'foo'"),
     (["--size", "100"], "use --size 98"),
-    (["--fp16"], "float16 autocast is for GPUs"),
+    (["--dtype", "fp16"], "float16 is for GPUs; on this CPU use --dtype bf16"),
+    (["--cast"], "--cast needs --dtype bf16 or fp16"),
     (["--batch-size", "0"], "'--batch-size': 0 is not in the range"),
 ]
 

@@ -237,6 +237,8 @@ def common_options(f):
                      help="output folder"),
         click.option("--no-cache", is_flag=True, help="recompute descriptors instead of reading the cache"),
         click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads"),
+        click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16", "fp16"]),
+                     help="backbone precision: bf16/fp16 run under torch.autocast (bf16: AMX CPUs, fp16: GPUs)"),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -244,7 +246,7 @@ def common_options(f):
 
 
 def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
-               no_cache, threads, out, methods, rs, options):
+               no_cache, threads, dtype, out, methods, rs, options):
     """Check everything that can be checked, then build the Evaluator (hashes the images)."""
     import torch
 
@@ -255,6 +257,9 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     from .vpr.evaluate import model_id
 
     _check_model(model_name)
+    if dtype == "fp16":
+        raise click.BadParameter("float16 autocast is for GPUs and pagtm eval runs on the CPU; use --dtype bf16",
+                                 param_hint="--dtype")
     depth = models.get_config(model_name).depth
     _check_configs(methods, rs, options, image_size, depth)
     _check_writable(Path(out), "output folder --out")
@@ -266,9 +271,9 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     model = models.load(model_name, weights)
     setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
-                  cache_dir=None if no_cache else cache_dir())
+                  cache_dir=None if no_cache else cache_dir(), dtype=dtype)
     click.echo(f"{dataset.name}: {len(dataset.queries)} queries, {len(dataset.database)} database images; "
-               f"{model_name} at {image_size}x{image_size}", err=True)
+               f"{model_name} at {image_size}x{image_size}, {dtype}", err=True)
     return Evaluator(model, dataset, setup)
 
 
@@ -289,7 +294,7 @@ def _write(out: Path, stem: str, results, meta: dict, markdown_text: str) -> Non
 def _meta(ev, command: str, kind: str) -> dict:
     return {"kind": kind, "command": command, "dataset": ev.dataset.name, "queries": len(ev.dataset.queries),
             "database": len(ev.dataset.database), "model": ev.setup.model_id, "image_size": ev.setup.image_size,
-            "aggregators": ev.setup.aggregators}
+            "aggregators": ev.setup.aggregators, "dtype": ev.setup.dtype}
 
 
 def _command_line() -> str:
@@ -369,12 +374,15 @@ def ablate_cmd(r, **kw):
 @click.option("--batch-size", default=8, show_default=True, type=POSITIVE)
 @click.option("--repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per configuration (interleaved)")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N")
-@click.option("--fp16", is_flag=True, help="time under torch.autocast float16 (GPU)")
+@click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16", "fp16"]),
+              help="precision: bf16/fp16 under torch.autocast (bf16 on AMX CPUs, fp16 on GPUs)")
+@click.option("--cast", is_flag=True, help="cast the weights to --dtype instead of autocast (model.to(dtype))")
 @click.option("--no-time", is_flag=True, help="FLOPs and tokens only")
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
 @click.option("--threads", default=None, type=POSITIVE)
 @click.option("--out", default="runs/bench", show_default=True, type=click.Path(file_okay=False))
-def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, fp16, no_time, memory, threads, out):
+def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, no_time, memory, threads,
+              out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     import torch
 
@@ -392,8 +400,10 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                                  param_hint="--device")
     if dev.type not in ("cpu", "cuda"):
         raise click.BadParameter(f"{device}: only cpu and cuda are supported", param_hint="--device")
-    if fp16 and dev.type != "cuda":
-        raise click.BadParameter("float16 autocast is for GPUs; on this CPU leave --fp16 out", param_hint="--fp16")
+    if dtype == "fp16" and dev.type != "cuda":
+        raise click.BadParameter("float16 is for GPUs; on this CPU use --dtype bf16", param_hint="--dtype")
+    if cast and dtype == "fp32":
+        raise click.BadParameter("--cast needs --dtype bf16 or fp16", param_hint="--cast")
     _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
     if threads:
@@ -401,17 +411,23 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     model = models.load(model_name) if model_name == "dinov2_vits14" else models.create_model(model_name)
     configs = [Config("none", 0.0)] if "none" in methods else []
     configs += [Config(m, r) for r in rs for m in methods if m != "none"]
+    from .vpr.encode import DTYPES
+
+    torch_dtype = DTYPES[dtype]
     model = model.to(dev)
     images = torch.randn(batch_size, 3, image_size, image_size, device=dev)
+    if cast:
+        model, images = model.to(torch_dtype), images.to(torch_dtype)
     rows = bench(model, configs, images, repeats=repeats, measure_time=not no_time,
-                 autocast_dtype=torch.float16 if fp16 else None)
+                 autocast_dtype=None if cast else torch_dtype)
     if memory and dev.type == "cpu":
         from .bench.memory import peak_rss_mb
 
         for row in rows:
             row["peak_mem_mb"] = peak_rss_mb(model_name, row["method"], row["r"], image_size, batch_size)
     env = environment()
-    title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device} "
+    title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device}, "
+             f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' else ''} "
              f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}")
     text = title + "\n\n" + markdown_table(rows)
     if any(r.get("peak_mem_mb") for r in rows):
@@ -422,7 +438,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     (outp / "bench.md").write_text(text + "\n")
     (outp / "bench.json").write_text(json.dumps({"kind": "bench", "command": _command_line(), "env": env,
                                                  "model": model_name, "image_size": image_size,
-                                                 "batch_size": batch_size, "rows": rows}, indent=2))
+                                                 "batch_size": batch_size, "dtype": dtype, "cast": cast,
+                                                 "rows": rows}, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
 
 

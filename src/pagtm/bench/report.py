@@ -32,7 +32,7 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
     rows = []
     for cfg in configs:
         cfg.apply(model)
-        f = count_flops(model, images[:1].float() if images.dtype != torch.float32 else images[:1])
+        f = count_flops(model, images[:1])  # FLOPs do not depend on the dtype
         merging.remove(model)
         rows.append({
             "method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options,

@@ -131,7 +131,7 @@ def weighted_mean(merge: Merge, x: Tensor, weight: Tensor) -> Tensor:
     xs, xd = _src_dst_rows(merge, x)
     ws = weight.gather(1, merge.src)
     group = weight.scatter_add(1, merge.dst, ws).gather(1, merge.dst)  # W_d seen from each source
-    delta = (xs - xd) * (ws / group).unsqueeze(-1)
+    delta = (xs - xd) * (ws / group).unsqueeze(-1).to(x.dtype)  # sizes stay float32, x may be bf16
     idx = (merge.new_dst + merge.prefix).unsqueeze(-1).expand_as(delta)
     return out.scatter_add(1, idx, delta)
 

@@ -34,7 +34,8 @@ class TokenState:
         n = grid[0] * grid[1]
         idx = torch.arange(n, device=device).unsqueeze(0).expand(batch, n)
         return cls(
-            size=torch.ones(batch, n, device=device, dtype=dtype),
+            # float32 whatever the activations: bf16 counts exactly only up to 256 patches
+            size=torch.ones(batch, n, device=device, dtype=torch.float32),
             pos=idx.clone(),
             assign=idx.clone(),
             grid=grid,

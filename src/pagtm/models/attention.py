@@ -50,6 +50,33 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None
     return probs @ v, probs.mean(dim=(1, 2))
 
 
+def _flash_with_importance(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """The fused attention output plus the mean attention each key receives, exactly.
+
+    The CPU flash kernel returns each query's log-sum-exp L_i, so the probabilities are
+    exp(s q_i k_j + mask_j - L_i): one extra Q K^T (in the activation dtype, bf16 on AMX) and one
+    exp pass, chunked over the batch so they stay in cache, instead of an unfused softmax whose
+    [B, H, N, N] result is cast and multiplied with V (a quarter of a bf16 forward).
+    q, k, v: [B, H, N, D] -> ([B, H, N, D], [B, N] float32).
+    """
+    out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(q, k, v, 0.0, False, attn_mask=mask,
+                                                                         scale=scale)
+    B, H, N, _ = q.shape
+    chunk = max(1, EXPLICIT_CHUNK_BYTES // (H * N * N * 4))
+    parts = []
+    for i in range(0, B, chunk):
+        logits = (q[i : i + chunk] * scale) @ k[i : i + chunk].transpose(-2, -1)
+        if mask is not None:
+            logits = logits + mask[i : i + chunk]
+        probs = torch.exp(logits.float() - lse[i : i + chunk].float().unsqueeze(-1))
+        parts.append(probs.sum(dim=2).mean(dim=1) / N)
+    return out, torch.cat(parts) if len(parts) > 1 else parts[0]
+
+
+def _can_use_flash(q: Tensor) -> bool:
+    return q.device.type == "cpu" and q.shape[0] > 0 and not _exporting()
+
+
 def attend(
     attn: nn.Module,
     x: Tensor,
@@ -80,6 +107,8 @@ def attend(
         probs = logits.softmax(dim=-1)
         out = probs @ v
         extras.probs = probs
+    elif return_importance and _can_use_flash(q):
+        out, extras.importance = _flash_with_importance(q, k, v, scale, mask)
     elif return_importance:
         chunk = max(B, 1) if _exporting() else max(1, EXPLICIT_CHUNK_BYTES // (heads * N * N * q.element_size()))
         parts = [

@@ -31,6 +31,9 @@ def load_batches(paths: Sequence[Path], size: int, batch_size: int) -> Iterator[
         yield torch.stack(batch)
 
 
+DTYPES: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
 def encode_images(
     model: nn.Module,
     paths: Sequence[Path],
@@ -39,17 +42,23 @@ def encode_images(
     batch_size: int = 8,
     desc: str = "encoding",
     on_tokens=None,
+    autocast_dtype: torch.dtype | None = None,
 ) -> dict[str, np.ndarray]:
     """Descriptors [len(paths), D] for every aggregator, the backbone run once per batch.
 
     on_tokens: optional callback receiving every TokenSet (e.g. to collect VLAD training tokens).
+    autocast_dtype: run the backbone under ``torch.autocast`` in this dtype (bf16 on AMX CPUs);
+    aggregators always see float32 tokens.
     """
     out: dict[str, list[np.ndarray]] = {name: [] for name in aggregators}
     batches = load_batches(paths, size, batch_size)
     total = (len(paths) + batch_size - 1) // batch_size
+    device_type = next(model.parameters()).device.type
     with torch.inference_mode():
         for images in tqdm(batches, total=total, desc=desc, unit="batch", leave=False):
-            tokens: TokenSet = encode_tokens(model, images)
+            with torch.autocast(device_type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
+                tokens: TokenSet = encode_tokens(model, images)
+            tokens = tokens.to_float()
             if on_tokens is not None:
                 on_tokens(tokens)
             for name, agg in aggregators.items():

@@ -17,7 +17,7 @@ from ..models import embedded
 from . import aggregators as aggs
 from .datasets import VPRDataset
 from .cache import DescriptorCache, array_digest, combine, file_digest
-from .encode import encode_images
+from .encode import DTYPES, encode_images
 from .retrieval import RECALL_VALUES, evaluate_descriptors
 
 ABLATION = {
@@ -40,6 +40,7 @@ class Setup:
     model_id: str = "dinov2_vits14:embedded"
     cache_dir: Path | None = None
     vlad_max_tokens: int = 100_000
+    dtype: str = "fp32"  # backbone precision: "fp32", or "bf16"/"fp16" under torch.autocast
 
 
 class NothingMergedWarning(UserWarning):
@@ -105,7 +106,8 @@ class Evaluator:
         # Every setting that changes the fitted centroids: the token sample depends on the batch size.
         parts = dict(kind="vlad_vocab", model=self.setup.model_id, size=self.setup.image_size,
                      k=self.setup.vlad_clusters, batch_size=self.setup.batch_size,
-                     max_tokens=self.setup.vlad_max_tokens, seed=0, files=self.db_fingerprint)
+                     max_tokens=self.setup.vlad_max_tokens, seed=0, dtype=self.setup.dtype,
+                     files=self.db_fingerprint)
         key = self.cache.key(**parts)
         vocab = self.cache.get(key)
         if vocab is None:
@@ -119,7 +121,8 @@ class Evaluator:
 
             merging.remove(self.model)
             encode_images(self.model, self.dataset.database, {}, self.setup.image_size, self.setup.batch_size,
-                          desc="VLAD vocabulary (database, unreduced)", on_tokens=take)
+                          desc="VLAD vocabulary (database, unreduced)", on_tokens=take,
+                          autocast_dtype=DTYPES[self.setup.dtype])
             vocab = aggs.fit_vocabulary(np.concatenate(collected), self.setup.vlad_clusters)
             self.cache.put(key, vocab, **parts)
         self._vocab = vocab
@@ -146,7 +149,8 @@ class Evaluator:
         parts = {
             name: dict(kind="desc", model=self.setup.model_id, size=self.setup.image_size, method=method,
                        cfg=cfg_dict, agg=name, size_weighted=self.setup.size_weighted,
-                       batch_size=self.setup.batch_size, vocab=vocab_id if name == "vlad" else None,
+                       batch_size=self.setup.batch_size, dtype=self.setup.dtype,
+                       vocab=vocab_id if name == "vlad" else None,
                        files=self.fingerprint)
             for name in aggregators
         }
@@ -160,7 +164,7 @@ class Evaluator:
             try:
                 paths = self.dataset.database + self.dataset.queries
                 desc = encode_images(self.model, paths, aggregators, self.setup.image_size, self.setup.batch_size,
-                                     desc=f"{label or method} r={r}")
+                                     desc=f"{label or method} r={r}", autocast_dtype=DTYPES[self.setup.dtype])
             finally:
                 merging.remove(self.model)
             for name, k in keys.items():

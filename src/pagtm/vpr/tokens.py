@@ -30,6 +30,12 @@ class TokenSet:
     assign: Tensor
     grid: tuple[int, int]
 
+    def to_float(self) -> "TokenSet":
+        """The same tokens in float32 (aggregators and their vocabularies work in float32)."""
+        f = lambda t: t.float() if t.is_floating_point() else t  # noqa: E731
+        return TokenSet(f(self.cls), f(self.patches), f(self.prenorm), self.size.float(), self.pos, self.assign,
+                        self.grid)
+
     def to_grid(self, prenorm: bool = False) -> Tensor:
         """Un-merge onto the full patch grid: [B, C, h, w] (each patch gets its token)."""
         t = self.prenorm if prenorm else self.patches
