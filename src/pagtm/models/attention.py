@@ -66,9 +66,10 @@ def _flash_with_importance(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: 
     parts = []
     for i in range(0, B, chunk):
         logits = (q[i : i + chunk] * scale) @ k[i : i + chunk].transpose(-2, -1)
+        probs = logits.float()  # a fresh float32 tensor (the matmul's own in fp32): safe to work in place
         if mask is not None:
-            logits = logits + mask[i : i + chunk]
-        probs = torch.exp(logits.float() - lse[i : i + chunk].float().unsqueeze(-1))
+            probs += mask[i : i + chunk].float()
+        probs.sub_(lse[i : i + chunk].float().unsqueeze(-1)).exp_()
         parts.append(probs.sum(dim=2).mean(dim=1) / N)
     return out, torch.cat(parts) if len(parts) > 1 else parts[0]
 

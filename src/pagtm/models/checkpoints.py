@@ -47,8 +47,9 @@ def read_checkpoint(path: str | Path) -> StateDict:
             return load_file(str(path))
         obj = torch.load(str(path), map_location="cpu", weights_only=False)
     except Exception as exc:  # torch/pickle/zip/safetensors each raise their own types for a damaged file
+        first = str(exc).strip().split("\n")[0].split(". ")[0][:160]  # torch's zip errors run to a paragraph
         raise CheckpointError(
-            f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}. The file is damaged, truncated or "
+            f"cannot read checkpoint {path}: {type(exc).__name__}: {first}. The file is damaged, truncated or "
             "not a PyTorch/safetensors checkpoint; download it again"
         ) from exc
     for key in ("state_dict", "model", "model_state_dict"):
