@@ -377,12 +377,15 @@ def ablate_cmd(r, **kw):
 @click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16", "fp16"]),
               help="precision: bf16/fp16 under torch.autocast (bf16 on AMX CPUs, fp16 on GPUs)")
 @click.option("--cast", is_flag=True, help="cast the weights to --dtype instead of autocast (model.to(dtype))")
+@click.option("--runtime", default="torch", show_default=True, type=click.Choice(["torch", "onnxruntime", "openvino"]),
+              help="run eager torch, or each configuration exported to ONNX in ONNX Runtime or OpenVINO")
+@click.option("--compile", "compiled", is_flag=True, help="torch.compile each configuration (torch runtime)")
 @click.option("--no-time", is_flag=True, help="FLOPs and tokens only")
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
 @click.option("--threads", default=None, type=POSITIVE)
 @click.option("--out", default="runs/bench", show_default=True, type=click.Path(file_okay=False))
-def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, no_time, memory, threads,
-              out):
+def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
+              memory, threads, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     import torch
 
@@ -404,6 +407,17 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
         raise click.BadParameter("float16 is for GPUs; on this CPU use --dtype bf16", param_hint="--dtype")
     if cast and dtype == "fp32":
         raise click.BadParameter("--cast needs --dtype bf16 or fp16", param_hint="--cast")
+    if runtime != "torch":
+        if dev.type != "cpu":
+            raise click.BadParameter(f"--runtime {runtime} runs on the CPU here; use --device cpu", param_hint="--runtime")
+        if compiled or cast:
+            raise click.BadParameter(f"--compile and --cast are for --runtime torch, not {runtime}", param_hint="--runtime")
+        if runtime == "onnxruntime" and dtype != "fp32":
+            raise click.BadParameter("onnxruntime runs this model in fp32 on the CPU; use --runtime openvino for bf16",
+                                     param_hint="--dtype")
+        from .bench.runtimes import _need
+
+        _need(runtime, "onnx" if runtime == "onnxruntime" else "openvino")
     _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
     if threads:
@@ -418,8 +432,11 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     images = torch.randn(batch_size, 3, image_size, image_size, device=dev)
     if cast:
         model, images = model.to(torch_dtype), images.to(torch_dtype)
+    runners = None
+    if not no_time and (runtime != "torch" or compiled):
+        runners = _runners(model, configs, images, runtime, dtype, compiled, torch_dtype if not cast else None, out)
     rows = bench(model, configs, images, repeats=repeats, measure_time=not no_time,
-                 autocast_dtype=None if cast else torch_dtype)
+                 autocast_dtype=None if cast else torch_dtype, runners=runners)
     if memory and dev.type == "cpu":
         from .bench.memory import peak_rss_mb
 
@@ -427,7 +444,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
             row["peak_mem_mb"] = peak_rss_mb(model_name, row["method"], row["r"], image_size, batch_size)
     env = environment()
     title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device}, "
-             f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' else ''} "
+             f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' and runtime == 'torch' else ''}, "
+             f"{runtime}{' compiled' if compiled else ''} "
              f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}")
     text = title + "\n\n" + markdown_table(rows)
     if any(r.get("peak_mem_mb") for r in rows):
@@ -439,8 +457,91 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     (outp / "bench.json").write_text(json.dumps({"kind": "bench", "command": _command_line(), "env": env,
                                                  "model": model_name, "image_size": image_size,
                                                  "batch_size": batch_size, "dtype": dtype, "cast": cast,
+                                                 "runtime": runtime, "compile": compiled,
                                                  "rows": rows}, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
+
+
+def _runners(model, configs, images, runtime, dtype, compiled, autocast_dtype, out):
+    """label -> callable running one forward of that configuration in the chosen runtime."""
+    import copy
+
+    import torch
+
+    from .bench.runtimes import export_onnx, session
+
+    runners = {}
+    for cfg in configs:
+        if compiled:
+            m = copy.deepcopy(model)
+            cfg.apply(m)
+            fn = torch.compile(m.forward_features, dynamic=False, fullgraph=False)
+
+            def run(fn=fn):
+                with torch.inference_mode(), torch.autocast(images.device.type, dtype=autocast_dtype or torch.float32,
+                                                             enabled=autocast_dtype is not None):
+                    return fn(images)
+        else:
+            cfg.apply(model)
+            path = export_onnx(model, Path(out) / "onnx" / f"{cfg.label.replace(',', '_')}.onnx", images.shape[-1],
+                               images.shape[0])
+            model_fn = session(runtime, path, dtype)
+            data = images.float().numpy()
+
+            def run(model_fn=model_fn, data=data):
+                return model_fn(data)
+        runners[cfg.label] = run
+    from . import merging
+
+    merging.remove(model)
+    return runners
+
+
+@main.command("export")
+@click.argument("output", type=click.Path(dir_okay=False))
+@click.option("--model", "model_name", default="dinov2_vits14", show_default=True)
+@click.option("--weights", default=None, callback=_weights_cb)
+@click.option("--method", default="pagtm", show_default=True, type=click.Choice(("none",) + REDUCTION_METHODS))
+@click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
+@click.option("--opt", "opts", multiple=True, callback=_opts_cb, help="method option KEY=VALUE, repeatable")
+@click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb)
+@click.option("--batch-size", default=1, show_default=True, type=POSITIVE, help="batch of the exported (static) shape")
+@click.option("--check/--no-check", default=True, show_default=True,
+              help="run the file in onnxruntime and compare with torch")
+def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_size, check):
+    """Write the patched model as ONNX (opset 18: onnxruntime and OpenVINO read it).
+
+    Outputs cls [B, C], patch_tokens [B, n, C] and token_size [B, n]."""
+    import numpy as np
+    import torch
+
+    from . import merging, models
+    from .bench.runtimes import OPSET, export_onnx, onnxruntime_session
+
+    if not output.endswith(".onnx"):
+        raise click.BadParameter(f"{output}: name the file *.onnx", param_hint="OUTPUT")
+    _check_model(model_name)
+    _check_configs([method], [r], opts, image_size, models.get_config(model_name).depth)
+    _check_writable(Path(output).resolve().parent, "output folder")
+    model = models.load(model_name, weights)
+    if method != "none":
+        merging.apply(model, method, r, **opts)
+    path = export_onnx(model, output, image_size, batch_size)
+    click.echo(f"wrote {path} (opset {OPSET}, input images [{batch_size}, 3, {image_size}, {image_size}])")
+    if check:
+        x = torch.randn(batch_size, 3, image_size, image_size, generator=torch.Generator().manual_seed(0))
+        got = onnxruntime_session(path)(x.numpy())
+        with torch.no_grad():
+            ref = model.forward_features(x)
+        diff = max(float(np.abs(got[0] - ref["x_norm_clstoken"].numpy()).max()),
+                   float(np.abs(got[1] - ref["x_norm_patchtokens"].numpy()).max()))
+        verdict = "ok" if diff <= EXPORT_TOLERANCE else "MISMATCH"
+        click.echo(f"onnxruntime vs torch: max abs difference {diff:.2e} ({verdict}, tolerance {EXPORT_TOLERANCE:g})")
+        if diff > EXPORT_TOLERANCE:
+            raise click.ClickException("the exported model does not match torch; please report it")
+
+
+EXPORT_TOLERANCE = 1e-4
 
 
 @main.group("plot")

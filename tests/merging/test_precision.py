@@ -41,10 +41,14 @@ def test_flash_importance_equals_explicit_softmax(masked):
     assert torch.allclose(imp.sum(1), torch.ones(3))  # each query's probabilities sum to 1
 
 
-def test_flash_importance_chunks_agree(monkeypatch):
-    g = torch.Generator().manual_seed(1)
-    q, k, v = (torch.randn(5, 2, 40, 16, generator=g) for _ in range(3))
-    _, whole = A._flash_with_importance(q, k, v, 0.25, None)
-    monkeypatch.setattr(A, "EXPLICIT_CHUNK_BYTES", 2 * 40 * 40 * 4 * 2)  # two images per chunk
-    _, chunked = A._flash_with_importance(q, k, v, 0.25, None)
-    torch.testing.assert_close(whole, chunked, rtol=1e-6, atol=0)
+def test_flash_importance_in_bf16_keeps_float32_precision_of_the_log_sum_exp():
+    """In bf16 the -L_i / s column is split in three; with one bf16 column instead, the error
+    of exp(-L_i) would be up to ~6% (bf16 steps of 0.125 near 20)."""
+    g = torch.Generator().manual_seed(2)
+    q, k, v = (1.5 * torch.randn(2, 6, 200, 64, generator=g) for _ in range(3))
+    _, exact = A._explicit(q, k, v, 64 ** -0.5, None)
+    _, got = A._flash_with_importance(q.bfloat16(), k.bfloat16(), v.bfloat16(), 64 ** -0.5, None)
+    rel = ((got - exact).abs() / exact).max().item()
+    assert rel < 1e-2, rel  # what remains is bf16 rounding of q and k themselves
+    split = A._split3(torch.tensor([-163.37, 0.001, 12345.678]), torch.bfloat16)
+    torch.testing.assert_close(split.float().sum(-1), torch.tensor([-163.37, 0.001, 12345.678]), rtol=1e-6, atol=0)

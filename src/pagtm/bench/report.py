@@ -27,7 +27,8 @@ def tokens_per_layer(model: torch.nn.Module, cfg: Config, images: torch.Tensor) 
 
 
 def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
-          measure_time: bool = True, autocast_dtype: torch.dtype | None = None) -> list[dict]:
+          measure_time: bool = True, autocast_dtype: torch.dtype | None = None,
+          runners: dict | None = None) -> list[dict]:
     """One row per config with FLOPs (full and paper convention), tokens, latency, throughput."""
     rows = []
     for cfg in configs:
@@ -41,11 +42,14 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
             "tokens_per_layer": tokens_per_layer(model, cfg, images),
         })
     if measure_time:
-        timings = time_configs(model, configs, images, repeats=repeats, autocast_dtype=autocast_dtype)
+        cold: dict[str, float] = {}
+        timings = time_configs(model, configs, images, repeats=repeats, autocast_dtype=autocast_dtype,
+                               runners=runners, cold=cold)
         for row, cfg in zip(rows, configs):
             t = timings[cfg.label]
             lo, hi = t.spread
-            row.update({"latency_ms": 1000 * t.median, "latency_min_ms": 1000 * lo, "latency_max_ms": 1000 * hi,
+            row.update({"cold_ms": 1000 * cold[cfg.label],
+                        "latency_ms": 1000 * t.median, "latency_min_ms": 1000 * lo, "latency_max_ms": 1000 * hi,
                         "images_per_s": t.images_per_s, "images_per_s_best": t.batch / lo,
                         "latencies_ms": [1000 * x for x in t.seconds], "peak_mem_mb": None})
             mem = peak_memory(model, cfg, images)
@@ -87,8 +91,9 @@ def markdown_table(rows: list[dict]) -> str:
     head = "| Method | r | GMACs, paper conv. | GFLOPs, full | Patch tokens, last block |"
     sep = "|---|---|---|---|---|"
     if timed:
-        head += " Latency ms, median (min-max) | Imgs/s, median | Speed-up, paired | Gain / ideal gain | vs ToMe |"
-        sep += "---|---|---|---|---|"
+        head += (" Latency ms, median (min-max) | First forward ms | Imgs/s, median | Speed-up, paired | "
+                 "Gain / ideal gain | vs ToMe |")
+        sep += "---|---|---|---|---|---|"
     lines = [head, sep]
     for r in rows:
         name = r["label"].split("@")[0] + ("".join(" " + o for o in r["label"].split(",")[1:]))
@@ -97,6 +102,7 @@ def markdown_table(rows: list[dict]) -> str:
         if timed:
             g, sp, vt = r.get("gain_vs_ideal_paired"), r.get("speedup_paired"), r.get("vs_tome_paired")
             line += (f" {r['latency_ms']:.0f} ({r['latency_min_ms']:.0f}-{r['latency_max_ms']:.0f}) | "
+                     f"{r['cold_ms']:.0f} | "
                      f"{r['images_per_s']:.2f} ({_pct(r.get('throughput_change_pct'))}) | "
                      f"{'-' if sp is None or g is None else f'x{sp:.3f}'} | {'-' if g is None else f'{100 * g:.0f}%'} | "
                      f"{'-' if vt is None else f'{100 * vt:.0f}%'} |")

@@ -58,9 +58,16 @@ def _sync(device: torch.device) -> None:
 
 @torch.inference_mode()
 def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
-                 warmup: int = 1, autocast_dtype: torch.dtype | None = None) -> dict[str, Timing]:
+                 warmup: int = 1, autocast_dtype: torch.dtype | None = None,
+                 runners: dict | None = None, cold: dict | None = None) -> dict[str, Timing]:
     """Latency of ``model.forward_features(images)`` per config, interleaved over repeats: every
-    repeat runs each config once, so slow drifts of the machine hit all configs alike."""
+    repeat runs each config once, so slow drifts of the machine hit all configs alike.
+
+    runners: label -> a callable running one forward some other way (an exported model in
+    ONNX Runtime or OpenVINO, a compiled model); then ``model`` is not called for that label.
+    cold: if a dict, receives label -> seconds of the very first forward (before warm-up).
+    The warm-up of a config runs its whole forward, so it covers every token count it meets.
+    """
     device = images.device
     times: dict[str, list[float]] = {c.label: [] for c in configs}
 
@@ -72,12 +79,22 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
 
     for rep in range(repeats):
         for cfg in configs:
-            cfg.apply(model)
-            for _ in range(warmup if rep == 0 else 0):  # warm-up runs once per config, untimed
-                forward()
+            run = (runners or {}).get(cfg.label)
+            if run is None:
+                cfg.apply(model)
+                run = forward
+            if rep == 0:
+                _sync(device)
+                start = time.perf_counter()
+                run()
+                _sync(device)
+                if cold is not None:
+                    cold[cfg.label] = time.perf_counter() - start
+                for _ in range(warmup - 1):  # further untimed warm-up
+                    run()
             _sync(device)
             start = time.perf_counter()
-            forward()
+            run()
             _sync(device)
             times[cfg.label].append(time.perf_counter() - start)
     merging.remove(model)

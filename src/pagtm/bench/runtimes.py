@@ -1,0 +1,102 @@
+"""Deployment runtimes: a patched ViT exported to ONNX, run by ONNX Runtime or OpenVINO.
+
+The schedule fixes every token count for a given input size, so the exported graph has static
+shapes: one file per (method, r, size, batch). Outputs: ``cls`` [B, C], ``patch_tokens`` [B, n, C]
+and ``token_size`` [B, n] (patches per token, for size-aware pooling).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .. import merging
+
+RUNTIMES = ("torch", "onnxruntime", "openvino")
+OPSET = 18  # ScatterElements with reduction, accepted by onnxruntime >= 1.16 and OpenVINO >= 2023.1
+OUTPUT_NAMES = ["cls", "patch_tokens", "token_size"]
+
+
+class _Exported(nn.Module):
+    """forward(images) -> (cls, patch tokens, token sizes) of a (patched) DINOv2 ViT."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        feats = self.model.forward_features(images)
+        patches = feats["x_norm_patchtokens"]
+        ctx = merging.context(self.model)
+        if ctx is not None and ctx.state is not None:
+            size = ctx.state.size
+        else:
+            size = torch.ones(patches.shape[:2], dtype=torch.float32, device=patches.device)
+        return feats["x_norm_clstoken"], patches, size
+
+
+def export_onnx(model: nn.Module, out: str | Path, image_size: int, batch_size: int = 1) -> Path:
+    """Write ``model`` (patched or not) as ONNX for inputs [batch_size, 3, image_size, image_size]."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    x = torch.zeros(batch_size, 3, image_size, image_size)
+    wrapper = _Exported(model).eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exporter's notes on its own internals
+        torch.onnx.export(wrapper, (x,), str(out), dynamo=True, opset_version=OPSET, input_names=["images"],
+                          output_names=OUTPUT_NAMES, external_data=False)
+    return out
+
+
+def _need(module: str, extra: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise RuntimeError(f"the {module} runtime is not installed; pip install 'pagtm[{extra}]'") from None
+
+
+def onnxruntime_session(path: str | Path, threads: int | None = None) -> Callable[[np.ndarray], list[np.ndarray]]:
+    """images [B, 3, H, W] float32 -> [cls, patch_tokens, token_size] with ONNX Runtime (CPU)."""
+    ort = _need("onnxruntime", "onnx")
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if threads:
+        opts.intra_op_num_threads = threads
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    name = sess.get_inputs()[0].name
+    return lambda images: sess.run(None, {name: images})
+
+
+def openvino_session(path: str | Path, precision: str = "fp32",
+                     threads: int | None = None) -> Callable[[np.ndarray], list[np.ndarray]]:
+    """The same with OpenVINO on the CPU; ``precision="bf16"`` runs on AMX where the CPU has it."""
+    ov = _need("openvino", "openvino")
+    core = ov.Core()
+    config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32"}
+    if threads:
+        config["INFERENCE_NUM_THREADS"] = threads
+    compiled = core.compile_model(core.read_model(str(path)), "CPU", config)
+    request = compiled.create_infer_request()
+
+    def run(images: np.ndarray) -> list[np.ndarray]:
+        result = request.infer({0: images})
+        return [np.asarray(result[compiled.output(i)]) for i in range(len(compiled.outputs))]
+
+    return run
+
+
+def session(runtime: str, path: str | Path, precision: str = "fp32", threads: int | None = None):
+    if runtime == "onnxruntime":
+        if precision != "fp32":
+            raise ValueError("onnxruntime runs this model in fp32 on the CPU; use --runtime openvino for bf16")
+        return onnxruntime_session(path, threads)
+    if runtime == "openvino":
+        return openvino_session(path, precision, threads)
+    raise ValueError(f"unknown runtime {runtime!r}; choose one of: {', '.join(RUNTIMES)}")
