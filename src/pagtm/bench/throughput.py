@@ -115,3 +115,25 @@ def peak_memory(model: torch.nn.Module, cfg: Config, images: torch.Tensor) -> in
     torch.cuda.synchronize()
     merging.remove(model)
     return torch.cuda.max_memory_allocated() - base
+
+
+def time_callables(runners: dict, batch: int, repeats: int = 5, warmup: int = 1,
+                   sync=lambda: None) -> tuple[dict[str, Timing], dict[str, float]]:
+    """Interleaved timing of label -> zero-argument callables (one forward each): every repeat
+    runs each once, back to back. Returns (timings, seconds of each one's very first call)."""
+    times: dict[str, list[float]] = {label: [] for label in runners}
+    cold: dict[str, float] = {}
+    for rep in range(repeats):
+        for label, run in runners.items():
+            if rep == 0:
+                start = time.perf_counter()
+                run()
+                sync()
+                cold[label] = time.perf_counter() - start
+                for _ in range(warmup - 1):
+                    run()
+            start = time.perf_counter()
+            run()
+            sync()
+            times[label].append(time.perf_counter() - start)
+    return {label: Timing(ts, batch) for label, ts in times.items()}, cold

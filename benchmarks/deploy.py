@@ -1,0 +1,112 @@
+"""Fast where it is deployed: one interleaved run of every precision and runtime on this CPU.
+
+    python benchmarks/deploy.py --model dinov2_vits14 --batch-size 8 --repeats 8 --out runs/deploy
+
+Rows: eager fp32 (the reference), bf16 autocast, bf16 weights (model.to(bfloat16)),
+torch.compile (--compile), ONNX Runtime fp32 and OpenVINO fp32/bf16, each unreduced and with
+every method at --r. Speed-ups are paired per repeat against eager fp32 unreduced and against
+the same runtime unreduced. First-call latency (cold) is reported next to the warm median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+
+import pagtm
+from pagtm.bench.report import environment
+from pagtm.bench.runtimes import export_onnx, session
+from pagtm.bench.throughput import time_callables
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--model", default="dinov2_vits14")
+    ap.add_argument("--size", type=int, default=322)
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=8)
+    ap.add_argument("--r", type=float, default=0.5)
+    ap.add_argument("--methods", default="tome,tofu,pagtm")
+    ap.add_argument("--runtimes", default="eager,bf16,bf16-weights,onnxruntime,openvino,openvino-bf16")
+    ap.add_argument("--compile", action="store_true", help="also torch.compile (bf16 autocast); slow to build")
+    ap.add_argument("--out", default="runs/deploy")
+    args = ap.parse_args()
+    base = (pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model))
+    x = torch.randn(args.batch_size, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
+    methods = ["none"] + [m for m in args.methods.split(",") if m]
+    runtimes = [r for r in args.runtimes.split(",") if r] + (["compile-bf16"] if args.compile else [])
+    tmp = Path(tempfile.mkdtemp(prefix="pagtm-deploy-"))
+    runners = {}
+    for rt in runtimes:
+        for m in methods:
+            model = copy.deepcopy(base)
+            if m != "none":
+                pagtm.apply(model, m, r=args.r)
+            label = f"{rt}/{m}"
+            if rt in ("eager", "bf16", "bf16-weights", "compile-bf16"):
+                if rt == "bf16-weights":
+                    model, inp = model.to(torch.bfloat16), x.to(torch.bfloat16)
+                else:
+                    inp = x
+                fn = model.forward_features
+                if rt == "compile-bf16":
+                    fn = torch.compile(fn, dynamic=False)
+                amp = rt in ("bf16", "compile-bf16")
+
+                def run(fn=fn, inp=inp, amp=amp):
+                    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+                        return fn(inp)
+            else:
+                path = export_onnx(model, tmp / f"{m}.onnx", args.size, args.batch_size) if not (
+                    tmp / f"{m}.onnx").exists() else tmp / f"{m}.onnx"
+                name = "onnxruntime" if rt == "onnxruntime" else "openvino"
+                call = session(name, path, "bf16" if rt == "openvino-bf16" else "fp32")
+                data = x.numpy()
+
+                def run(call=call, data=data):
+                    return call(data)
+            runners[label] = run
+            print(f"prepared {label}", flush=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        timings, cold = time_callables(runners, args.batch_size, repeats=args.repeats)
+    ref = timings["eager/none"].seconds
+    rows = []
+    for label, t in timings.items():
+        rt, m = label.split("/")
+        same = timings[f"{rt}/none"].seconds
+        rows.append({
+            "runtime": rt, "method": m, "r": 0.0 if m == "none" else args.r,
+            "latency_ms": 1000 * t.median, "cold_ms": 1000 * cold[label], "images_per_s": t.images_per_s,
+            "vs_eager_fp32_none": statistics.median(a / b for a, b in zip(ref, t.seconds)),
+            "vs_same_runtime_none": statistics.median(a / b for a, b in zip(same, t.seconds)),
+            "latencies_ms": [1000 * s for s in t.seconds],
+        })
+    env = environment()
+    head = (f"{args.model}, {args.size}x{args.size}, batch {args.batch_size}, r = {args.r:g}, {args.repeats} repeats, "
+            f"torch {env['torch']}, {env['threads']} threads")
+    lines = [head, "", "| Runtime | Method | Latency ms (median) | First call ms | Imgs/s | vs eager fp32 unreduced "
+             "| vs same runtime unreduced |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['runtime']} | {r['method']} | {r['latency_ms']:.0f} | {r['cold_ms']:.0f} | "
+                     f"{r['images_per_s']:.2f} | x{r['vs_eager_fp32_none']:.2f} | x{r['vs_same_runtime_none']:.3f} |")
+    text = "\n".join(lines)
+    print(text)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "deploy.md").write_text(text + "\n")
+    flags = " ".join(f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
+                     for k, v in vars(args).items() if v not in (False, None))
+    (out / "deploy.json").write_text(json.dumps({"command": f"python benchmarks/deploy.py {flags}", "env": env,
+                                                 "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
