@@ -50,50 +50,6 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None
     return probs @ v, probs.mean(dim=(1, 2))
 
 
-def _split3(x: Tensor, dtype: torch.dtype) -> Tensor:
-    """x: [..., N] float32 -> [..., N, 3] in ``dtype`` whose sum is x to float32 precision
-    (hi + mid + lo: bf16 keeps 8 bits each, so three of them keep ~24)."""
-    hi = x.to(dtype)
-    rest = x - hi.float()
-    mid = rest.to(dtype)
-    return torch.stack([hi, mid, (rest - mid.float()).to(dtype)], dim=-1)
-
-
-_HEAD_ALIGN = 16  # pad the augmented head to a multiple of this: the flash kernel is fastest there
-
-
-def _flash_with_importance(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
-    """The fused attention output plus the mean attention each key receives, exactly.
-
-    The CPU flash kernel returns each query's log-sum-exp L_i. The attention key j receives
-    from all queries is sum_i exp(s q_i.k_j + b_j - L_i) = exp(b_j) sum_i exp(s k_j.q_i - L_i):
-    the softmax normaliser of a second, *swapped* attention (queries k_j, keys q_i) whose keys
-    carry -L_i / s in extra dimensions (split in three so bf16 keeps it to float32 precision).
-    Its log-sum-exp is what we need, so the second call never forms the [B, H, N, N] matrix:
-    no unfused softmax, no bf16 <-> float32 copies of it (those cost a quarter of a bf16 forward).
-    q, k, v: [B, H, N, D]; mask: [B, 1, 1, N] key bias or None -> ([B, H, N, D], [B, N] float32).
-    """
-    flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
-    out, lse = flash(q, k, v, 0.0, False, attn_mask=mask, scale=scale)
-    B, H, N, D = q.shape
-    width = -(-(D + 3) // _HEAD_ALIGN) * _HEAD_ALIGN
-    keys = q.new_zeros(B, H, N, width)  # the swapped keys: [q_i, -L_i/s split in three, 0...]
-    keys[..., :D] = q
-    keys[..., D : D + 3] = _split3(-lse.float() / scale, q.dtype)
-    queries = k.new_zeros(B, H, N, width)  # the swapped queries: [k_j, 1, 1, 1, 0...]
-    queries[..., :D] = k
-    queries[..., D : D + 3] = 1
-    _, col_lse = flash(queries, keys, torch.zeros_like(keys), 0.0, False, scale=scale)
-    col = col_lse.float()
-    if mask is not None:
-        col = col + mask[:, :, 0, :].float()  # exp(b_j) factors out of the sum over queries
-    return out, col.exp().mean(dim=1) / N
-
-
-def _can_use_flash(q: Tensor) -> bool:
-    return q.device.type == "cpu" and q.shape[0] > 0 and not _exporting()
-
-
 def attend(
     attn: nn.Module,
     x: Tensor,
@@ -124,8 +80,6 @@ def attend(
         probs = logits.softmax(dim=-1)
         out = probs @ v
         extras.probs = probs
-    elif return_importance and _can_use_flash(q):
-        out, extras.importance = _flash_with_importance(q, k, v, scale, mask)
     elif return_importance:
         chunk = max(B, 1) if _exporting() else max(1, EXPLICIT_CHUNK_BYTES // (heads * N * N * q.element_size()))
         parts = [
