@@ -34,7 +34,10 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = environment()
-    results = {"env": env, "args": vars(args), "tables": {}}
+    import sys
+
+    results = {"env": env, "args": vars(args), "command": "python benchmarks/table3.py " + " ".join(sys.argv[1:]),
+               "tables": {}}
     text = []
     for name in args.models.split(","):
         model = pagtm.models.load(name) if name == "dinov2_vits14" else pagtm.models.create_model(name)
@@ -46,7 +49,9 @@ def main() -> None:
                 configs.append(Config("pagtm", float(r), {"importance": "cls"}))
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
         rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None)
-        title = f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device} ({env['cuda'] or env['processor']}, {env['threads']} threads)"
+        precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
+        title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
+                 f"({env['cuda'] or env['processor']}, {env['threads']} threads)")
         table = markdown_table(rows)
         print(f"\n{title}\n\n{table}")
         text.append(f"### {title}\n\n{table}")

@@ -1,0 +1,51 @@
+"""Assemble docs/deployment.md from benchmark outputs (numbers copied, never typed):
+runs/deploy_* (benchmarks/deploy.py), runs/table3_bf16 (benchmarks/table3.py --bf16),
+runs/gardens_bf16 (pagtm table --dtype bf16), runs/micro_merge.md (benchmarks/micro_merge.py) and the prose in docs/deployment_notes.md.
+
+    python benchmarks/deployment_page.py --out docs/deployment.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from _page import write_page
+
+
+def _section(title: str, command: str, md: Path) -> str:
+    return f"## {title}\n\nMade by `{command}`:\n\n{md.read_text().strip()}\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--deploy", nargs="*", default=["runs/deploy_vits"])
+    ap.add_argument("--table3", default="runs/table3_bf16")
+    ap.add_argument("--recall", nargs="*", default=["runs/gardens_bf16"])
+    ap.add_argument("--micro", default="runs/micro_merge.md")
+    ap.add_argument("--notes", default="docs/deployment_notes.md")
+    ap.add_argument("--out", default="docs/deployment.md")
+    args = ap.parse_args()
+    parts = ["# Deployment: precisions and runtimes on this CPU\n"]
+    for d in map(Path, args.deploy):
+        if (d / "deploy.json").is_file():
+            meta = json.loads((d / "deploy.json").read_text())
+            parts.append(_section("Every runtime in one run", meta["command"], d / "deploy.md"))
+    t3 = Path(args.table3)
+    if (t3 / "table3.json").is_file():
+        meta = json.loads((t3 / "table3.json").read_text())
+        parts.append(_section("Table III under bf16 autocast", meta.get("command", "python benchmarks/table3.py --bf16"),
+                              t3 / "table3.md"))
+    for d in map(Path, args.recall):
+        if (d / "table.json").is_file():
+            meta = json.loads((d / "table.json").read_text())
+            parts.append(_section("Recall at bf16", meta["command"], d / "table.md"))
+    if Path(args.micro).is_file():
+        parts.append(_section("One merging block, piece by piece (ms, minimum of 15)",
+                              f"python benchmarks/micro_merge.py --out {args.micro}", Path(args.micro)))
+    write_page(parts, args.notes, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,82 @@
+"""Cost of each piece of one merging block (ViT-S block 4, batch 8, 530 tokens), per precision:
+attention with and without PAGTM's importance, the MLP, and every step of the merge.
+Minimum over repeats, in ms (this CPU is noisy; minima are the most stable).
+
+    python benchmarks/micro_merge.py --out runs/micro_merge.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+from pathlib import Path
+
+import torch
+
+import pagtm
+from pagtm.merging import matching as M
+from pagtm.merging.base import cosine_scores
+from pagtm.merging.pagtm import attention_penalty, grid_distance, positional_proximity
+from pagtm.merging.state import TokenState
+from pagtm.models import attention as A
+
+
+def best_ms(fn, n: int = 15) -> float:
+    fn()
+    fn()
+    best = float("inf")
+    for _ in range(n):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return 1000 * best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="runs/micro_merge.md")
+    args = ap.parse_args()
+    model = pagtm.models.load("dinov2_vits14")
+    lines = []
+    B, N, C = 8, 530, 384
+    x = torch.randn(B, N, C, generator=torch.Generator().manual_seed(0))
+    lines.append("| precision | " + " | ".join(["attention (SDPA)", "attention + mean importance", "attention + CLS row",
+                                         "MLP", "cosine", "grid + S_pos", "S_att", "select pairs", "bookkeeping",
+                                         "weighted mean"]) + " |")
+    lines.append("|---" * 11 + "|")
+    for mode in ("fp32", "bf16 autocast", "bf16 weights"):
+        blk = copy.deepcopy(model.blocks[3])
+        xx = x
+        if mode == "bf16 weights":
+            blk, xx = blk.to(torch.bfloat16), x.bfloat16()
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16 autocast"):
+            xn = blk.norm1(xx)
+            out, ex = A.attend(blk.attn, xn, return_keys=True, return_importance=True)
+            keys, imp, n = ex.keys[:, 1:], ex.importance[:, 1:], N - 1
+            state = TokenState.start(B, (23, 23), 1, x.device, x.dtype)
+            src, dst = M.split_candidates(n, B, x.device)
+            scores = cosine_scores(keys, src, dst)
+            sp, dp = M.select_pairs(scores, 22)
+            merge = M.make_merge(src.gather(1, sp), dst.gather(1, dp), n, prefix=1)
+            xr = xx + blk.ls1(out)
+            cells = [
+                best_ms(lambda: A.attend(blk.attn, xn, return_keys=True)),
+                best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_importance=True)),
+                best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_cls_probs=True)),
+                best_ms(lambda: blk.ls2(blk.mlp(blk.norm2(xr)))),
+                best_ms(lambda: cosine_scores(keys, src, dst)),
+                best_ms(lambda: positional_proximity(grid_distance(state.pos, 23, src, dst), 1e-6).to(keys.dtype)),
+                best_ms(lambda: attention_penalty(imp, src, dst, 1e-6)),
+                best_ms(lambda: M.select_pairs(scores, 22)),
+                best_ms(lambda: M.make_merge(src.gather(1, sp), dst.gather(1, dp), n, prefix=1)),
+                best_ms(lambda: M.weighted_mean(merge, xr, state.size)),
+            ]
+        lines.append(f"| {mode} | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
+        print(lines[-1], flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
