@@ -306,6 +306,13 @@ NOTE = ("R@N: share of queries (%) whose N nearest database images include a tru
         "reduction method per column; '(merges nothing)': the schedule removes no token at this size.")
 
 
+EVIDENCE_NOTE = ("95% CI: percentile bootstrap over queries (10,000 resamples). drift: mean 1 - cosine between "
+                 "each image's descriptor and the unreduced model's; top-1 agr.: share of queries whose top-1 "
+                 "database match is the unreduced model's (neither needs ground truth). Paired tests: exact "
+                 "McNemar on per-query hits, every pair at the same r and each against the baseline, no "
+                 "multiple-test correction.")
+
+
 @click.group(cls=_Main)
 @click.option("--debug", is_flag=True, help="show the full traceback of an error")
 @click.version_option(package_name="pagtm")
@@ -337,18 +344,20 @@ def eval_cmd(method, r, opts, **kw):
               help="one or more ratios, comma-separated")
 def table_cmd(methods, rs, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
-    from .vpr.evaluate import markdown, table
+    from .vpr.evaluate import evidence_markdown, markdown, paired_tests, table
 
     ev = _evaluator(**kw, methods=methods, rs=rs, options={})
     results = table(ev, methods, rs)
+    tests = paired_tests(results, ev.setup.aggregators)
     parts = []
     base = [x for x in results if x.method == "none"]
     for r in rs:
         group = base + [x for x in results if x.method != "none" and x.r == r]
         parts.append(f"Recall@1 / Recall@5 (%), r = {r:g}, {ev.dataset.name}\n\n" + markdown(group, ev.setup.aggregators))
-    text = "\n\n".join(parts) + "\n\n" + NOTE
+    text = "\n\n".join(parts) + "\n\n" + NOTE + "\n\nEvidence\n\n" + evidence_markdown(results, ev.setup.aggregators, tests)
+    text += "\n\n" + EVIDENCE_NOTE
     click.echo(text)
-    _write(Path(kw["out"]), "table", results, _meta(ev, _command_line(), "table"), text)
+    _write(Path(kw["out"]), "table", results, {**_meta(ev, _command_line(), "table"), "paired_tests": tests}, text)
 
 
 @main.command("ablate")
@@ -356,13 +365,17 @@ def table_cmd(methods, rs, **kw):
 @click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
 def ablate_cmd(r, **kw):
     """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection."""
-    from .vpr.evaluate import ablation, markdown
+    from .vpr.evaluate import ablation, evidence_markdown, markdown, paired_tests
 
     ev = _evaluator(**kw, methods=["pagtm"], rs=[r], options={})
     results = [ev.run("none", 0.0, label="baseline")] + ablation(ev, r)
-    text = f"PAGTM ablation, r = {r:g}, {ev.dataset.name}\n\n" + markdown(results, ev.setup.aggregators) + "\n\n" + NOTE
+    tests = paired_tests(results, ev.setup.aggregators)
+    text = (f"PAGTM ablation, r = {r:g}, {ev.dataset.name}\n\n" + markdown(results, ev.setup.aggregators) + "\n\n"
+            + NOTE + "\n\nEvidence\n\n" + evidence_markdown(results, ev.setup.aggregators, tests) + "\n\n"
+            + EVIDENCE_NOTE)
     click.echo(text)
-    _write(Path(kw["out"]), "ablation", results, _meta(ev, _command_line(), "ablation"), text)
+    _write(Path(kw["out"]), "ablation", results, {**_meta(ev, _command_line(), "ablation"), "paired_tests": tests},
+           text)
 
 
 @main.command("bench")
@@ -475,6 +488,8 @@ def _runners(model, configs, images, runtime, dtype, compiled, autocast_dtype, o
         if compiled:
             m = copy.deepcopy(model)
             cfg.apply(m)
+            with torch.inference_mode():  # one eager call first: the merge plan is cached before tracing,
+                m.forward_features(images)  # so the compiled graph does not change on the second call
             fn = torch.compile(m.forward_features, dynamic=False, fullgraph=False)
 
             def run(fn=fn):

@@ -47,3 +47,27 @@ def test_cli_eval_and_errors(gardens, tmp_path, monkeypatch):
     assert data["rows"][0]["method"] == "tofu" and "cls_R@1" in data["rows"][0]
     assert data["kind"] == "eval" and data["rows"][0]["tokens_removed"] == 12 * (int(529 * 0.3) // 12)
     # bad input: tests/test_cli.py
+
+
+def test_table_reports_intervals_paired_tests_and_fidelity(gardens, vits14, tmp_path):
+    from pagtm.vpr.evaluate import evidence_markdown, paired_tests
+
+    ds = gardens_point(gardens).subset(8)
+    ev = Evaluator(vits14, ds, Setup(aggregators=["cls", "mean"], batch_size=8, cache_dir=None))
+    results = table(ev, ["none", "tome", "pagtm"], [0.0, 0.5])
+    base, tome0 = results[0], results[1]
+    assert tome0.r == 0.0 and all(v < 1e-9 for v in tome0.drift.values())  # r = 0: nothing changes
+    assert tome0.top1_agreement == {"cls": 1.0, "mean": 1.0}
+    pag = results[-1]
+    assert pag.method == "pagtm" and pag.drift["cls"] > 0 and 0 <= pag.top1_agreement["cls"] <= 1
+    for res in results:
+        for agg in ("cls", "mean"):
+            lo, hi = res.ci95[agg][1]
+            assert lo <= res.recalls[agg][1] <= hi
+    row = pag.row()
+    assert len(row["cls_R@1_ci95"]) == 2 and "drift" in row and "top1_agreement" in row
+    tests = paired_tests(results, ["cls", "mean"])
+    same = [t for t in tests if t["r"] == 0.0 and {t["a"], t["b"]} == {"baseline", "tome"}]
+    assert same and all(t["p"] == 1.0 for t in same)  # identical hits: no evidence of a difference
+    assert all(0 <= t["p"] <= 1 for t in tests)
+    assert "Paired exact McNemar tests on R@1" in evidence_markdown(results, ["cls", "mean"], tests)

@@ -18,7 +18,8 @@ from . import aggregators as aggs
 from .datasets import VPRDataset
 from .cache import DescriptorCache, array_digest, combine, file_digest
 from .encode import DTYPES, encode_images
-from .retrieval import RECALL_VALUES, evaluate_descriptors
+from .retrieval import RECALL_VALUES, recall_at_n, search
+from .stats import ALPHA, bootstrap_ci, descriptor_drift, hits_at_n, mcnemar_exact, top1_agreement
 
 ABLATION = {
     "feat": {"use_pos": False, "use_att_penalty": False, "use_protection": False},
@@ -57,6 +58,11 @@ class Result:
     label: str = ""
     tokens_removed: int = 0  # patch tokens the schedule removes over all blocks
     num_patches: int = 0
+    ci95: dict[str, dict[int, tuple[float, float]]] = field(default_factory=dict)  # bootstrap over queries
+    hits: dict[str, dict[int, np.ndarray]] = field(default_factory=dict, repr=False)  # per-query, for paired tests
+    top1: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # top-1 database index per query
+    drift: dict[str, float] = field(default_factory=dict)  # mean 1 - cos to the unreduced descriptors
+    top1_agreement: dict[str, float] = field(default_factory=dict)  # share of queries with the same top-1
 
     @property
     def merges_nothing(self) -> bool:
@@ -70,6 +76,11 @@ class Result:
         for agg, rec in self.recalls.items():
             for n, v in rec.items():
                 out[f"{agg}_R@{n}"] = round(v, 2)
+                if agg in self.ci95:
+                    out[f"{agg}_R@{n}_ci95"] = [round(x, 2) for x in self.ci95[agg][n]]
+        if self.drift:
+            out["drift"] = {a: round(v, 6) for a, v in self.drift.items()}
+            out["top1_agreement"] = {a: round(v, 4) for a, v in self.top1_agreement.items()}
         return out
 
 
@@ -84,6 +95,7 @@ class Evaluator:
         qs = [file_digest(p) for p in dataset.queries]
         self.db_fingerprint, self.fingerprint = combine(db), combine(db + qs)
         self._vocab: np.ndarray | None = None
+        self._baseline: dict[str, np.ndarray] | None = None
         for name in setup.aggregators:
             aggs.build(name, vocabulary=np.zeros((1, 1)))  # fail early on an unknown name
         vit = merging.find_vit(model)
@@ -135,6 +147,8 @@ class Evaluator:
     def descriptors(self, method: str, r: float, label: str = "", **options) -> tuple[dict[str, np.ndarray], int]:
         """({aggregator: [database + queries, D]}, tokens removed) of one configuration, from the
         cache when every key part matches, else computed and cached."""
+        if method == "none" and self._baseline is not None:  # fidelity asks for it once per row
+            return self._baseline, 0
         cfg, plan = self.plan(method, r, **options)
         removed = sum(plan)
         if cfg is not None and removed == 0:
@@ -170,19 +184,33 @@ class Evaluator:
             for name, k in keys.items():
                 self.cache.put(k, desc[name], **parts[name])
                 cached[name] = desc[name]
+        if method == "none":
+            self._baseline = cached
         return cached, removed
 
-    def run(self, method: str, r: float, label: str = "", **options) -> Result:
-        """One configuration: ``method`` "none" is the unreduced model."""
+    def run(self, method: str, r: float, label: str = "", fidelity: bool = False, **options) -> Result:
+        """One configuration: ``method`` "none" is the unreduced model.
+
+        Every Recall@N comes with its 95% bootstrap interval over queries; ``fidelity`` also
+        compares the descriptors with the unreduced model's (drift, top-1 agreement)."""
         start = time.perf_counter()
         desc, removed = self.descriptors(method, r, label, **options)
         n_db = len(self.dataset.database)
-        recalls = {
-            name: evaluate_descriptors(d[:n_db], d[n_db:], self.dataset.positives, RECALL_VALUES)
-            for name, d in desc.items()
-        }
-        return Result(method, r if method != "none" else 0.0, options, recalls, time.perf_counter() - start, label,
-                      removed, self.num_patches)
+        res = Result(method, r if method != "none" else 0.0, options, {}, 0.0, label, removed, self.num_patches)
+        for name, d in desc.items():
+            pred = search(d[:n_db], d[n_db:], max(RECALL_VALUES))
+            res.recalls[name] = recall_at_n(pred, self.dataset.positives, RECALL_VALUES)
+            res.hits[name] = hits_at_n(pred, self.dataset.positives, RECALL_VALUES)
+            res.ci95[name] = {n: bootstrap_ci(h) for n, h in res.hits[name].items()}
+            res.top1[name] = pred[:, 0]
+        if fidelity:
+            base, _ = self.descriptors("none", 0.0, "baseline")
+            for name, d in desc.items():
+                res.drift[name] = descriptor_drift(base[name], d)
+                ref_top1 = search(base[name][:n_db], base[name][n_db:], 1)[:, 0]
+                res.top1_agreement[name] = top1_agreement(ref_top1, res.top1[name])
+        res.seconds = time.perf_counter() - start
+        return res
 
 
 def table(evaluator: Evaluator, methods: list[str], rs: list[float]) -> list[Result]:
@@ -196,15 +224,52 @@ def table(evaluator: Evaluator, methods: list[str], rs: list[float]) -> list[Res
     for r in rs:
         for m in methods:
             if m != "none":
-                results.append(evaluator.run(m, r))
+                results.append(evaluator.run(m, r, fidelity="none" in methods))
     return results
+
+
+def paired_tests(results: list[Result], aggregators: list[str], n: int = 1) -> list[dict]:
+    """Exact McNemar tests on Recall@n hits: every pair of reduction rows at the same r, and
+    each of them against the baseline. ``significant`` is p < 0.05 (no multiple-test correction:
+    read it as a screen, the p-values are given)."""
+    base = next((x for x in results if x.method == "none"), None)
+    out = []
+    for r in sorted({x.r for x in results if x.method != "none"}):
+        group = [x for x in results if x.method != "none" and x.r == r]
+        pairs = [(base, x) for x in group] if base is not None else []
+        pairs += [(a, b) for i, a in enumerate(group) for b in group[i + 1:]]
+        for a, b in pairs:
+            for agg in aggregators:
+                p = mcnemar_exact(a.hits[agg][n], b.hits[agg][n])
+                out.append({"r": r, "aggregator": agg, "metric": f"R@{n}", "a": a.label or a.method,
+                            "b": b.label or b.method, "a_recall": a.recalls[agg][n], "b_recall": b.recalls[agg][n],
+                            "p": p, "significant": p < ALPHA})
+    return out
+
+
+def evidence_markdown(results: list[Result], aggregators: list[str], tests: list[dict], n: int = 1) -> str:
+    """R@n with its 95% interval, drift and top-1 agreement per row, and the paired tests."""
+    lines = [f"| Method | r | " + " | ".join(f"{a.upper()} R@{n} [95% CI]" for a in aggregators)
+             + " | " + " | ".join(f"{a.upper()} drift / top-1 agr." for a in aggregators) + " |",
+             "|---|---|" + "---|" * (2 * len(aggregators))]
+    for x in results:
+        cells = [f"{x.recalls[a][n]:.1f} [{x.ci95[a][n][0]:.1f}, {x.ci95[a][n][1]:.1f}]" for a in aggregators]
+        fid = [f"{x.drift[a]:.4f} / {100 * x.top1_agreement[a]:.1f}%" if a in x.drift else "-" for a in aggregators]
+        lines.append(f"| {x.label or x.method} | {x.r:g} | " + " | ".join(cells + fid) + " |")
+    sig = [t for t in tests if t["significant"]]
+    lines.append("")
+    lines.append(f"Paired exact McNemar tests on R@{n} ({len(tests)} pairs): "
+                 + (f"{len(sig)} with p < {ALPHA}: " + "; ".join(
+                     f"{t['a']} vs {t['b']} at r={t['r']:g}, {t['aggregator']}: {t['a_recall']:.1f} vs "
+                     f"{t['b_recall']:.1f}, p={t['p']:.3g}" for t in sig) if sig else f"none with p < {ALPHA}."))
+    return "\n".join(lines)
 
 
 def ablation(evaluator: Evaluator, r: float) -> list[Result]:
     """Table II: PAGTM's four configurations, each adding one component."""
     for opts in ABLATION.values():
         evaluator.plan("pagtm", r, **opts)
-    return [evaluator.run("pagtm", r, label=label, **opts) for label, opts in ABLATION.items()]
+    return [evaluator.run("pagtm", r, label=label, fidelity=True, **opts) for label, opts in ABLATION.items()]
 
 
 def markdown(results: list[Result], aggregators: list[str], ns=(1, 5)) -> str:
@@ -236,4 +301,5 @@ def model_id(name: str, weights: str | None) -> str:
     return f"{name}:{weights}"
 
 
-__all__ = ["ABLATION", "Evaluator", "NothingMergedWarning", "Result", "Setup", "ablation", "markdown", "model_id", "table"]
+__all__ = ["ABLATION", "Evaluator", "NothingMergedWarning", "Result", "Setup", "ablation", "evidence_markdown",
+           "markdown", "model_id", "paired_tests", "table"]
