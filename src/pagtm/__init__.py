@@ -9,7 +9,7 @@
 """
 
 from . import merging, models
-from .merging import MergeConfig, apply, last_state, remove, unmerge, unmerge_to_grid
+from .merging import MergeConfig, apply, last_state, patched, remove, unmerge, unmerge_to_grid
 
 __version__ = "0.1.0"
-__all__ = ["MergeConfig", "apply", "last_state", "merging", "models", "remove", "unmerge", "unmerge_to_grid"]
+__all__ = ["MergeConfig", "apply", "last_state", "merging", "models", "patched", "remove", "unmerge", "unmerge_to_grid"]

@@ -258,3 +258,25 @@ def test_non_square_input_keeps_the_grid(vits14):
     assert state.grid == (16, 23)
     assert f["x_norm_patchtokens"].shape[1] == 368 - (int(368 * 0.5) // 12) * 12
     assert pagtm.unmerge_to_grid(f["x_norm_patchtokens"], state).shape == (1, 384, 16, 23)
+
+
+def test_foreign_options_are_refused(ours):
+    with pytest.raises(TypeError, match=r"tome does not read option\(s\) importance \(a pagtm option\), lambda_pos"):
+        pagtm.apply(ours, "tome", r=0.5, lambda_pos=0.9, use_protection=False, prune_layers=3, importance="cls")
+    with pytest.raises(TypeError, match=r"prune_layers \(a tofu option\)"):
+        pagtm.apply(ours, "pagtm", r=0.5, prune_layers=2)
+    pagtm.apply(ours, "tofu", r=0.5, prune_layers=2, prop_attn=False)  # its own and shared options are fine
+    pagtm.remove(ours)
+
+
+def test_patched_context_restores_even_on_error(ours):
+    x = images(seed=8, size=112)
+    with torch.no_grad():
+        ref = ours(x)
+        with pagtm.patched(ours, "pagtm", 0.5) as m:
+            assert m(x).shape == ref.shape and pagtm.last_state(m).size.shape[1] == 64 - 12 * 2
+        assert "forward" not in ours.blocks[0].__dict__ and torch.equal(ours(x), ref)
+        with pytest.raises(ZeroDivisionError):
+            with pagtm.patched(ours, "tome", 0.5):
+                1 / 0
+        assert "forward" not in ours.blocks[0].__dict__

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 from torch import nn
 
 from .config import METHODS, MergeConfig
@@ -18,12 +21,29 @@ __all__ = [
     "context",
     "find_vit",
     "last_state",
+    "patched",
     "protected_count",
     "removals_per_layer",
     "remove",
     "unmerge",
     "unmerge_to_grid",
 ]
+
+
+@contextmanager
+def patched(model: nn.Module, method: str = "pagtm", r: float | None = 0.5, **options) -> Iterator[nn.Module]:
+    """``with pagtm.patched(model, "pagtm", 0.5):`` the model merges tokens inside the block and
+    is exactly the original again after it, also when the block raises. ``method="none"``
+    (or r = 0 without tokens_per_layer) leaves it unpatched."""
+    if method == "none":
+        remove(model)
+        yield model
+        return
+    apply(model, method, r, **options)
+    try:
+        yield model
+    finally:
+        remove(model)
 
 
 def apply(model: nn.Module, method: str = "pagtm", r: float | None = 0.5, **options) -> nn.Module:

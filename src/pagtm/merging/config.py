@@ -19,6 +19,17 @@ _METHOD_DEFAULTS = {
 }
 
 
+# Options every method reads (the shared schedule and merge bookkeeping), and those that only one
+# method reads: passing another method's option is refused instead of silently ignored.
+SHARED_OPTIONS = frozenset({"tokens_per_layer", "size_weighted", "prop_attn", "record"})
+METHOD_OPTIONS = {
+    "tome": frozenset(),
+    "tofu": frozenset({"prune_layers"}),
+    "pagtm": frozenset({"lambda_feat", "lambda_pos", "lambda_att", "use_feat", "use_pos", "use_att_penalty",
+                        "use_protection", "attention_from_layer", "k_max_ratio", "importance", "eps"}),
+}
+
+
 @dataclass
 class MergeConfig:
     """What to merge, how many, and every knob of the three methods.
@@ -105,4 +116,13 @@ class MergeConfig:
         bad = sorted(set(options) - names)
         if bad:
             raise TypeError(f"unknown option(s) {', '.join(bad)} for pagtm.apply; valid: {', '.join(sorted(names))}")
+        if method in METHOD_OPTIONS:
+            own = SHARED_OPTIONS | METHOD_OPTIONS[method]
+            foreign = sorted(set(options) - own)
+            if foreign:
+                owners = {k: next(m for m, opts in METHOD_OPTIONS.items() if k in opts) for k in foreign}
+                raise TypeError(
+                    f"{method} does not read option(s) " + ", ".join(f"{k} (a {owners[k]} option)" for k in foreign)
+                    + f"; {method} takes: {', '.join(sorted(own))}"
+                )
         return cls(method=method, r=r, **options)

@@ -96,10 +96,8 @@ def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", conv
         method, ratio = r["method"], float(r["r"])
         if (method, ratio) in out:
             continue
-        if method != "none":
-            merging.apply(model, method, ratio, **(r.get("options") or {}))
-        f = count_flops(model, x)
-        merging.remove(model)
+        with merging.patched(model, method, ratio, **(r.get("options") or {})):
+            f = count_flops(model, x)
         out[(method if method != "none" else "none", ratio)] = f.paper_gmacs() if convention == "paper" else f.gflops()
     return out
 

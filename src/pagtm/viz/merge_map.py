@@ -52,14 +52,9 @@ def _upsample(a: np.ndarray, patch: int) -> np.ndarray:
 
 def run_merge(model, image: torch.Tensor, method: str, r: float, **options):
     """Patch, run one image [3, H, W], return (TokenState with history, grid)."""
-    merging.apply(model, method, r, record=True, **options)
-    try:
-        with torch.inference_mode():
-            model.forward_features(image[None])
-        state = merging.last_state(model)
-    finally:
-        merging.remove(model)
-    return state
+    with merging.patched(model, method, r, record=True, **options), torch.inference_mode():
+        model.forward_features(image[None])
+        return merging.last_state(model)
 
 
 def open_image(path: str | Path) -> Image.Image:

@@ -171,16 +171,10 @@ class Evaluator:
         keys = {name: self.cache.key(**p) for name, p in parts.items()}
         cached = {name: self.cache.get(k) for name, k in keys.items()}
         if any(v is None for v in cached.values()):
-            if method == "none":
-                merging.remove(self.model)
-            else:
-                merging.apply_config(self.model, cfg)
-            try:
+            with merging.patched(self.model, method, r, **options):
                 paths = self.dataset.database + self.dataset.queries
                 desc = encode_images(self.model, paths, aggregators, self.setup.image_size, self.setup.batch_size,
                                      desc=f"{label or method} r={r}", autocast_dtype=DTYPES[self.setup.dtype])
-            finally:
-                merging.remove(self.model)
             for name, k in keys.items():
                 self.cache.put(k, desc[name], **parts[name])
                 cached[name] = desc[name]
