@@ -342,33 +342,41 @@ def eval_cmd(method, r, opts, **kw):
 @click.option("--methods", default="none,tome,tofu,pagtm", show_default=True, callback=_methods_cb)
 @click.option("--r", "rs", default="0.5", show_default=True, callback=_ratios_cb,
               help="one or more ratios, comma-separated")
-def table_cmd(methods, rs, **kw):
+@click.option("--attention-rule", default="published", show_default=True, type=click.Choice(["published", "on", "off"]),
+              help="published: each method's own defaults (ToMe/ToFu with proportional attention and size-weighted "
+                   "merging, PAGTM without); on/off: both switched on/off for all methods")
+def table_cmd(methods, rs, attention_rule, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
-    from .vpr.evaluate import evidence_markdown, markdown, paired_tests, table
+    from .vpr.evaluate import ATTENTION_RULES, evidence_markdown, markdown, paired_tests, table
 
-    ev = _evaluator(**kw, methods=methods, rs=rs, options={})
-    results = table(ev, methods, rs)
+    rule = ATTENTION_RULES[attention_rule]
+    ev = _evaluator(**kw, methods=methods, rs=rs, options=rule)
+    results = table(ev, methods, rs, rule)
     tests = paired_tests(results, ev.setup.aggregators)
     parts = []
     base = [x for x in results if x.method == "none"]
     for r in rs:
         group = base + [x for x in results if x.method != "none" and x.r == r]
-        parts.append(f"Recall@1 / Recall@5 (%), r = {r:g}, {ev.dataset.name}\n\n" + markdown(group, ev.setup.aggregators))
+        parts.append(f"Recall@1 / Recall@5 (%), r = {r:g}, {ev.dataset.name}, attention rule: {attention_rule}\n\n"
+                     + markdown(group, ev.setup.aggregators))
     text = "\n\n".join(parts) + "\n\n" + NOTE + "\n\nEvidence\n\n" + evidence_markdown(results, ev.setup.aggregators, tests)
     text += "\n\n" + EVIDENCE_NOTE
     click.echo(text)
-    _write(Path(kw["out"]), "table", results, {**_meta(ev, _command_line(), "table"), "paired_tests": tests}, text)
+    _write(Path(kw["out"]), "table", results, {**_meta(ev, _command_line(), "table"), "attention_rule": attention_rule,
+                                               "paired_tests": tests}, text)
 
 
 @main.command("ablate")
 @common_options
 @click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
-def ablate_cmd(r, **kw):
+@click.option("--readings", is_flag=True, help="also the paper's open readings (importance=cls, I range over "
+              "candidates, k_max per block), PAGTM with proportional attention and sizes, and ToMe")
+def ablate_cmd(r, readings, **kw):
     """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection."""
     from .vpr.evaluate import ablation, evidence_markdown, markdown, paired_tests
 
     ev = _evaluator(**kw, methods=["pagtm"], rs=[r], options={})
-    results = [ev.run("none", 0.0, label="baseline")] + ablation(ev, r)
+    results = [ev.run("none", 0.0, label="baseline")] + ablation(ev, r, readings)
     tests = paired_tests(results, ev.setup.aggregators)
     text = (f"PAGTM ablation, r = {r:g}, {ev.dataset.name}\n\n" + markdown(results, ev.setup.aggregators) + "\n\n"
             + NOTE + "\n\nEvidence\n\n" + evidence_markdown(results, ev.setup.aggregators, tests) + "\n\n"

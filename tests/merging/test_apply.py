@@ -280,3 +280,30 @@ def test_patched_context_restores_even_on_error(ours):
             with pagtm.patched(ours, "tome", 0.5):
                 1 / 0
         assert "forward" not in ours.blocks[0].__dict__
+
+
+def test_open_readings_as_options(ours):
+    """k_max from the tokens entering each block, and I_min/I_max over the merge candidates."""
+    import math
+
+    from pagtm.merging.pagtm import attention_penalty
+
+    x = images(seed=9, batch=2, size=322)
+    pagtm.apply(ours, "pagtm", r=0.5, k_max_from="layer", record=True)
+    with torch.no_grad():
+        ours.forward_features(x)
+    state = pagtm.last_state(ours)
+    pagtm.remove(ours)
+    for rec in state.history:
+        n = 529 - 22 * (rec["layer"] - 1)
+        want = math.floor(0.5 * math.floor(0.2 * n)) if rec["layer"] >= 3 else 0
+        got = 0 if rec["protected"] is None else int(rec["protected"][0].sum())
+        assert got == want, (rec["layer"], got, want)
+    imp = torch.tensor([[0.9, 0.1, 0.2, 0.3, 0.5]])  # token 0 (top importance) is protected
+    src, dst = torch.tensor([[1, 3]]), torch.tensor([[2, 4]])
+    cand = attention_penalty(imp, src, dst, 0.0, over="candidates")
+    every = attention_penalty(imp, src, dst, 0.0, over="all")
+    assert cand[0, 0, 0].item() == pytest.approx(1 - (0.15 - 0.1) / (0.5 - 0.1))
+    assert every[0, 0, 0].item() == pytest.approx(1 - (0.15 - 0.1) / (0.9 - 0.1))
+    with pytest.raises(ValueError, match="importance_range must be"):
+        pagtm.MergeConfig(importance_range="some")

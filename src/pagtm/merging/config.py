@@ -26,7 +26,8 @@ METHOD_OPTIONS = {
     "tome": frozenset(),
     "tofu": frozenset({"prune_layers"}),
     "pagtm": frozenset({"lambda_feat", "lambda_pos", "lambda_att", "use_feat", "use_pos", "use_att_penalty",
-                        "use_protection", "attention_from_layer", "k_max_ratio", "importance", "eps"}),
+                        "use_protection", "attention_from_layer", "k_max_ratio", "importance", "eps",
+                        "importance_range", "k_max_from"}),
 }
 
 
@@ -55,6 +56,11 @@ class MergeConfig:
     attention_from_layer: int = 3  # 1-indexed: layers 1-2 use neither protection nor S_att
     k_max_ratio: float = 0.2  # k_max = 20% of the input patch tokens
     importance: str = "mean"  # "mean": over heads and all queries; "cls": over heads, CLS query
+    # Readings the paper leaves open (defaults: ours, see docs/methods.md): I_min/I_max of Eq. 4
+    # over all patch tokens ("all") or over the merge candidates only ("candidates"); k_max of
+    # Eq. 1 from the input's N ("input") or from the tokens entering each block ("layer").
+    importance_range: str = "all"
+    k_max_from: str = "input"
     eps: float = 1e-6
     # ToFu: how many leading blocks prune instead of merging (None: the first half).
     prune_layers: int | None = None
@@ -99,6 +105,10 @@ class MergeConfig:
         for key, value in _METHOD_DEFAULTS[self.method].items():
             if getattr(self, key) is None:
                 setattr(self, key, value)
+        if self.importance_range not in ("all", "candidates"):
+            raise ValueError(f"importance_range must be 'all' or 'candidates', got {self.importance_range!r}")
+        if self.k_max_from not in ("input", "layer"):
+            raise ValueError(f"k_max_from must be 'input' or 'layer', got {self.k_max_from!r}")
         if self.importance not in ("mean", "cls"):
             raise ValueError(f"importance must be 'mean' or 'cls', got {self.importance!r}")
         if self.prune_layers is not None and self.prune_layers < 0:

@@ -30,12 +30,16 @@ def positional_proximity(d: Tensor, eps: float) -> Tensor:
     return 1 - (d - d_min) / (d_max - d_min + eps)
 
 
-def attention_penalty(importance: Tensor, src: Tensor, dst: Tensor, eps: float) -> Tensor:
+def attention_penalty(importance: Tensor, src: Tensor, dst: Tensor, eps: float, over: str = "all") -> Tensor:
     """Eq. 4: S_att = 1 - ((I_i + I_j) / 2 - I_min) / (I_max - I_min + eps), I_min/I_max over
-    the patch tokens of this layer. importance: [B, n] -> [B, ns, nd]."""
-    i_min = importance.amin(dim=1, keepdim=True).unsqueeze(-1)
-    i_max = importance.amax(dim=1, keepdim=True).unsqueeze(-1)
-    pair = (importance.gather(1, src).unsqueeze(2) + importance.gather(1, dst).unsqueeze(1)) / 2
+    the patch tokens of this layer (``over="all"``) or over the merge candidates only
+    (``"candidates"``: protected tokens, which hold the top importances, left out).
+    importance: [B, n] -> [B, ns, nd]."""
+    i_src, i_dst = importance.gather(1, src), importance.gather(1, dst)
+    ref = importance if over == "all" else torch.cat([i_src, i_dst], dim=1)
+    i_min = ref.amin(dim=1, keepdim=True).unsqueeze(-1)
+    i_max = ref.amax(dim=1, keepdim=True).unsqueeze(-1)
+    pair = (i_src.unsqueeze(2) + i_dst.unsqueeze(1)) / 2
     return 1 - (pair - i_min) / (i_max - i_min + eps)
 
 
@@ -60,7 +64,7 @@ class PAGTM(ReductionMethod):
             d = grid_distance(state.pos, state.grid[1], src, dst)
             score = score + cfg.lambda_pos * positional_proximity(d, cfg.eps).to(keys.dtype)
         if cfg.use_att_penalty and self._attention_active(layer):
-            score = score + cfg.lambda_att * attention_penalty(importance, src, dst, cfg.eps)
+            score = score + cfg.lambda_att * attention_penalty(importance, src, dst, cfg.eps, cfg.importance_range)
         if isinstance(score, float):
             raise ValueError("PAGTM needs at least one of use_feat, use_pos, use_att_penalty")
         return score

@@ -16,7 +16,7 @@ from ..models.attention import attend
 from .base import ReductionMethod
 from .config import MergeConfig
 from .pagtm import PAGTM
-from .schedule import check_feasible, protected_count
+from .schedule import check_feasible, protected_per_layer
 from .state import TokenState
 from .tofu import ToFu
 from .tome import ToMe
@@ -63,7 +63,7 @@ class MergeContext:
         self.grid: tuple[int, int] | None = None
         self.state: TokenState | None = None
         self.plan: list[int] = []
-        self.k = 0
+        self.ks: list[int] = []  # protected tokens per block (PAGTM Eq. 1)
         self.merge_flops: int | None = None  # set to 0 by pagtm.bench.count_flops to count merging
         self._plans: dict[int, tuple[list[int], int]] = {}
 
@@ -81,8 +81,8 @@ class MergeContext:
                 )
             grid = (side, side)
         if n not in self._plans:
-            self._plans[n] = (check_feasible(self.cfg, n, self.depth), protected_count(self.cfg, n, self.depth))
-        self.plan, self.k = self._plans[n]
+            self._plans[n] = (check_feasible(self.cfg, n, self.depth), protected_per_layer(self.cfg, n, self.depth))
+        self.plan, self.ks = self._plans[n]
         self.state = TokenState.start(B, grid, self.num_prefix, x.device, x.dtype)
         return self.state
 
@@ -107,10 +107,10 @@ def _merging_block_forward(self: nn.Module, x: Tensor) -> Tensor:
             from torch.utils.flop_counter import FlopCounterMode
 
             with FlopCounterMode(display=False) as counter:  # nested: the outer counter sees these too
-                x = ctx.method.reduce(x, extras, state, layer, m, ctx.k)
+                x = ctx.method.reduce(x, extras, state, layer, m, ctx.ks[layer])
             ctx.merge_flops += int(counter.get_total_flops())
         elif m > 0:
-            x = ctx.method.reduce(x, extras, state, layer, m, ctx.k)
+            x = ctx.method.reduce(x, extras, state, layer, m, ctx.ks[layer])
         x = x + self.ls2(self.mlp(self.norm2(x)))
     state.tokens_per_layer.append(x.shape[1] - state.num_prefix)
     return x

@@ -35,6 +35,18 @@ def protected_count(cfg: MergeConfig, num_patches: int, depth: int) -> int:
     return max(0, math.floor((1 - effective_r(cfg, num_patches, depth)) * k_max))
 
 
+def protected_per_layer(cfg: MergeConfig, num_patches: int, depth: int) -> list[int]:
+    """k of every block. ``k_max_from="input"`` (default): Eq. 1 with N the input's patch count,
+    the same k in every block; ``"layer"``: k_max from the tokens entering each block."""
+    if cfg.k_max_from == "input":
+        return [protected_count(cfg, num_patches, depth)] * depth
+    out, n, r = [], num_patches, effective_r(cfg, num_patches, depth)
+    for m in removals_per_layer(cfg, num_patches, depth):
+        out.append(max(0, math.floor((1 - r) * math.floor(cfg.k_max_ratio * n))))
+        n -= m
+    return out
+
+
 def protects(cfg: MergeConfig, layer: int) -> bool:
     """Whether block ``layer`` (0-based) protects tokens."""
     return cfg.method == "pagtm" and cfg.use_protection and layer + 1 >= cfg.attention_from_layer
@@ -42,10 +54,10 @@ def protects(cfg: MergeConfig, layer: int) -> bool:
 
 def _first_violation(cfg: MergeConfig, num_patches: int, depth: int):
     plan = removals_per_layer(cfg, num_patches, depth)
-    k = protected_count(cfg, num_patches, depth)
+    ks = protected_per_layer(cfg, num_patches, depth)
     n = num_patches
     for layer, m in enumerate(plan):
-        kk = k if protects(cfg, layer) else 0
+        kk = ks[layer] if protects(cfg, layer) else 0
         avail = max(n - kk, 0) // 2
         if m > avail:
             return plan, (layer, m, avail, n, kk)

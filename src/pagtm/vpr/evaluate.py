@@ -29,6 +29,19 @@ ABLATION = {
 }
 
 
+# The readings the paper leaves open, and one variant beyond it (docs/methods.md says which is
+# the default and why), each measured against faithful PAGTM by ``pagtm ablate --readings``.
+READINGS = {
+    "importance=cls": {"importance": "cls"},
+    "I range=candidates": {"importance_range": "candidates"},
+    "k_max per block": {"k_max_from": "layer"},
+    "+prop. attention, sizes": {"prop_attn": True, "size_weighted": True},
+}
+# One attention rule for all methods (Table I in both settings): the published defaults differ.
+ATTENTION_RULES = {"published": {}, "on": {"prop_attn": True, "size_weighted": True},
+                   "off": {"prop_attn": False, "size_weighted": False}}
+
+
 @dataclass
 class Setup:
     """What stays fixed across the configurations of one table."""
@@ -207,18 +220,20 @@ class Evaluator:
         return res
 
 
-def table(evaluator: Evaluator, methods: list[str], rs: list[float]) -> list[Result]:
-    """Table I: the unreduced baseline once, then every method at every r."""
+def table(evaluator: Evaluator, methods: list[str], rs: list[float], options: dict | None = None) -> list[Result]:
+    """Table I: the unreduced baseline once, then every method at every r (``options`` for all
+    reduction methods, e.g. one attention rule)."""
+    options = options or {}
     for r in rs:  # every configuration checked before the first one runs
         for m in methods:
-            evaluator.plan(m, r)
+            evaluator.plan(m, r, **options)
     results = []
     if "none" in methods:
         results.append(evaluator.run("none", 0.0, label="baseline"))
     for r in rs:
         for m in methods:
             if m != "none":
-                results.append(evaluator.run(m, r, fidelity="none" in methods))
+                results.append(evaluator.run(m, r, fidelity="none" in methods, **options))
     return results
 
 
@@ -259,11 +274,15 @@ def evidence_markdown(results: list[Result], aggregators: list[str], tests: list
     return "\n".join(lines)
 
 
-def ablation(evaluator: Evaluator, r: float) -> list[Result]:
-    """Table II: PAGTM's four configurations, each adding one component."""
-    for opts in ABLATION.values():
-        evaluator.plan("pagtm", r, **opts)
-    return [evaluator.run("pagtm", r, label=label, fidelity=True, **opts) for label, opts in ABLATION.items()]
+def ablation(evaluator: Evaluator, r: float, readings: bool = False) -> list[Result]:
+    """Table II: PAGTM's four configurations, each adding one component; ``readings`` adds
+    faithful PAGTM under each open reading of the paper and ToMe at the same r."""
+    configs = [("pagtm", label, opts) for label, opts in ABLATION.items()]
+    if readings:
+        configs += [("pagtm", f"pagtm {label}", opts) for label, opts in READINGS.items()] + [("tome", "tome", {})]
+    for method, _, opts in configs:
+        evaluator.plan(method, r, **opts)
+    return [evaluator.run(method, r, label=label, fidelity=True, **opts) for method, label, opts in configs]
 
 
 def markdown(results: list[Result], aggregators: list[str], ns=(1, 5)) -> str:
@@ -295,5 +314,5 @@ def model_id(name: str, weights: str | None) -> str:
     return f"{name}:{weights}"
 
 
-__all__ = ["ABLATION", "Evaluator", "NothingMergedWarning", "Result", "Setup", "ablation", "evidence_markdown",
+__all__ = ["ABLATION", "ATTENTION_RULES", "READINGS", "Evaluator", "NothingMergedWarning", "Result", "Setup", "ablation", "evidence_markdown",
            "markdown", "model_id", "paired_tests", "table"]
