@@ -403,10 +403,11 @@ def ablate_cmd(r, readings, **kw):
 @click.option("--compile", "compiled", is_flag=True, help="torch.compile each configuration (torch runtime)")
 @click.option("--no-time", is_flag=True, help="FLOPs and tokens only")
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
+@click.option("--salad-head", is_flag=True, help="also count SALAD's head on the kept tokens (the paper's SALAD row)")
 @click.option("--threads", default=None, type=POSITIVE)
 @click.option("--out", default="runs/bench", show_default=True, type=click.Path(file_okay=False))
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
-              memory, threads, out):
+              memory, salad_head, threads, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     import torch
 
@@ -457,7 +458,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     if not no_time and (runtime != "torch" or compiled):
         runners = _runners(model, configs, images, runtime, dtype, compiled, torch_dtype if not cast else None, out)
     rows = bench(model, configs, images, repeats=repeats, measure_time=not no_time,
-                 autocast_dtype=None if cast else torch_dtype, runners=runners)
+                 autocast_dtype=None if cast else torch_dtype, runners=runners, salad_head=salad_head)
     if memory and dev.type == "cpu":
         from .bench.memory import peak_rss_mb
 
@@ -469,6 +470,12 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
              f"{runtime}{' compiled' if compiled else ''} "
              f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}")
     text = title + "\n\n" + markdown_table(rows)
+    text += "\n\nMerge step alone (GMACs per image, inside the paper-convention column): " + ", ".join(
+        f"{r['label']} {r['merge_gmacs']:.3f}" for r in rows if r["method"] != "none")
+    if salad_head:
+        text += ("\n\nPaper's SALAD row (backbone without the merge step + SALAD head on the kept tokens, GMACs): "
+                 + ", ".join(f"{r['label']} {r['paper_gmacs_salad']:.2f} ({r.get('paper_gmacs_salad_change_pct', 0):+.2f}%)"
+                             for r in rows))
     if any(r.get("peak_mem_mb") for r in rows):
         text += "\n\nPeak memory of one forward (MB): " + ", ".join(
             f"{r['label']} {r['peak_mem_mb']:.0f}" for r in rows if r.get("peak_mem_mb"))

@@ -67,3 +67,16 @@ def test_bench_rows_and_table():
     timings = time_configs(model, configs[:2], torch.randn(1, 3, 56, 56), repeats=3)
     assert [len(t.seconds) for t in timings.values()] == [3, 3]
     assert "forward" not in model.blocks[0].__dict__
+
+
+def test_paper_salad_row_exactly(vitb):
+    """Table III's SALAD row: backbone (no merge step) + SALAD's head on the kept tokens gives the
+    paper's -15.19 / -25.71 / -35.07 % for PAGTM on ViT-B/14 at 322x322."""
+    rows = bench(vitb, [Config("none", 0.0)] + [Config("pagtm", r) for r in (0.3, 0.5, 0.7)],
+                 torch.randn(1, 3, 322, 322), measure_time=False, salad_head=True)
+    # per patch token: score and cluster MLPs; the CLS MLP; the aggregation (128 x n) @ (n x 64)
+    head = 529 * (768 * 512 + 512 * 128 + 768 * 512 + 512 * 64) + (768 * 512 + 512 * 256) + 128 * 529 * 64
+    assert rows[0]["salad_head_gmacs"] == pytest.approx(head / 1e9, rel=1e-6)
+    got = [round(r["paper_gmacs_salad_change_pct"], 2) for r in rows[1:]]
+    assert got == pytest.approx([-15.19, -25.71, -35.07], abs=0.015), got
+    assert all(r["merge_gmacs"] > 0 for r in rows[1:]) and rows[0]["merge_gmacs"] == 0

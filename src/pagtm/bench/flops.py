@@ -50,11 +50,28 @@ class FlopReport:
         """Full GFLOPs per image."""
         return self.total / self.batch / 1e9
 
-    def paper_gmacs(self) -> float:
-        """GMACs per image of linear layers, patch embedding and merging, without the attention
-        matmuls: the convention that reproduces the paper's 45.82 for ViT-B/14 at 322x322
-        (fvcore-style counting, which skips fused attention kernels; see docs/efficiency.md)."""
-        return (self.linear + self.patch_embed + self.merge) / 2 / self.batch / 1e9
+    def paper_gmacs(self, include_merge: bool = True) -> float:
+        """GMACs per image of linear layers, patch embedding and (by default) merging, without
+        the attention matmuls: fvcore-style counting, which skips fused attention kernels (see
+        docs/efficiency.md). The paper's rows count no merge step: ``include_merge=False``."""
+        merge = self.merge if include_merge else 0
+        return (self.linear + self.patch_embed + merge) / 2 / self.batch / 1e9
+
+    def merge_gmacs(self) -> float:
+        """GMACs per image of the merging step alone (its similarity matrices)."""
+        return self.merge / 2 / self.batch / 1e9
+
+
+@torch.no_grad()
+def salad_head_gmacs(num_tokens: int, channels: int = 768) -> float:
+    """GMACs of SALAD's head (1x1-conv score and cluster MLPs on every patch token, MLP on the
+    CLS token) for ``num_tokens`` patch tokens: what the paper's SALAD row adds to the backbone."""
+    from ..vpr.aggregators import SALAD
+
+    head = SALAD(num_channels=channels).eval()
+    with FlopCounterMode(display=False) as counter:
+        head.aggregate(torch.zeros(1, num_tokens, channels), torch.zeros(1, channels))
+    return counter.get_total_flops() / 2 / 1e9
 
 
 def _op_name(op) -> str:

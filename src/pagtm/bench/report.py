@@ -8,7 +8,7 @@ import statistics
 import torch
 
 from .. import merging
-from .flops import count_flops
+from .flops import count_flops, salad_head_gmacs
 from .throughput import Config, peak_memory, time_configs
 
 
@@ -28,7 +28,7 @@ def tokens_per_layer(model: torch.nn.Module, cfg: Config, images: torch.Tensor) 
 
 def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
           measure_time: bool = True, autocast_dtype: torch.dtype | None = None,
-          runners: dict | None = None) -> list[dict]:
+          runners: dict | None = None, salad_head: bool = False) -> list[dict]:
     """One row per config with FLOPs (full and paper convention), tokens, latency, throughput."""
     rows = []
     for cfg in configs:
@@ -39,8 +39,12 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
             "method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options,
             "gflops": f.gflops(), "paper_gmacs": f.paper_gmacs(),
             "attention_gflops": f.attention / 1e9, "merge_gflops": f.merge / 1e9,
+            "merge_gmacs": f.merge_gmacs(), "paper_gmacs_backbone": f.paper_gmacs(include_merge=False),
             "tokens_per_layer": tokens_per_layer(model, cfg, images),
         })
+        if salad_head:  # the paper's SALAD row: backbone without the merge step + head on the kept tokens
+            head = salad_head_gmacs(rows[-1]["tokens_per_layer"][-1], _width(model))
+            rows[-1].update({"salad_head_gmacs": head, "paper_gmacs_salad": rows[-1]["paper_gmacs_backbone"] + head})
     if measure_time:
         cold: dict[str, float] = {}
         timings = time_configs(model, configs, images, repeats=repeats, autocast_dtype=autocast_dtype,
@@ -59,6 +63,8 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
         for row in rows:
             row["gflops_change_pct"] = 100 * (row["gflops"] / base["gflops"] - 1)
             row["paper_gmacs_change_pct"] = 100 * (row["paper_gmacs"] / base["paper_gmacs"] - 1)
+            if "paper_gmacs_salad" in row:
+                row["paper_gmacs_salad_change_pct"] = 100 * (row["paper_gmacs_salad"] / base["paper_gmacs_salad"] - 1)
             ideal = base["gflops"] / row["gflops"] - 1
             row["ideal_gain_pct"] = 100 * ideal
             if "images_per_s" in row:
@@ -80,6 +86,13 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
                 # throughput relative to ToMe at the same r (1.0 = as fast as ToMe)
                 row["vs_tome_paired"] = statistics.median(c / t for c, t in zip(ref["latencies_ms"], row["latencies_ms"]))
     return rows
+
+
+def _width(model: torch.nn.Module) -> int:
+    """Channel width C of the ViT in ``model``."""
+    from ..merging import find_vit
+
+    return int(find_vit(model).cls_token.shape[-1])
 
 
 def _pct(v: float | None) -> str:
