@@ -235,6 +235,7 @@ def common_options(f):
         click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images"),
         click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False),
                      help="output folder"),
+        click.option("--reverse", is_flag=True, help="swap database and queries (GardensPoint: day_left -> day_right)"),
         click.option("--no-cache", is_flag=True, help="recompute descriptors instead of reading the cache"),
         click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads"),
         click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16", "fp16"]),
@@ -246,7 +247,7 @@ def common_options(f):
 
 
 def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
-               no_cache, threads, dtype, out, methods, rs, options):
+               reverse, no_cache, threads, dtype, out, methods, rs, options):
     """Check everything that can be checked, then build the Evaluator (hashes the images)."""
     import torch
 
@@ -267,7 +268,8 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
         _check_writable(cache_dir(), "cache folder ($PAGTM_CACHE)")
     if threads:
         torch.set_num_threads(threads)
-    dataset = open_dataset(resolve(data)).subset(limit)
+    dataset = open_dataset(resolve(data))
+    dataset = (dataset.reversed() if reverse else dataset).subset(limit)
     model = models.load(model_name, weights)
     setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),

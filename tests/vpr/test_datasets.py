@@ -84,3 +84,15 @@ def test_unreadable_image_is_named(tmp_path):
     (folder / "1.jpg").write_bytes(b"not a jpeg")
     with pytest.raises(ValueError, match=r"cannot read image .*1\.jpg"):
         list(load_batches(D.list_images(folder), 28, 2))
+
+
+def test_reversed_transposes_positives(tmp_path):
+    from pagtm.vpr.datasets import VPRDataset
+
+    ds = VPRDataset("gp:day_right->day_left", [tmp_path / f"d{i}" for i in range(3)],
+                    [tmp_path / f"q{i}" for i in range(2)], [np.array([0, 1]), np.array([2])])
+    back = ds.reversed()
+    assert back.name == "gp:day_left->day_right"
+    assert back.database == ds.queries and back.queries == ds.database
+    assert [p.tolist() for p in back.positives] == [[0], [0], [1]]
+    assert [p.tolist() for p in back.reversed().positives] == [[0, 1], [2]]

@@ -33,6 +33,23 @@ class VPRDataset:
         if len(self.positives) != len(self.queries):
             raise ValueError(f"{self.name}: {len(self.positives)} positive lists for {len(self.queries)} queries")
 
+    def reversed(self) -> "VPRDataset":
+        """The other direction: queries become the database and vice versa (positives transposed),
+        e.g. GardensPoint day_left -> day_right next to day_right -> day_left."""
+        back: list[list[int]] = [[] for _ in self.database]
+        for q, pos in enumerate(self.positives):
+            for j in pos:
+                back[int(j)].append(q)
+        name = self.name
+        if "->" in name:  # "set:query->db" reads the other way round
+            head, _, pair = name.rpartition(":")
+            qs, _, db = pair.partition("->")
+            name = f"{head}:{db}->{qs}" if head else f"{db}->{qs}"
+        else:
+            name = f"{name} (reversed)"
+        return VPRDataset(name, list(self.queries), list(self.database),
+                          [np.array(sorted(b), dtype=np.int64) for b in back], {**self.info, "reversed": True})
+
     def subset(self, limit: int | None) -> "VPRDataset":
         """The first ``limit`` queries and database images (quick checks); None keeps all."""
         if not limit:
