@@ -1,7 +1,8 @@
 """Assemble docs/results.md from the Markdown and JSON that `pagtm table` / `pagtm ablate` wrote,
 with the command that made each table above it. Commentary lives in docs/results_notes.md.
 
-    python benchmarks/results_page.py runs/gardens_r0307 runs/gardens_r05 runs/gardens_ablation --out docs/results.md
+    python benchmarks/results_page.py runs/t1_published runs/t1_on runs/t1_off runs/t2_readings \
+        runs/t1_published_rev runs/t1_on_rev runs/t1_off_rev runs/t2_readings_rev runs/gardens_sweep --out docs/results.md
 """
 
 from __future__ import annotations
@@ -20,8 +21,10 @@ def main() -> None:
     ap.add_argument("--out", default="docs/results.md")
     args = ap.parse_args()
     parts = ["# Results\n", "Every table below was written by the command above it (numbers copied by "
-             "`benchmarks/results_page.py`, never by hand). Recall@N in %, database day_left, queries "
-             "day_right, positives within +-2 frames, 322x322, embedded DINOv2 ViT-S/14 (no VPR training).\n"]
+             "`benchmarks/results_page.py`, never by hand). GardensPoint Walking, Recall@N in %, positives "
+             "within +-2 frames, 322x322, embedded DINOv2 ViT-S/14 (no VPR training). `--data gardens-point` is "
+             "day_right -> day_left (queries -> database), `--reverse` the other direction. What the tables say "
+             "is at the end.\n"]
     for run in args.runs:
         run = Path(run)
         for stem in ("table", "ablation", "eval"):
