@@ -1,8 +1,4 @@
-import json
-
 import numpy as np
-import pytest
-import torch
 from PIL import Image
 
 from pagtm.viz import group_colors, merge_map_rgb, plot_curves, show

@@ -2,10 +2,8 @@
 
 import json
 
-import pytest
 from click.testing import CliRunner
 
-import pagtm
 from pagtm.cli import main
 from pagtm.vpr import Evaluator, Setup, gardens_point, markdown, table
 
@@ -55,7 +53,7 @@ def test_table_reports_intervals_paired_tests_and_fidelity(gardens, vits14, tmp_
     ds = gardens_point(gardens).subset(8)
     ev = Evaluator(vits14, ds, Setup(aggregators=["cls", "mean"], batch_size=8, cache_dir=None))
     results = table(ev, ["none", "tome", "pagtm"], [0.0, 0.5])
-    base, tome0 = results[0], results[1]
+    tome0 = results[1]
     assert tome0.r == 0.0 and all(v < 1e-9 for v in tome0.drift.values())  # r = 0: nothing changes
     assert tome0.top1_agreement == {"cls": 1.0, "mean": 1.0}
     pag = results[-1]

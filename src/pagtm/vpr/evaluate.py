@@ -258,7 +258,7 @@ def paired_tests(results: list[Result], aggregators: list[str], n: int = 1) -> l
 
 def evidence_markdown(results: list[Result], aggregators: list[str], tests: list[dict], n: int = 1) -> str:
     """R@n with its 95% interval, drift and top-1 agreement per row, and the paired tests."""
-    lines = [f"| Method | r | " + " | ".join(f"{a.upper()} R@{n} [95% CI]" for a in aggregators)
+    lines = ["| Method | r | " + " | ".join(f"{a.upper()} R@{n} [95% CI]" for a in aggregators)
              + " | " + " | ".join(f"{a.upper()} drift / top-1 agr." for a in aggregators) + " |",
              "|---|---|" + "---|" * (2 * len(aggregators))]
     for x in results:
