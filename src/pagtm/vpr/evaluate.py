@@ -80,7 +80,7 @@ class Result:
     @property
     def merges_nothing(self) -> bool:
         """A reduction row whose schedule removed no token (r too small for the input size)."""
-        return self.method != "none" and self.tokens_removed == 0
+        return self.method != "none" and self.tokens_removed == 0 and self.r > 0
 
     def row(self) -> dict:
         out = {"label": self.label or self.method, "method": self.method, "r": self.r, "options": self.options,
@@ -164,7 +164,7 @@ class Evaluator:
             return self._baseline, 0
         cfg, plan = self.plan(method, r, **options)
         removed = sum(plan)
-        if cfg is not None and removed == 0:
+        if cfg is not None and removed == 0 and (cfg.r is None or cfg.r > 0):
             warnings.warn(
                 f"{label or method} r={r:g}: at {self.setup.image_size}x{self.setup.image_size} the ViT has "
                 f"{self.num_patches} patch tokens and {self.depth} blocks, so the schedule removes 0 tokens per "
