@@ -236,6 +236,8 @@ def common_options(f):
         click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False),
                      help="output folder"),
         click.option("--reverse", is_flag=True, help="swap database and queries (GardensPoint: day_left -> day_right)"),
+        click.option("--both-directions", is_flag=True,
+                     help="run both directions and pool their queries (twice the queries for every interval and test)"),
         click.option("--no-cache", is_flag=True, help="recompute descriptors instead of reading the cache"),
         click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads"),
         click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16", "fp16"]),
@@ -247,7 +249,7 @@ def common_options(f):
 
 
 def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
-               reverse, no_cache, threads, dtype, out, methods, rs, options):
+               reverse, both_directions, no_cache, threads, dtype, out, methods, rs, options):
     """Check everything that can be checked, then build the Evaluator (hashes the images)."""
     import torch
 
@@ -258,6 +260,8 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     from .vpr.evaluate import model_id
 
     _check_model(model_name)
+    if reverse and both_directions:
+        raise click.BadParameter("--reverse and --both-directions exclude each other", param_hint="--both-directions")
     if dtype == "fp16":
         raise click.BadParameter("float16 autocast is for GPUs and pagtm eval runs on the CPU; use --dtype bf16",
                                  param_hint="--dtype")
@@ -275,8 +279,22 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
                   cache_dir=None if no_cache else cache_dir(), dtype=dtype)
     click.echo(f"{dataset.name}: {len(dataset.queries)} queries, {len(dataset.database)} database images; "
-               f"{model_name} at {image_size}x{image_size}, {dtype}", err=True)
-    return Evaluator(model, dataset, setup)
+               f"{model_name} at {image_size}x{image_size}, {dtype}"
+               + (", and the reverse direction (pooled)" if both_directions else ""), err=True)
+    ev = Evaluator(model, dataset, setup)
+    return [ev, Evaluator(model, dataset.reversed(), setup)] if both_directions else [ev]
+
+
+def _run_all(evs, fn):
+    """fn(evaluator) -> results, once per direction, pooled when there are two."""
+    from .vpr.evaluate import pool
+
+    runs = [fn(ev) for ev in evs]
+    return runs[0] if len(runs) == 1 else pool(runs[0], runs[1])
+
+
+def _name(evs) -> str:
+    return evs[0].dataset.name if len(evs) == 1 else f"{evs[0].dataset.name} and reversed (queries pooled)"
 
 
 def _write(out: Path, stem: str, results, meta: dict, markdown_text: str) -> None:
@@ -293,10 +311,12 @@ def _write(out: Path, stem: str, results, meta: dict, markdown_text: str) -> Non
     click.echo(f"wrote {out / stem}.md, .csv, .json", err=True)
 
 
-def _meta(ev, command: str, kind: str) -> dict:
-    return {"kind": kind, "command": command, "dataset": ev.dataset.name, "queries": len(ev.dataset.queries),
-            "database": len(ev.dataset.database), "model": ev.setup.model_id, "image_size": ev.setup.image_size,
-            "aggregators": ev.setup.aggregators, "dtype": ev.setup.dtype}
+def _meta(evs, command: str, kind: str) -> dict:
+    ev = evs[0]
+    return {"kind": kind, "command": command, "dataset": _name(evs),
+            "queries": sum(len(e.dataset.queries) for e in evs), "database": len(ev.dataset.database),
+            "model": ev.setup.model_id, "image_size": ev.setup.image_size,
+            "aggregators": ev.setup.aggregators, "dtype": ev.setup.dtype, "directions": len(evs)}
 
 
 def _command_line() -> str:
@@ -332,11 +352,12 @@ def eval_cmd(method, r, opts, **kw):
     """Recall@N of one configuration."""
     from .vpr.evaluate import markdown
 
-    ev = _evaluator(**kw, methods=[method], rs=[r], options=opts)
-    res = ev.run(method, r, **opts)
+    evs = _evaluator(**kw, methods=[method], rs=[r], options=opts)
+    ev = evs[0]
+    res = _run_all(evs, lambda e: [e.run(method, r, **opts)])[0]
     text = markdown([res], ev.setup.aggregators, ns=(1, 5, 10, 20))
     click.echo(text)
-    _write(Path(kw["out"]), "eval", [res], _meta(ev, _command_line(), "eval"), text)
+    _write(Path(kw["out"]), "eval", [res], _meta(evs, _command_line(), "eval"), text)
 
 
 @main.command("table")
@@ -352,19 +373,20 @@ def table_cmd(methods, rs, attention_rule, **kw):
     from .vpr.evaluate import ATTENTION_RULES, evidence_markdown, markdown, paired_tests, table
 
     rule = ATTENTION_RULES[attention_rule]
-    ev = _evaluator(**kw, methods=methods, rs=rs, options=rule)
-    results = table(ev, methods, rs, rule)
+    evs = _evaluator(**kw, methods=methods, rs=rs, options=rule)
+    ev = evs[0]
+    results = _run_all(evs, lambda e: table(e, methods, rs, rule))
     tests = paired_tests(results, ev.setup.aggregators)
     parts = []
     base = [x for x in results if x.method == "none"]
     for r in rs:
         group = base + [x for x in results if x.method != "none" and x.r == r]
-        parts.append(f"Recall@1 / Recall@5 (%), r = {r:g}, {ev.dataset.name}, attention rule: {attention_rule}\n\n"
+        parts.append(f"Recall@1 / Recall@5 (%), r = {r:g}, {_name(evs)}, attention rule: {attention_rule}\n\n"
                      + markdown(group, ev.setup.aggregators))
     text = "\n\n".join(parts) + "\n\n" + NOTE + "\n\nEvidence\n\n" + evidence_markdown(results, ev.setup.aggregators, tests)
     text += "\n\n" + EVIDENCE_NOTE
     click.echo(text)
-    _write(Path(kw["out"]), "table", results, {**_meta(ev, _command_line(), "table"), "attention_rule": attention_rule,
+    _write(Path(kw["out"]), "table", results, {**_meta(evs, _command_line(), "table"), "attention_rule": attention_rule,
                                                "paired_tests": tests}, text)
 
 
@@ -377,14 +399,15 @@ def ablate_cmd(r, readings, **kw):
     """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection."""
     from .vpr.evaluate import ablation, evidence_markdown, markdown, paired_tests
 
-    ev = _evaluator(**kw, methods=["pagtm"], rs=[r], options={})
-    results = [ev.run("none", 0.0, label="baseline")] + ablation(ev, r, readings)
+    evs = _evaluator(**kw, methods=["pagtm"], rs=[r], options={})
+    ev = evs[0]
+    results = _run_all(evs, lambda e: [e.run("none", 0.0, label="baseline")] + ablation(e, r, readings))
     tests = paired_tests(results, ev.setup.aggregators)
-    text = (f"PAGTM ablation, r = {r:g}, {ev.dataset.name}\n\n" + markdown(results, ev.setup.aggregators) + "\n\n"
+    text = (f"PAGTM ablation, r = {r:g}, {_name(evs)}\n\n" + markdown(results, ev.setup.aggregators) + "\n\n"
             + NOTE + "\n\nEvidence\n\n" + evidence_markdown(results, ev.setup.aggregators, tests) + "\n\n"
             + EVIDENCE_NOTE)
     click.echo(text)
-    _write(Path(kw["out"]), "ablation", results, {**_meta(ev, _command_line(), "ablation"), "paired_tests": tests},
+    _write(Path(kw["out"]), "ablation", results, {**_meta(evs, _command_line(), "ablation"), "paired_tests": tests},
            text)
 
 

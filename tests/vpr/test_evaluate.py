@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from click.testing import CliRunner
 
 from pagtm.cli import main
@@ -69,3 +71,17 @@ def test_table_reports_intervals_paired_tests_and_fidelity(gardens, vits14, tmp_
     assert same and all(t["p"] == 1.0 for t in same)  # identical hits: no evidence of a difference
     assert all(0 <= t["p"] <= 1 for t in tests)
     assert "Paired exact McNemar tests on R@1" in evidence_markdown(results, ["cls", "mean"], tests)
+
+
+def test_both_directions_pool_their_queries(gardens, tmp_path, monkeypatch):
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["table", "--data", str(gardens), "--limit", "6", "--size", "112", "--agg", "cls",
+                                    "--methods", "none,tome", "--both-directions", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads((out / "table.json").read_text())
+    assert data["queries"] == 12 and data["directions"] == 2 and "queries pooled" in data["dataset"]
+    for row in data["rows"]:
+        assert row["cls_R@1"] * 12 / 100 == pytest.approx(round(row["cls_R@1"] * 12 / 100), abs=0.01)  # k of 12
+    bad = CliRunner().invoke(main, ["table", "--data", str(gardens), "--reverse", "--both-directions"])
+    assert bad.exit_code == 2 and "exclude each other" in bad.output

@@ -237,6 +237,28 @@ def table(evaluator: Evaluator, methods: list[str], rs: list[float], options: di
     return results
 
 
+def pool(a: list[Result], b: list[Result]) -> list[Result]:
+    """Two runs of the same configurations on disjoint query sets (e.g. both GardensPoint
+    directions) as one: per-query hits concatenated, so Recall, its interval and the paired
+    tests count every query once; drift averaged (the same images, described twice)."""
+    out = []
+    for x, y in zip(a, b, strict=True):
+        if (x.method, x.r, x.label) != (y.method, y.r, y.label):
+            raise ValueError(f"cannot pool {x.label or x.method} with {y.label or y.method}")
+        res = Result(x.method, x.r, x.options, {}, x.seconds + y.seconds, x.label, x.tokens_removed, x.num_patches)
+        nx, ny = len(next(iter(x.top1.values()))), len(next(iter(y.top1.values())))
+        for agg in x.recalls:
+            res.hits[agg] = {n: np.concatenate([x.hits[agg][n], y.hits[agg][n]]) for n in x.hits[agg]}
+            res.recalls[agg] = {n: 100.0 * float(h.mean()) for n, h in res.hits[agg].items()}
+            res.ci95[agg] = {n: bootstrap_ci(h) for n, h in res.hits[agg].items()}
+            res.top1[agg] = np.concatenate([x.top1[agg], y.top1[agg]])
+            if agg in x.drift:
+                res.drift[agg] = (x.drift[agg] + y.drift[agg]) / 2
+                res.top1_agreement[agg] = (nx * x.top1_agreement[agg] + ny * y.top1_agreement[agg]) / (nx + ny)
+        out.append(res)
+    return out
+
+
 def paired_tests(results: list[Result], aggregators: list[str], n: int = 1) -> list[dict]:
     """Exact McNemar tests on Recall@n hits: every pair of reduction rows at the same r, and
     each of them against the baseline. ``significant`` is p < 0.05 (no multiple-test correction:
@@ -315,4 +337,4 @@ def model_id(name: str, weights: str | None) -> str:
 
 
 __all__ = ["ABLATION", "ATTENTION_RULES", "READINGS", "Evaluator", "NothingMergedWarning", "Result", "Setup", "ablation", "evidence_markdown",
-           "markdown", "model_id", "paired_tests", "table"]
+           "markdown", "model_id", "paired_tests", "pool", "table"]
