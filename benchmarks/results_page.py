@@ -1,7 +1,8 @@
 """Assemble docs/results.md from the Markdown and JSON that `pagtm table` / `pagtm ablate` wrote,
 with the command that made each table above it. Commentary lives in docs/results_notes.md.
 
-    python benchmarks/results_page.py runs/t1_published runs/t1_on runs/t1_off runs/t2_readings \
+    python benchmarks/results_page.py runs/t1_published_both runs/t1_on_both runs/t1_off_both runs/t2_readings_both \
+        runs/t1_published runs/t1_on runs/t1_off runs/t2_readings \
         runs/t1_published_rev runs/t1_on_rev runs/t1_off_rev runs/t2_readings_rev runs/gardens_sweep --out docs/results.md
 """
 
