@@ -19,7 +19,13 @@ import click
 
 DEFAULT_AGGS = "cls,gem,vlad"
 PATCH = 14
-REDUCTION_METHODS = ("tome", "tofu", "pagtm")
+def _registered() -> tuple[str, ...]:
+    from .merging import METHODS
+
+    return METHODS
+
+
+REDUCTION_METHODS = _registered()
 
 
 # -- values ----------------------------------------------------------------------------------------

@@ -212,7 +212,7 @@ def test_proportional_attention_sdpa_equals_explicit():
 
 
 def test_bad_arguments(ours):
-    with pytest.raises(ValueError, match="unknown method 'tomee'; choose one of: pagtm, tome, tofu"):
+    with pytest.raises(ValueError, match="unknown method 'tomee'; choose one of: tome, tofu, pagtm"):
         pagtm.apply(ours, "tomee", r=0.5)
     for r in (1.0, -0.1, 1.5):
         with pytest.raises(ValueError, match=r"r must be a fraction in \[0, 1\)"):
@@ -307,3 +307,27 @@ def test_open_readings_as_options(ours):
     assert every[0, 0, 0].item() == pytest.approx(1 - (0.15 - 0.1) / (0.9 - 0.1))
     with pytest.raises(ValueError, match="importance_range must be"):
         pagtm.MergeConfig(importance_range="some")
+
+
+def test_a_new_method_is_one_registered_class(ours):
+    """The registry is the one place a method lives: a subclass with @register is usable by
+    pagtm.apply with its own defaults and options, and nothing else has to change."""
+    from pagtm.merging import registry
+    from pagtm.merging.base import ReductionMethod
+
+    @registry.register
+    class Keep(ReductionMethod):  # ToMe's matching under another name, proportional attention off
+        name = "test-keep"
+        defaults = {"size_weighted": True, "prop_attn": False}
+
+    try:
+        assert "test-keep" in registry.names()
+        cfg = pagtm.MergeConfig.from_options("test-keep", 0.5)
+        assert cfg.prop_attn is False and cfg.size_weighted is True
+        with pytest.raises(TypeError, match=r"test-keep does not read option\(s\) lambda_pos \(a pagtm option\)"):
+            pagtm.MergeConfig.from_options("test-keep", 0.5, lambda_pos=0.1)
+        with torch.no_grad(), pagtm.patched(ours, "test-keep", 0.5):
+            ours.forward_features(images(seed=2, size=112))
+            assert pagtm.last_state(ours).tokens_per_layer[-1] == 64 - 24
+    finally:
+        registry._REGISTRY.pop("test-keep")

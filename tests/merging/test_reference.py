@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pagtm.merging import MergeConfig
-from pagtm.merging.patch import METHOD_CLASSES
+from pagtm.merging.registry import method_class
 from pagtm.merging.state import TokenState
 from pagtm.models.attention import AttentionExtras
 
@@ -106,7 +106,7 @@ def test_reduce_matches_loop_reference(method, options, layer, seed, r, m):
     x, extras, state = _case(seed, merged_layers=layer)
     k = int((1 - r) * int(0.2 * 36))
     want = _reference(cfg, layer, m, k, x, extras, state, depth)
-    got = METHOD_CLASSES[method](cfg, depth).reduce(x.clone(), extras, state, layer, m, k)
+    got = method_class(method)(cfg, depth).reduce(x.clone(), extras, state, layer, m, k)
     assert got.shape == (2, P + 36 - m, 8)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
@@ -115,7 +115,7 @@ def test_state_updates_match_the_merge():
     cfg = MergeConfig(method="pagtm", r=0.5, record=True)
     x, extras, state = _case(3, merged_layers=4)
     size_before, pos_before = state.size.clone(), state.pos.clone()
-    METHOD_CLASSES["pagtm"](cfg, 12).reduce(x, extras, state, 4, 6, 3)
+    method_class("pagtm")(cfg, 12).reduce(x, extras, state, 4, 6, 3)
     rec = state.history[-1]
     for b in range(2):
         src, dst = rec["src"][b].tolist(), rec["dst"][b].tolist()

@@ -7,10 +7,13 @@ from contextlib import contextmanager
 
 from torch import nn
 
-from .config import METHODS, MergeConfig
+from . import registry
+from .config import MergeConfig
 from .patch import apply_config, context, find_vit, last_state, remove
 from .schedule import check_feasible, protected_count, removals_per_layer
 from .state import TokenState, unmerge, unmerge_to_grid
+
+METHODS = registry.names()  # "tome", "tofu", "pagtm"; a new method registers itself (registry.py)
 
 __all__ = [
     "METHODS",

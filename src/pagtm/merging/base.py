@@ -19,9 +19,17 @@ def cosine_scores(keys: Tensor, src: Tensor, dst: Tensor) -> Tensor:
 
 
 class ReductionMethod:
-    """One method on the shared schedule. Subclasses define scores, protection and merge maths."""
+    """One method on the shared schedule. Subclasses define scores, protection and merge maths,
+    and own their name, published defaults and options (``@register`` adds them to pagtm.apply)."""
 
     name = "base"
+    defaults: dict = {}  # shared options whose default is this method's own (size_weighted, prop_attn)
+    options: frozenset = frozenset()  # MergeConfig fields only this method reads
+
+    @classmethod
+    def protects(cls, cfg: MergeConfig, layer: int) -> bool:
+        """Whether block ``layer`` (0-based) keeps some tokens out of the matching."""
+        return False
 
     def __init__(self, cfg: MergeConfig, depth: int):
         self.cfg = cfg

@@ -6,29 +6,10 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
-METHODS = ("pagtm", "tome", "tofu")
-
-# Defaults that differ by method: each paper's own choice.
-_METHOD_DEFAULTS = {
-    # ToMe (Bolya et al. 2023): size-weighted average and proportional attention.
-    "tome": {"size_weighted": True, "prop_attn": True},
-    # ToFu (Kim et al. 2024) builds on ToMe's matching, sizes and proportional attention.
-    "tofu": {"size_weighted": True, "prop_attn": True},
-    # PAGTM, Eq. 6: plain average of the pair, no proportional attention mentioned.
-    "pagtm": {"size_weighted": False, "prop_attn": False},
-}
-
-
-# Options every method reads (the shared schedule and merge bookkeeping), and those that only one
-# method reads: passing another method's option is refused instead of silently ignored.
+# Options every method reads (the shared schedule and merge bookkeeping). Each method's own
+# options and defaults live on its class (``options``, ``defaults``; see registry.py): passing
+# another method's option is refused instead of silently ignored.
 SHARED_OPTIONS = frozenset({"tokens_per_layer", "size_weighted", "prop_attn", "record"})
-METHOD_OPTIONS = {
-    "tome": frozenset(),
-    "tofu": frozenset({"prune_layers"}),
-    "pagtm": frozenset({"lambda_feat", "lambda_pos", "lambda_att", "use_feat", "use_pos", "use_att_penalty",
-                        "use_protection", "attention_from_layer", "k_max_ratio", "importance", "eps",
-                        "importance_range", "k_max_from"}),
-}
 
 
 @dataclass
@@ -43,7 +24,7 @@ class MergeConfig:
     method: str = "pagtm"
     r: float | None = 0.5
     tokens_per_layer: int | Sequence[int] | None = None
-    size_weighted: bool | None = None  # None: the method's default (see _METHOD_DEFAULTS)
+    size_weighted: bool | None = None  # None: the method's default (its class's ``defaults``)
     prop_attn: bool | None = None
     # PAGTM (paper III-B..F); defaults are the paper's.
     lambda_feat: float = 0.6
@@ -92,8 +73,9 @@ class MergeConfig:
 
     def __post_init__(self) -> None:
         self._check_types()
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; choose one of: {', '.join(METHODS)}")
+        from .registry import method_class
+
+        method = method_class(self.method)  # raises for an unknown name
         if self.tokens_per_layer is not None:
             self.r = None
             per = [self.tokens_per_layer] if isinstance(self.tokens_per_layer, int) else list(self.tokens_per_layer)
@@ -102,7 +84,7 @@ class MergeConfig:
         elif (self.r is None or isinstance(self.r, bool) or not isinstance(self.r, (int, float))
               or math.isnan(self.r) or not 0 <= self.r < 1):
             raise ValueError(f"r must be a fraction in [0, 1) (0.5 removes half the patch tokens), got {self.r!r}")
-        for key, value in _METHOD_DEFAULTS[self.method].items():
+        for key, value in method.defaults.items():
             if getattr(self, key) is None:
                 setattr(self, key, value)
         if self.importance_range not in ("all", "candidates"):
@@ -126,11 +108,14 @@ class MergeConfig:
         bad = sorted(set(options) - names)
         if bad:
             raise TypeError(f"unknown option(s) {', '.join(bad)} for pagtm.apply; valid: {', '.join(sorted(names))}")
-        if method in METHOD_OPTIONS:
-            own = SHARED_OPTIONS | METHOD_OPTIONS[method]
+        from .registry import method_class, names
+
+        if method in names():
+            own = SHARED_OPTIONS | method_class(method).options
             foreign = sorted(set(options) - own)
             if foreign:
-                owners = {k: next(m for m, opts in METHOD_OPTIONS.items() if k in opts) for k in foreign}
+                owners = {k: next((m for m in names() if k in method_class(m).options), "another method")
+                          for k in foreign}
                 raise TypeError(
                     f"{method} does not read option(s) " + ", ".join(f"{k} (a {owners[k]} option)" for k in foreign)
                     + f"; {method} takes: {', '.join(sorted(own))}"

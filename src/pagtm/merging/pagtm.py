@@ -7,6 +7,7 @@ import torch
 from torch import Tensor
 
 from .base import ReductionMethod, cosine_scores
+from .registry import register
 from .state import TokenState
 
 
@@ -43,8 +44,18 @@ def attention_penalty(importance: Tensor, src: Tensor, dst: Tensor, eps: float, 
     return 1 - (pair - i_min) / (i_max - i_min + eps)
 
 
+@register
 class PAGTM(ReductionMethod):
     name = "pagtm"
+    defaults = {"size_weighted": False, "prop_attn": False}  # Eq. 6: plain average; no proportional attention
+    options = frozenset({"lambda_feat", "lambda_pos", "lambda_att", "use_feat", "use_pos", "use_att_penalty",
+                         "use_protection", "attention_from_layer", "k_max_ratio", "importance", "eps",
+                         "importance_range", "k_max_from"})
+
+    @classmethod
+    def protects(cls, cfg, layer: int) -> bool:
+        """Attention-based protection from ``attention_from_layer`` on (paper III-C)."""
+        return cfg.use_protection and layer + 1 >= cfg.attention_from_layer
 
     def _attention_active(self, layer: int) -> bool:
         return layer + 1 >= self.cfg.attention_from_layer

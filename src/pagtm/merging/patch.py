@@ -15,13 +15,10 @@ from torch import Tensor, nn
 from ..models.attention import attend
 from .base import ReductionMethod
 from .config import MergeConfig
-from .pagtm import PAGTM
+from .registry import method_class
 from .schedule import check_feasible, protected_per_layer
 from .state import TokenState
-from .tofu import ToFu
-from .tome import ToMe
 
-METHOD_CLASSES: dict[str, type[ReductionMethod]] = {"tome": ToMe, "tofu": ToFu, "pagtm": PAGTM}
 
 
 def _is_block(m: nn.Module) -> bool:
@@ -57,7 +54,7 @@ class MergeContext:
     def __init__(self, cfg: MergeConfig, vit: nn.Module, depth: int):
         self.cfg = cfg
         self.depth = depth
-        self.method = METHOD_CLASSES[cfg.method](cfg, depth)
+        self.method: ReductionMethod = method_class(cfg.method)(cfg, depth)
         self.num_prefix = getattr(vit, "num_prefix_tokens", 1 + int(getattr(vit, "num_register_tokens", 0) or 0))
         self.patch_size = patch_size_of(vit)
         self.grid: tuple[int, int] | None = None

@@ -49,7 +49,9 @@ def protected_per_layer(cfg: MergeConfig, num_patches: int, depth: int) -> list[
 
 def protects(cfg: MergeConfig, layer: int) -> bool:
     """Whether block ``layer`` (0-based) protects tokens."""
-    return cfg.method == "pagtm" and cfg.use_protection and layer + 1 >= cfg.attention_from_layer
+    from .registry import method_class
+
+    return method_class(cfg.method).protects(cfg, layer)
 
 
 def _first_violation(cfg: MergeConfig, num_patches: int, depth: int):

@@ -3,10 +3,14 @@ later blocks merge them with MLERP (norm-preserving average)."""
 
 from .base import ReductionMethod
 from .matching import MergeFn, mlerp, prune
+from .registry import register
 
 
+@register
 class ToFu(ReductionMethod):
     name = "tofu"
+    defaults = {"size_weighted": True, "prop_attn": True}  # built on ToMe's matching, sizes, prop. attention
+    options = frozenset({"prune_layers"})
 
     @property
     def prune_layers(self) -> int:

@@ -2,7 +2,10 @@
 size-weighted average merge, proportional attention. The base class is exactly this."""
 
 from .base import ReductionMethod
+from .registry import register
 
 
+@register
 class ToMe(ReductionMethod):
     name = "tome"
+    defaults = {"size_weighted": True, "prop_attn": True}  # ToMe's size-weighted average, proportional attention
