@@ -8,7 +8,6 @@ from torch import Tensor
 from ..models.attention import AttentionExtras
 from .config import MergeConfig
 from .matching import MergeFn, batched_take, make_merge, select_pairs, split_candidates, weighted_mean
-from .schedule import protects
 from .state import TokenState
 
 
@@ -76,7 +75,7 @@ class ReductionMethod:
         keys = extras.keys[:, P:]
         importance = self.importance(extras, P) if self.needs_importance(layer) else None
         protected = None
-        if protects(self.cfg, layer) and k > 0:
+        if self.protects(self.cfg, layer) and k > 0:
             top = importance.topk(k, dim=1).indices
             protected = torch.zeros(B, n, dtype=torch.bool, device=x.device).scatter(1, top, True)
         src_idx, dst_idx = split_candidates(n, B, x.device, protected, k if protected is not None else 0)

@@ -31,6 +31,9 @@ def names() -> tuple[str, ...]:
 
 def method_class(name: str) -> type:
     """The class of a registered method, or a ValueError listing the known ones."""
+    cls = _REGISTRY.get(name)  # the common case stays a dict lookup (traceable by torch.compile)
+    if cls is not None:
+        return cls
     _load()
     if name not in _REGISTRY:
         raise ValueError(f"unknown method {name!r}; choose one of: {', '.join(_REGISTRY)}")
