@@ -177,3 +177,12 @@ def test_named_data_uses_a_local_copy(gardens, monkeypatch, tmp_path):
     with pytest.raises(FileNotFoundError, match="pagtm download corridor"):
         dl.resolve("corridor", download_missing=False)
     assert dl.resolve("/some/folder") == "/some/folder"
+
+
+def test_named_data_offline_says_where_it_looked(tmp_path, monkeypatch):
+    monkeypatch.setenv("PAGTM_ZENODO_API", "http://127.0.0.1:9/api")
+    monkeypatch.setenv("PAGTM_DATA", str(tmp_path / "data"))
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(dl.DownloadError, match="No local copy of gardens-point was found either .* set PAGTM_DATA"):
+        dl.resolve("gardens-point")

@@ -99,7 +99,12 @@ def resolve(spec: str, download_missing: bool = True) -> str:
     from ..models.embedded import cache_dir
 
     target = cache_dir() / "data" / DATASETS[spec].folder
-    return str(download(spec, target))
+    try:
+        return str(download(spec, target))
+    except DownloadError as exc:
+        looked = ", ".join(str(r) for r in data_roots())
+        raise DownloadError(f"{exc}. No local copy of {spec} was found either (looked in {looked}); set "
+                            f"PAGTM_DATA to a folder holding {DATASETS[spec].folder}/, or pass --data PATH") from None
 
 
 # -- HTTP ------------------------------------------------------------------------------------------
