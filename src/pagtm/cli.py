@@ -495,6 +495,12 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
 
         for row in rows:
             row["peak_mem_mb"] = peak_rss_mb(model_name, row["method"], row["r"], image_size, batch_size)
+    base_tokens = rows[0]["tokens_per_layer"][-1] if rows else 0
+    slower = [r for r in rows if r["method"] != "none" and r["tokens_per_layer"][-1] < base_tokens
+              and (r.get("speedup_paired") or 2) < 0.95]  # 5%: beyond this CPU's run-to-run noise
+    for r in slower:  # merging that does not pay here must not look like a speed-up
+        click.echo(f"warning: {r['label']} is slower than no merging in this run (x{r['speedup_paired']:.3f} paired); "
+                   "at this precision and size the merge step costs more than the tokens it removes", err=True)
     env = environment()
     title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device}, "
              f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' and runtime == 'torch' else ''}, "
