@@ -22,7 +22,7 @@ import torch
 
 import pagtm
 from pagtm.bench.report import environment
-from pagtm.bench.runtimes import export_onnx, session
+from pagtm.bench.runtimes import export_onnx, exported_runner, torch_runner
 from pagtm.bench.throughput import time_callables
 
 
@@ -51,28 +51,17 @@ def main() -> None:
                 pagtm.apply(model, m, r=args.r)
             label = f"{rt}/{m}"
             if rt in ("eager", "bf16", "bf16-weights", "compile-bf16"):
+                inp = x
                 if rt == "bf16-weights":
                     model, inp = model.to(torch.bfloat16), x.to(torch.bfloat16)
-                else:
-                    inp = x
-                fn = model.forward_features
-                if rt == "compile-bf16":
-                    fn = torch.compile(fn, dynamic=False)
-                amp = rt in ("bf16", "compile-bf16")
-
-                def run(fn=fn, inp=inp, amp=amp):
-                    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
-                        return fn(inp)
+                amp = torch.bfloat16 if rt in ("bf16", "compile-bf16") else None
+                runners[label] = torch_runner(model, inp, amp, compiled=rt == "compile-bf16")
             else:
-                path = export_onnx(model, tmp / f"{m}.onnx", args.size, args.batch_size) if not (
-                    tmp / f"{m}.onnx").exists() else tmp / f"{m}.onnx"
+                path = tmp / f"{m}.onnx"  # one export per method, shared by the exported runtimes
+                if not path.exists():
+                    export_onnx(model, path, args.size, args.batch_size)
                 name = "onnxruntime" if rt == "onnxruntime" else "openvino"
-                call = session(name, path, "bf16" if rt == "openvino-bf16" else "fp32")
-                data = x.numpy()
-
-                def run(call=call, data=data):
-                    return call(data)
-            runners[label] = run
+                runners[label] = exported_runner(path, name, x, "bf16" if rt == "openvino-bf16" else "fp32")
             print(f"prepared {label}", flush=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -17,15 +17,10 @@ from pathlib import Path
 
 import click
 
+from .merging import METHODS as REDUCTION_METHODS  # the method registry (imports torch)
+
 DEFAULT_AGGS = "cls,gem,vlad"
 PATCH = 14
-def _registered() -> tuple[str, ...]:
-    from .merging import METHODS
-
-    return METHODS
-
-
-REDUCTION_METHODS = _registered()
 
 
 # -- values ----------------------------------------------------------------------------------------
@@ -531,35 +526,20 @@ def _runners(model, configs, images, runtime, dtype, compiled, autocast_dtype, o
     """label -> callable running one forward of that configuration in the chosen runtime."""
     import copy
 
-    import torch
-
-    from .bench.runtimes import export_onnx, session
+    from . import merging
+    from .bench.runtimes import export_onnx, exported_runner, torch_runner
 
     runners = {}
     for cfg in configs:
-        if compiled:
+        if compiled:  # a compiled graph keeps its model: one patched copy per configuration
             m = copy.deepcopy(model)
             cfg.apply(m)
-            with torch.inference_mode():  # one eager call first: the merge plan is cached before tracing,
-                m.forward_features(images)  # so the compiled graph does not change on the second call
-            fn = torch.compile(m.forward_features, dynamic=False, fullgraph=False)
-
-            def run(fn=fn):
-                with torch.inference_mode(), torch.autocast(images.device.type, dtype=autocast_dtype or torch.float32,
-                                                             enabled=autocast_dtype is not None):
-                    return fn(images)
+            runners[cfg.label] = torch_runner(m, images, autocast_dtype, compiled=True)
         else:
             cfg.apply(model)
             path = export_onnx(model, Path(out) / "onnx" / f"{cfg.label.replace(',', '_')}.onnx", images.shape[-1],
                                images.shape[0])
-            model_fn = session(runtime, path, dtype)
-            data = images.float().numpy()
-
-            def run(model_fn=model_fn, data=data):
-                return model_fn(data)
-        runners[cfg.label] = run
-    from . import merging
-
+            runners[cfg.label] = exported_runner(path, runtime, images, dtype)
     merging.remove(model)
     return runners
 

@@ -92,6 +92,35 @@ def openvino_session(path: str | Path, precision: str = "fp32",
     return run
 
 
+def torch_runner(model: nn.Module, images: Tensor, autocast_dtype: torch.dtype | None = None,
+                 compiled: bool = False) -> Callable[[], dict]:
+    """A zero-argument callable running one ``forward_features`` of ``model`` (as patched now)
+    on ``images``, under autocast when ``autocast_dtype`` is given, optionally torch.compile'd.
+
+    Before compiling, one eager call caches the merge plan, so the compiled graph does not
+    change on the second call (no recompile)."""
+    amp = dict(device_type=images.device.type, dtype=autocast_dtype or torch.float32,
+               enabled=autocast_dtype is not None)
+    fn = model.forward_features
+    if compiled:
+        with torch.inference_mode(), torch.autocast(**amp):
+            fn(images)
+        fn = torch.compile(fn, dynamic=False)
+
+    def run():
+        with torch.inference_mode(), torch.autocast(**amp):
+            return fn(images)
+
+    return run
+
+
+def exported_runner(path: str | Path, runtime: str, images: Tensor, precision: str = "fp32") -> Callable[[], list]:
+    """A zero-argument callable running the ONNX file at ``path`` once on ``images`` in
+    ``runtime`` (onnxruntime or openvino)."""
+    call, data = session(runtime, path, precision), images.float().numpy()
+    return lambda: call(data)
+
+
 def session(runtime: str, path: str | Path, precision: str = "fp32", threads: int | None = None):
     if runtime == "onnxruntime":
         if precision != "fp32":

@@ -69,36 +69,20 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
     The warm-up of a config runs its whole forward, so it covers every token count it meets.
     """
     device = images.device
-    times: dict[str, list[float]] = {c.label: [] for c in configs}
 
     def forward():
-        if autocast_dtype is not None:
-            with torch.autocast(device.type, dtype=autocast_dtype):
-                return model.forward_features(images)
-        return model.forward_features(images)
+        with torch.autocast(device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
+            return model.forward_features(images)
 
-    for rep in range(repeats):
-        for cfg in configs:
-            run = (runners or {}).get(cfg.label)
-            if run is None:
-                cfg.apply(model)
-                run = forward
-            if rep == 0:
-                _sync(device)
-                start = time.perf_counter()
-                run()
-                _sync(device)
-                if cold is not None:
-                    cold[cfg.label] = time.perf_counter() - start
-                for _ in range(warmup - 1):  # further untimed warm-up
-                    run()
-            _sync(device)
-            start = time.perf_counter()
-            run()
-            _sync(device)
-            times[cfg.label].append(time.perf_counter() - start)
+    runners = runners or {}
+    calls = {c.label: runners.get(c.label, forward) for c in configs}
+    # the shared model is patched for each config right before its (untimed) turn
+    prepare = {c.label: (lambda c=c: c.apply(model)) for c in configs if c.label not in runners}
+    timings, first = time_callables(calls, images.shape[0], repeats, warmup, lambda: _sync(device), prepare)
     merging.remove(model)
-    return {label: Timing(ts, images.shape[0]) for label, ts in times.items()}
+    if cold is not None:
+        cold.update(first)
+    return timings
 
 
 @torch.inference_mode()
@@ -118,20 +102,27 @@ def peak_memory(model: torch.nn.Module, cfg: Config, images: torch.Tensor) -> in
 
 
 def time_callables(runners: dict, batch: int, repeats: int = 5, warmup: int = 1,
-                   sync=lambda: None) -> tuple[dict[str, Timing], dict[str, float]]:
+                   sync=lambda: None, prepare: dict | None = None) -> tuple[dict[str, Timing], dict[str, float]]:
     """Interleaved timing of label -> zero-argument callables (one forward each): every repeat
-    runs each once, back to back. Returns (timings, seconds of each one's very first call)."""
+    runs each once, back to back. ``prepare[label]``, if given, runs untimed before each turn.
+    The first call of each is timed apart (cold) and is its warm-up, with ``warmup - 1`` more.
+    Returns (timings, seconds of each one's very first call)."""
     times: dict[str, list[float]] = {label: [] for label in runners}
     cold: dict[str, float] = {}
+    prepare = prepare or {}
     for rep in range(repeats):
         for label, run in runners.items():
+            if label in prepare:
+                prepare[label]()
             if rep == 0:
+                sync()
                 start = time.perf_counter()
                 run()
                 sync()
                 cold[label] = time.perf_counter() - start
                 for _ in range(warmup - 1):
                     run()
+            sync()
             start = time.perf_counter()
             run()
             sync()

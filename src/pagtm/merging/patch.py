@@ -62,7 +62,7 @@ class MergeContext:
         self.plan: list[int] = []
         self.ks: list[int] = []  # protected tokens per block (PAGTM Eq. 1)
         self.merge_flops: int | None = None  # set to 0 by pagtm.bench.count_flops to count merging
-        self._plans: dict[int, tuple[list[int], int]] = {}
+        self._plans: dict[int, tuple[list[int], list[int]]] = {}  # patch count -> (removals, protected) per block
 
     def begin(self, x: Tensor) -> TokenState:
         """Fresh state for a new batch x: [B, P + N, C] entering block 1."""

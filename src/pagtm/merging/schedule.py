@@ -29,10 +29,14 @@ def effective_r(cfg: MergeConfig, num_patches: int, depth: int) -> float:
     return sum(removals_per_layer(cfg, num_patches, depth)) / max(num_patches, 1)
 
 
+def _eq1(r: float, k_max_ratio: float, n: int) -> int:
+    """PAGTM Eq. 1: k = floor((1 - r) * k_max), k_max = floor(k_max_ratio * n), never below 0."""
+    return max(0, math.floor((1 - r) * math.floor(k_max_ratio * n)))
+
+
 def protected_count(cfg: MergeConfig, num_patches: int, depth: int) -> int:
-    """PAGTM Eq. 1: k = floor((1 - r) * k_max), k_max = floor(k_max_ratio * N)."""
-    k_max = math.floor(cfg.k_max_ratio * num_patches)
-    return max(0, math.floor((1 - effective_r(cfg, num_patches, depth)) * k_max))
+    """PAGTM Eq. 1 with N the input's patch count."""
+    return _eq1(effective_r(cfg, num_patches, depth), cfg.k_max_ratio, num_patches)
 
 
 def protected_per_layer(cfg: MergeConfig, num_patches: int, depth: int) -> list[int]:
@@ -42,7 +46,7 @@ def protected_per_layer(cfg: MergeConfig, num_patches: int, depth: int) -> list[
         return [protected_count(cfg, num_patches, depth)] * depth
     out, n, r = [], num_patches, effective_r(cfg, num_patches, depth)
     for m in removals_per_layer(cfg, num_patches, depth):
-        out.append(max(0, math.floor((1 - r) * math.floor(cfg.k_max_ratio * n))))
+        out.append(_eq1(r, cfg.k_max_ratio, n))
         n -= m
     return out
 

@@ -109,6 +109,7 @@ class Evaluator:
         self.db_fingerprint, self.fingerprint = combine(db), combine(db + qs)
         self._vocab: np.ndarray | None = None
         self._baseline: dict[str, np.ndarray] | None = None
+        self._base_top1: dict[str, np.ndarray] | None = None
         for name in setup.aggregators:
             aggs.build(name, vocabulary=np.zeros((1, 1)))  # fail early on an unknown name
         vit = merging.find_vit(model)
@@ -195,6 +196,12 @@ class Evaluator:
             self._baseline = cached
         return cached, removed
 
+    def _baseline_top1(self, base: dict[str, np.ndarray], n_db: int) -> dict[str, np.ndarray]:
+        """Top-1 database match of every query for the unreduced model, searched once per evaluator."""
+        if self._base_top1 is None:
+            self._base_top1 = {name: search(d[:n_db], d[n_db:], 1)[:, 0] for name, d in base.items()}
+        return self._base_top1
+
     def run(self, method: str, r: float, label: str = "", fidelity: bool = False, **options) -> Result:
         """One configuration: ``method`` "none" is the unreduced model.
 
@@ -212,10 +219,10 @@ class Evaluator:
             res.top1[name] = pred[:, 0]
         if fidelity:
             base, _ = self.descriptors("none", 0.0, "baseline")
+            ref_top1 = self._baseline_top1(base, n_db)
             for name, d in desc.items():
                 res.drift[name] = descriptor_drift(base[name], d)
-                ref_top1 = search(base[name][:n_db], base[name][n_db:], 1)[:, 0]
-                res.top1_agreement[name] = top1_agreement(ref_top1, res.top1[name])
+                res.top1_agreement[name] = top1_agreement(ref_top1[name], res.top1[name])
         res.seconds = time.perf_counter() - start
         return res
 
