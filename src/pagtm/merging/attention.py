@@ -44,11 +44,18 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None
     """softmax(q k^T * scale + mask) v and the probabilities' mean over heads and queries.
 
     q, k, v: [b, H, N, D] -> ([b, H, N, D], [b, N])."""
-    logits = (q * scale) @ k.transpose(-2, -1)
+    heads, n = q.shape[1], q.shape[2]
+    logits = (q * scale) @ k.contiguous().transpose(-2, -1)  # a transposed contiguous k: no copy in bmm
     if mask is not None:
         logits = logits + mask
     probs = logits.softmax(dim=-1)
-    return probs @ v, probs.mean(dim=(1, 2))
+    # Sum over queries (dim 2: contiguous rows) in the activation dtype, then over heads in float32.
+    # mean(dim=(1, 2)) gives the same numbers but first converts a bf16 tensor to float32 (4x slower
+    # there); a bf16 row sum is accumulated in float32 and rounded once (relative error ~2e-3, the
+    # rounding of the bf16 probabilities themselves).
+    received = probs.sum(dim=2)
+    received = received.to(torch.promote_types(received.dtype, torch.float32))
+    return probs @ v, received.sum(dim=1) * (1.0 / (heads * n))
 
 
 def attention(

@@ -59,6 +59,12 @@ class ReductionMethod:
         """[B, ns, nd] merging priority of every (source, destination) pair."""
         return cosine_scores(keys, src, dst)
 
+    def select(self, layer: int, keys: Tensor, importance: Tensor | None, state: TokenState,
+               src: Tensor, dst: Tensor, m: int) -> tuple[Tensor, Tensor]:
+        """The m merging pairs as (src_pick, dst_pick) [B, m] positions in src / dst: by default
+        each source's best-scoring destination, the m best sources (:func:`select_pairs`)."""
+        return select_pairs(self.scores(layer, keys, importance, state, src, dst), m)
+
     def merge_fn(self, layer: int) -> MergeFn:
         return weighted_mean
 
@@ -108,8 +114,7 @@ class ReductionMethod:
             top = importance.topk(k, dim=1).indices
             protected = torch.zeros(B, n, dtype=torch.bool, device=x.device).scatter(1, top, True)
         src_idx, dst_idx = self.candidates(layer, keys, importance, protected, k, m)
-        scores = self.scores(layer, keys, importance, state, src_idx, dst_idx)
-        src_pick, dst_pick = select_pairs(scores, m)
+        src_pick, dst_pick = self.select(layer, keys, importance, state, src_idx, dst_idx, m)
         merge = make_merge(src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick), n, prefix=P)
         x = self.merge_fn(layer)(merge, x, self.merge_weights(layer, state, importance))
         if self.cfg.record:

@@ -43,13 +43,16 @@ def split_candidates(
     return order[:, 1::2], order[:, 0::2]
 
 
-def select_pairs(scores: Tensor, m: int) -> tuple[Tensor, Tensor]:
+def select_pairs(scores: Tensor, m: int, src_bias: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Each source takes its best destination; the m sources with the best scores merge.
 
-    scores: [B, ns, nd]. Returns (src_pick [B, m], dst_pick [B, m]) as positions in the
-    source and destination lists.
+    scores: [B, ns, nd]; src_bias: [B, ns] added to every score of a source (it cannot change
+    the source's best destination, so it is added after the max). Returns (src_pick [B, m],
+    dst_pick [B, m]) as positions in the source and destination lists.
     """
     best, best_dst = scores.max(dim=-1)
+    if src_bias is not None:
+        best = best + src_bias
     src_pick = best.argsort(dim=-1, descending=True)[:, :m]
     return src_pick, best_dst.gather(1, src_pick)
 

@@ -7,6 +7,7 @@ import torch
 from torch import Tensor
 
 from ..base import ReductionMethod, cosine_scores
+from ..matching import batched_take as batched_rows, select_pairs
 from ..config import Option
 from ..registry import register
 from ..schedule import eq1_per_layer
@@ -23,6 +24,27 @@ def grid_distance(pos: Tensor, width: int, src: Tensor, dst: Tensor) -> Tensor:
     rs, cs = (ps // width).to(torch.float32), (ps % width).to(torch.float32)
     rd, cd = (pd // width).to(torch.float32), (pd % width).to(torch.float32)
     return ((rs.unsqueeze(2) - rd.unsqueeze(1)).square() + (cs.unsqueeze(2) - cd.unsqueeze(1)).square()).sqrt()
+
+
+def pair_distance(pos: Tensor, width: int, src: Tensor, dst: Tensor) -> Tensor:
+    """Same as :func:`grid_distance` ([B, ns, nd], float32), from one batched matmul:
+    |p - q|^2 = [r, c, r^2 + c^2, 1] . [-2r', -2c', 1, r'^2 + c'^2]. Cell coordinates are small
+    integers, so every product and sum is an integer below 2^24 and float32 gets the squared
+    distance exactly; one [B, ns, nd] buffer (made once, square-rooted in place) instead of
+    five elementwise passes."""
+    def cells(idx: Tensor) -> tuple[Tensor, Tensor]:
+        p = pos.gather(1, idx)
+        r, c = (p // width).to(torch.float32), (p % width).to(torch.float32)
+        return r, c
+
+    if torch.get_float32_matmul_precision() != "highest":  # reduced-precision float32 matmuls are not exact
+        return grid_distance(pos, width, src, dst)
+    rs, cs = cells(src)
+    rd, cd = cells(dst)
+    one = torch.ones_like(rs)
+    a = torch.stack([rs, cs, rs * rs + cs * cs, one], dim=-1)  # [B, ns, 4]
+    b = torch.stack([-2 * rd, -2 * cd, torch.ones_like(rd), rd * rd + cd * cd], dim=1)  # [B, 4, nd]
+    return torch.bmm(a, b).clamp_min_(0).sqrt_()
 
 
 def positional_proximity(d: Tensor, eps: float) -> Tensor:
@@ -101,6 +123,50 @@ class PAGTM(ReductionMethod):
         if cfg.use_att_penalty and self._attention_active(layer):
             score = score + cfg.lambda_att * attention_penalty(importance, src, dst, cfg.eps, cfg.importance_range)
         return score
+
+    def select(self, layer: int, keys: Tensor, importance: Tensor | None, state: TokenState,
+               src: Tensor, dst: Tensor, m: int) -> tuple[Tensor, Tensor]:
+        """The pairs that :meth:`scores` (Eq. 5) would pick, with fewer passes over the pairs.
+
+        Eq. 3 and 4 are affine in d_ij and in (I_i + I_j) / 2 with per-image coefficients, so
+        S = lf cos_ij - a d_ij - b I_j - b I_i + const(image): the constant changes no choice,
+        and b I_i is the same for every destination of source i, so it is added to each source's
+        best score only. What is left is one fused multiply-add over the pairs plus the cosine's
+        batched matmul, all in float32 (bf16 similarities tie often; float32 costs nothing at
+        this size). Picks equal :meth:`scores`' up to float rounding (tests/merging/test_fast_scores.py).
+        """
+        cfg = self.cfg
+        dtype = torch.promote_types(keys.dtype, torch.float32)  # float32 for bf16/fp16 activations
+        with torch.autocast(keys.device.type, enabled=False):  # float32 pair scores under autocast too
+            B, ns, nd = keys.shape[0], src.shape[1], dst.shape[1]
+            bias = None  # [B, ns, nd] or broadcastable: every term but the cosine
+            src_bias = None  # [B, ns]
+            if cfg.use_att_penalty and self._attention_active(layer):
+                imp = importance.to(dtype)
+                i_src, i_dst = imp.gather(1, src), imp.gather(1, dst)
+                ref = imp if cfg.importance_range == "all" else torch.cat([i_src, i_dst], dim=1)
+                lo, hi = ref.amin(dim=1), ref.amax(dim=1)  # (aminmax is ~10x slower on CPU)
+                b = (0.5 * cfg.lambda_att) / (hi - lo + cfg.eps)  # [B]
+                bias = (-b[:, None] * i_dst).unsqueeze(1)  # [B, 1, nd]
+                src_bias = -b[:, None] * i_src
+            if cfg.use_pos:  # in place where possible: fresh [B, ns, nd] buffers cost page faults on CPU
+                d = pair_distance(state.pos, state.grid[1], src, dst).to(dtype).reshape(B, -1)
+                lo, hi = d.amin(dim=1), d.amax(dim=1)
+                d = d.view(B, ns, nd).mul_((-cfg.lambda_pos / (hi - lo + cfg.eps)).view(B, 1, 1))
+                bias = d if bias is None else d.add_(bias)
+            if cfg.use_feat:
+                k = keys.to(dtype)
+                k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                ks, kd = batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
+                if bias is None:
+                    scores = torch.bmm(ks, kd).mul_(cfg.lambda_feat)
+                elif bias.shape[1] == ns:
+                    scores = bias.baddbmm_(ks, kd, alpha=cfg.lambda_feat)
+                else:
+                    scores = torch.baddbmm(bias.expand(B, ns, nd), ks, kd, alpha=cfg.lambda_feat)
+            else:
+                scores = bias.expand(B, ns, nd)
+            return select_pairs(scores, m, src_bias)
 
     @classmethod
     def check_options(cls, cfg) -> None:

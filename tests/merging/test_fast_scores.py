@@ -1,0 +1,94 @@
+"""PAGTM's fused pair selection (``PAGTM.select``) against Eq. 5 written out (``PAGTM.scores``)."""
+
+import pytest
+import torch
+
+from pagtm.merging import MergeConfig, matching
+from pagtm.merging.methods.pagtm import PAGTM, grid_distance, pair_distance
+from pagtm.merging.state import TokenState
+
+VARIANTS = [
+    {},
+    {"use_protection": False},
+    {"use_att_penalty": False, "use_protection": False},
+    {"use_feat": False},  # integer distances: many exact ties
+    {"use_pos": False},
+    {"importance_range": "candidates"},
+    {"lambda_feat": 0.2, "lambda_pos": 0.6, "lambda_att": 0.2},
+]
+
+
+@pytest.mark.parametrize("side", [5, 23, 37, 64])
+def test_pair_distance_is_exact(side):
+    n, B = side * side, 2
+    g = torch.Generator().manual_seed(side)
+    pos = torch.stack([torch.randperm(n, generator=g) for _ in range(B)])
+    src, dst = torch.arange(1, n, 2).expand(B, -1), torch.arange(0, n, 2).expand(B, -1)
+    assert torch.equal(pair_distance(pos, side, src, dst), grid_distance(pos, side, src, dst))
+
+
+def _inputs(seed, dtype, n_side=23, B=2, n=None):
+    g = torch.Generator().manual_seed(seed)
+    n = n or n_side * n_side - 40
+    keys = torch.randn(B, n, 16, generator=g).to(dtype)
+    importance = torch.rand(B, n, generator=g).to(dtype)
+    state = TokenState.start(B, (n_side, n_side), 1, "cpu", torch.float32)
+    state.pos = torch.stack([torch.randperm(n_side * n_side, generator=g)[:n] for _ in range(B)])
+    src, dst = matching.split_candidates(n, B, "cpu")
+    return keys, importance, state, src, dst
+
+
+@pytest.mark.parametrize("options", VARIANTS)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_select_equals_eq5_in_float64(options, seed):
+    cfg = MergeConfig(method="pagtm", r=0.5, **options)
+    method = PAGTM(cfg, 12)
+    keys, importance, state, src, dst = _inputs(seed, torch.float64)
+    for layer in (0, 5):
+        want = matching.select_pairs(method.scores(layer, keys, importance, state, src, dst), 40)
+        got = method.select(layer, keys, importance, state, src, dst, 40)
+        assert torch.equal(_pairs(*want), _pairs(*got)), f"layer {layer}"
+
+
+def _pairs(src_pick, dst_pick):
+    """Chosen (source, destination) pairs of every image as a sorted [B, m] code."""
+    return (src_pick * 100000 + dst_pick).sort(dim=1).values
+
+
+@pytest.mark.parametrize("options", VARIANTS)
+def test_select_agrees_with_eq5_on_real_tokens(options, real_case):
+    """Real ViT-S keys, attention and a merged state: the same pairs as Eq. 5 (float32)."""
+    x, extras, state = real_case
+    P = state.num_prefix
+    keys, importance = extras.keys[:, P:], extras.importance[:, P:]
+    n = keys.shape[1]
+    method = PAGTM(MergeConfig(method="pagtm", r=0.5, **options), 12)
+    src, dst = matching.split_candidates(n, keys.shape[0], "cpu")
+    m = n // 4
+    want = _pairs(*matching.select_pairs(method.scores(5, keys, importance, state, src, dst), m))
+    got = _pairs(*method.select(5, keys, importance, state, src, dst, m))
+    agree = torch.isin(got, want).float().mean().item()
+    assert agree >= 0.99, f"only {agree:.3f} of the pairs agree"
+
+
+def test_select_is_float32_under_bf16_autocast():
+    """bf16 activations: scores in float32 (the chosen pairs equal float32 inputs' picks)."""
+    cfg = MergeConfig(method="pagtm", r=0.5)
+    method = PAGTM(cfg, 12)
+    keys, importance, state, src, dst = _inputs(3, torch.float32)
+    kb = keys.bfloat16()
+    want = _pairs(*method.select(5, kb.float(), importance, state, src, dst, 40))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = _pairs(*method.select(5, kb, importance.bfloat16().float(), state, src, dst, 40))
+    assert torch.equal(want, got)
+
+
+def test_reduced_precision_matmul_falls_back_to_exact_distances():
+    pos = torch.stack([torch.randperm(529) for _ in range(2)])
+    src, dst = torch.arange(1, 529, 2).expand(2, -1), torch.arange(0, 529, 2).expand(2, -1)
+    old = torch.get_float32_matmul_precision()
+    try:
+        torch.set_float32_matmul_precision("medium")
+        assert torch.equal(pair_distance(pos, 23, src, dst), grid_distance(pos, 23, src, dst))
+    finally:
+        torch.set_float32_matmul_precision(old)
