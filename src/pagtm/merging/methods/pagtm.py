@@ -37,7 +37,8 @@ def pair_distance(pos: Tensor, width: int, src: Tensor, dst: Tensor) -> Tensor:
         r, c = (p // width).to(torch.float32), (p % width).to(torch.float32)
         return r, c
 
-    if torch.get_float32_matmul_precision() != "highest":  # reduced-precision float32 matmuls are not exact
+    if not torch.compiler.is_compiling() and torch.get_float32_matmul_precision() != "highest":
+        # float32 matmuls allowed to run in reduced precision would not be exact
         return grid_distance(pos, width, src, dst)
     rs, cs = cells(src)
     rd, cd = cells(dst)
