@@ -136,7 +136,7 @@ def weighted_mean(merge: Merge, x: Tensor, weight: Tensor) -> Tensor:
     group = weight.scatter_add(1, merge.dst, ws).gather(1, merge.dst)  # W_d seen from each source
     delta = (xs - xd) * (ws / group).unsqueeze(-1).to(x.dtype)  # sizes stay float32, x may be bf16
     idx = (merge.new_dst + merge.prefix).unsqueeze(-1).expand_as(delta)
-    return out.scatter_add(1, idx, delta)
+    return out.scatter_add_(1, idx, delta)  # out is a fresh gather: in place
 
 
 def mlerp(merge: Merge, x: Tensor, weight: Tensor) -> Tensor:
@@ -151,7 +151,7 @@ def mlerp(merge: Merge, x: Tensor, weight: Tensor) -> Tensor:
     idx = (new_dst + merge.prefix).unsqueeze(-1).expand_as(xs)
     rows = out.gather(1, idx)  # the group means, once per source (duplicates are identical)
     rows = rows * (group_max / rows.norm(dim=-1).clamp_min(1e-12)).unsqueeze(-1)
-    return out.scatter(1, idx, rows)
+    return out.scatter_(1, idx, rows)
 
 
 def prune(merge: Merge, x: Tensor, weight: Tensor) -> Tensor:

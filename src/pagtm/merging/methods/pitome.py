@@ -10,22 +10,39 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..attention import _exporting
 from ..base import ReductionMethod
 from ..config import Option
 from ..registry import register
 
 
+# Images per chunk of the [b, n, n] similarity: about this many bytes, so each chunk's passes
+# (threshold, expm1, select, sum) run in cache; ~1.5x faster than one pass over the batch.
+ENERGY_CHUNK_BYTES = 2 << 20
+
+
 def energy_scores(keys: Tensor, margin: float, alpha: float) -> Tensor:
     """E_i = 1/n sum_{j != i} f_m(cos(k_i, k_j)), f_m(x) = x if x >= m else alpha (exp(x - m) - 1).
-
-    keys: [B, n, D] -> [B, n]. Similarities above the margin count fully; below it they add a
-    bounded negative amount, so a token with few close neighbours has low energy."""
-    k = keys / keys.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    sim = k @ k.transpose(1, 2)  # [B, n, n]
-    f = torch.where(sim >= margin, sim, alpha * torch.expm1(sim - margin))
-    n = sim.shape[-1]
-    f = f - torch.diagonal(f, dim1=1, dim2=2).diag_embed()  # no self-edges
-    return f.sum(dim=-1) / n
+    keys: [B, n, D] -> [B, n] float32 (or float64). Similarities above the margin count fully;
+    below it they add a bounded negative amount, so a token with few close neighbours has low
+    energy. Float32 even under bf16 autocast: on CPU it is faster there (no conversions in the
+    elementwise passes) and the energy's ranking decides every merge."""
+    dtype = torch.promote_types(keys.dtype, torch.float32)
+    with torch.autocast(keys.device.type, enabled=False):
+        k = keys.to(dtype)
+        k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        B, n = k.shape[:2]
+        step = max(B, 1) if _exporting() else max(1, ENERGY_CHUNK_BYTES // max(1, n * n * k.element_size()))
+        parts = []
+        for i in range(0, max(B, 1), step):  # one (empty) chunk for an empty batch
+            kc = k[i : i + step]
+            sim = kc @ kc.transpose(1, 2)  # [b, n, n]
+            low = (sim - margin).expm1_()
+            if alpha != 1:
+                low.mul_(alpha)
+            f = torch.where(sim >= margin, sim, low)
+            parts.append((f.sum(dim=-1) - f.diagonal(dim1=1, dim2=2)) / n)  # no self-edges
+        return torch.cat(parts) if len(parts) > 1 else parts[0]
 
 
 def energy_split(energy: Tensor, m: int) -> tuple[Tensor, Tensor]:
@@ -56,7 +73,7 @@ class PiToMe(ReductionMethod):
 
     def candidates(self, layer: int, keys: Tensor, importance: Tensor | None, protected: Tensor | None,
                    k: int, m: int) -> tuple[Tensor, Tensor]:
-        self._energy = energy_scores(keys.float(), self.margin_at(layer), self.cfg.alpha)
+        self._energy = energy_scores(keys, self.margin_at(layer), self.cfg.alpha)
         return energy_split(self._energy, m)
 
     def record_extras(self) -> dict:
