@@ -15,6 +15,12 @@ from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdp
 aten = torch.ops.aten
 _CPU_FLASH = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu", None)
 
+
+def flop_registry_keys():
+    from torch.utils.flop_counter import flop_registry
+
+    return flop_registry
+
 if _CPU_FLASH is not None:
     from torch.utils.flop_counter import flop_registry
 
@@ -23,6 +29,13 @@ if _CPU_FLASH is not None:
         @register_flop_formula(_CPU_FLASH)
         def _cpu_flash_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
             return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+if aten.baddbmm_ not in flop_registry_keys():
+    # In-place baddbmm (PAGTM's fused pair scores) costs what baddbmm costs; the counter only knows the latter.
+    @register_flop_formula(aten.baddbmm_)
+    def _baddbmm_inplace_flop(self_shape, a_shape, b_shape, out_shape=None, **kwargs) -> int:
+        return 2 * a_shape[0] * a_shape[1] * a_shape[2] * b_shape[2]
 
 
 _LINEAR_OPS = ("addmm", "mm")

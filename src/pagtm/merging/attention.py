@@ -33,7 +33,7 @@ class AttentionExtras:
 # Batch chunk of the explicit attention path: its [b, H, N, N] probabilities stay within about
 # this many bytes, so they are still in cache when multiplied with V and summed. On the 2-core
 # CPU this is ~1.7x faster than one pass over the whole batch (benchmarks/profile_merging.py).
-EXPLICIT_CHUNK_BYTES = 8 << 20
+EXPLICIT_CHUNK_BYTES = 4 << 20
 
 
 def _exporting() -> bool:
