@@ -5,10 +5,15 @@
 Rows: eager fp32 (the reference), bf16 autocast, bf16 weights (model.to(bfloat16)),
 torch.compile (--compile), ONNX Runtime fp32 and OpenVINO fp32/bf16, each unreduced and with
 every method at --r. Speed-ups are paired per repeat against eager fp32 unreduced and against
-the same runtime unreduced. First-call latency (cold) is reported next to the warm median.
+the same runtime unreduced. First-call latency (cold) is reported next to the warm median;
+"Build s" is the compile (torch.compile) before that first call.
 """
 
 from __future__ import annotations
+
+import os
+
+os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192")  # see pagtm.bench.throughput.keep_kernels_cached
 
 import argparse
 import copy
@@ -35,13 +40,14 @@ def main() -> None:
     ap.add_argument("--r", type=float, default=0.5)
     ap.add_argument("--methods", default=",".join(pagtm.merging.METHODS))
     ap.add_argument("--runtimes", default="eager,bf16,bf16-weights,onnxruntime,openvino,openvino-bf16")
-    ap.add_argument("--compile", action="store_true", help="also torch.compile (bf16 autocast); slow to build")
+    ap.add_argument("--compile", action="store_true", help="also torch.compile (bf16 autocast, and bf16 weights "
+                    "with inductor freezing); slow to build")
     ap.add_argument("--out", default="runs/deploy")
     args = ap.parse_args()
     base = (pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model))
     x = torch.randn(args.batch_size, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
     methods = ["none"] + [m for m in args.methods.split(",") if m]
-    runtimes = [r for r in args.runtimes.split(",") if r] + (["compile-bf16"] if args.compile else [])
+    runtimes = [r for r in args.runtimes.split(",") if r] + (["compile-bf16", "compile-bf16-weights"] if args.compile else [])
     tmp = Path(tempfile.mkdtemp(prefix="pagtm-deploy-"))
     runners = {}
     for rt in runtimes:
@@ -50,12 +56,13 @@ def main() -> None:
             if m != "none":
                 pagtm.apply(model, m, r=args.r)
             label = f"{rt}/{m}"
-            if rt in ("eager", "bf16", "bf16-weights", "compile-bf16"):
+            if rt in ("eager", "bf16", "bf16-weights", "compile-bf16", "compile-bf16-weights"):
                 inp = x
-                if rt == "bf16-weights":
+                if rt in ("bf16-weights", "compile-bf16-weights"):
                     model, inp = model.to(torch.bfloat16), x.to(torch.bfloat16)
                 amp = torch.bfloat16 if rt in ("bf16", "compile-bf16") else None
-                runners[label] = torch_runner(model, inp, amp, compiled=rt == "compile-bf16")
+                runners[label] = torch_runner(model, inp, amp, compiled=rt.startswith("compile"),
+                                              freezing=rt == "compile-bf16-weights")
             else:
                 path = tmp / f"{m}.onnx"  # one export per method, shared by the exported runtimes
                 if not path.exists():
@@ -74,6 +81,7 @@ def main() -> None:
         rows.append({
             "runtime": rt, "method": m, "r": 0.0 if m == "none" else args.r,
             "latency_ms": 1000 * t.median, "cold_ms": 1000 * cold[label], "images_per_s": t.images_per_s,
+            "build_s": getattr(runners[label], "build_s", 0.0),
             "vs_eager_fp32_none": statistics.median(a / b for a, b in zip(ref, t.seconds)),
             "vs_same_runtime_none": statistics.median(a / b for a, b in zip(same, t.seconds)),
             "latencies_ms": [1000 * s for s in t.seconds],
@@ -82,10 +90,11 @@ def main() -> None:
     head = (f"{args.model}, {args.size}x{args.size}, batch {args.batch_size}, r = {args.r:g}, {args.repeats} repeats, "
             f"torch {env['torch']}, {env['threads']} threads")
     lines = [head, "", "| Runtime | Method | Latency ms (median) | First call ms | Imgs/s | vs eager fp32 unreduced "
-             "| vs same runtime unreduced |", "|---|---|---|---|---|---|---|"]
+             "| vs same runtime unreduced | Build s |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['runtime']} | {r['method']} | {r['latency_ms']:.0f} | {r['cold_ms']:.0f} | "
-                     f"{r['images_per_s']:.2f} | x{r['vs_eager_fp32_none']:.2f} | x{r['vs_same_runtime_none']:.3f} |")
+                     f"{r['images_per_s']:.2f} | x{r['vs_eager_fp32_none']:.2f} | x{r['vs_same_runtime_none']:.3f} | "
+                     f"{r['build_s']:.0f} |")
     text = "\n".join(lines)
     print(text)
     out = Path(args.out)

@@ -27,8 +27,8 @@ def main() -> None:
     for run in args.runs:
         meta = json.loads((Path(run) / "table3.json").read_text())
         a = meta["args"]
-        cmd = (f"python benchmarks/table3.py --models {a['models']} --repeats {a['repeats']}"
-               + (" --bf16" if a.get("bf16") else "") + f" --out {a['out']}")
+        cmd = meta.get("command") or (f"python benchmarks/table3.py --models {a['models']} --repeats {a['repeats']}"
+                                      + (" --bf16" if a.get("bf16") else "") + f" --out {a['out']}")
         parts.append(f"`{cmd}`:\n\n" + (Path(run) / "table3.md").read_text().strip() + "\n")
     parts.append(MARK)
     page = Path(args.page)

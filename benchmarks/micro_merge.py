@@ -17,7 +17,8 @@ import torch
 import pagtm
 from pagtm.merging import matching as M
 from pagtm.merging.base import cosine_scores
-from pagtm.merging.methods.pagtm import attention_penalty, grid_distance, positional_proximity
+from pagtm.merging import MergeConfig
+from pagtm.merging.methods.pagtm import PAGTM, attention_penalty, grid_distance, positional_proximity
 from pagtm.merging.state import TokenState
 from pagtm.merging import attention as A
 
@@ -42,9 +43,9 @@ def main() -> None:
     B, N, C = 8, 530, 384
     x = torch.randn(B, N, C, generator=torch.Generator().manual_seed(0))
     lines.append("| precision | " + " | ".join(["attention (SDPA)", "attention + mean importance", "attention + CLS row",
-                                         "MLP", "cosine", "grid + S_pos", "S_att", "select pairs", "bookkeeping",
-                                         "weighted mean"]) + " |")
-    lines.append("|---" * 11 + "|")
+                                         "MLP", "cosine", "grid + S_pos", "S_att", "select pairs", "PAGTM Eq. 5 + select",
+                                         "PAGTM fused select", "bookkeeping", "weighted mean"]) + " |")
+    lines.append("|---" * 13 + "|")
     for mode in ("fp32", "bf16 autocast", "bf16 weights"):
         blk = copy.deepcopy(model.blocks[3])
         xx = x
@@ -60,6 +61,7 @@ def main() -> None:
             sp, dp = M.select_pairs(scores, 22)
             merge = M.make_merge(src.gather(1, sp), dst.gather(1, dp), n, prefix=1)
             xr = xx + blk.ls1(out)
+            pagtm_method = PAGTM(MergeConfig(method="pagtm", r=0.5), 12)
             cells = [
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True)),
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_importance=True)),
@@ -69,6 +71,8 @@ def main() -> None:
                 best_ms(lambda: positional_proximity(grid_distance(state.pos, 23, src, dst), 1e-6).to(keys.dtype)),
                 best_ms(lambda: attention_penalty(imp, src, dst, 1e-6)),
                 best_ms(lambda: M.select_pairs(scores, 22)),
+                best_ms(lambda: M.select_pairs(pagtm_method.scores(5, keys, imp, state, src, dst), 22)),
+                best_ms(lambda: pagtm_method.select(5, keys, imp, state, src, dst, 22)),
                 best_ms(lambda: M.make_merge(src.gather(1, sp), dst.gather(1, dp), n, prefix=1)),
                 best_ms(lambda: M.weighted_mean(merge, xr, state.size)),
             ]

@@ -6,6 +6,10 @@ them) and the embedded ViT-S/14 at 322x322, methods x r, all configurations inte
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192")  # see pagtm.bench.throughput.keep_kernels_cached
+
 import argparse
 import json
 from pathlib import Path

@@ -452,6 +452,9 @@ def ablate_cmd(r, readings, **kw):
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
               memory, salad_head, threads, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
+    from .bench.throughput import keep_kernels_cached
+
+    keep_kernels_cached()  # before the first kernel is built: configurations interleave
     import torch
 
     from . import models

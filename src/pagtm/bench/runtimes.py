@@ -7,6 +7,8 @@ and ``token_size`` [B, n] (patches per token, for size-aware pooling).
 
 from __future__ import annotations
 
+import time
+
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -93,12 +95,14 @@ def openvino_session(path: str | Path, precision: str = "fp32",
 
 
 def torch_runner(model: nn.Module, images: Tensor, autocast_dtype: torch.dtype | None = None,
-                 compiled: bool = False) -> Callable[[], dict]:
+                 compiled: bool = False, freezing: bool = False) -> Callable[[], dict]:
     """A zero-argument callable running one ``forward_features`` of ``model`` (as patched now)
     on ``images``, under autocast when ``autocast_dtype`` is given, optionally torch.compile'd.
 
     Before compiling, one eager call caches the merge plan, so the compiled graph does not
-    change on the second call (no recompile)."""
+    change on the second call (no recompile). ``freezing``: inductor's freezing (weights become
+    constants, pre-packed for oneDNN; inference only), the usual CPU deployment setting; the
+    graph is built here, inside that setting, by a first compiled call."""
     amp = dict(device_type=images.device.type, dtype=autocast_dtype or torch.float32,
                enabled=autocast_dtype is not None)
     fn = model.forward_features
@@ -106,11 +110,18 @@ def torch_runner(model: nn.Module, images: Tensor, autocast_dtype: torch.dtype |
         with torch.inference_mode(), torch.autocast(**amp):
             fn(images)
         fn = torch.compile(fn, dynamic=False)
+        import torch._inductor.config as inductor_config
+
+        start = time.perf_counter()
+        with inductor_config.patch(freezing=freezing), torch.inference_mode(), torch.autocast(**amp):
+            fn(images)  # builds the graph now; run.build_s records how long that took
+        build_s = time.perf_counter() - start
 
     def run():
         with torch.inference_mode(), torch.autocast(**amp):
             return fn(images)
 
+    run.build_s = build_s if compiled else 0.0
     return run
 
 

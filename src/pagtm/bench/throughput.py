@@ -3,6 +3,7 @@ all configurations interleaved in every repeat, warm-up excluded, median and spr
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from dataclasses import dataclass, field
@@ -10,6 +11,19 @@ from dataclasses import dataclass, field
 import torch
 
 from .. import merging
+
+
+# oneDNN keeps 1024 compiled matmul/conv kernels by default. A benchmark that interleaves many
+# configurations (each a dozen token counts and several ops per block) evicts them, and every
+# forward then rebuilds kernels: up to ~20% slower in bf16, which a single deployed
+# configuration never sees. Benchmarks raise the capacity before the first kernel is built.
+ONEDNN_CACHE_CAPACITY = "8192"
+
+
+def keep_kernels_cached() -> None:
+    """Raise oneDNN's kernel (primitive) cache for interleaved benchmarks; a user's value wins.
+    Takes effect if called before the process runs its first oneDNN op."""
+    os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", ONEDNN_CACHE_CAPACITY)
 
 
 @dataclass

@@ -58,6 +58,35 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None
     return probs @ v, received.sum(dim=1) * (1.0 / (heads * n))
 
 
+def _chunked_explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """:func:`_explicit` over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` probabilities."""
+    B, heads, N, _ = q.shape
+    chunk = max(1, EXPLICIT_CHUNK_BYTES // max(1, heads * N * N * q.element_size()))
+    parts = [
+        _explicit(q[i : i + chunk], k[i : i + chunk], v[i : i + chunk], scale,
+                  None if mask is None else mask[i : i + chunk])
+        for i in range(0, max(B, 1), chunk)  # one (empty) chunk for an empty batch
+    ]
+    if len(parts) == 1:
+        return parts[0]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+
+@torch.library.custom_op("pagtm::attention_importance", mutates_args=())
+def _attention_importance_op(q: Tensor, k: Tensor, v: Tensor, scale: float,
+                             mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """:func:`_chunked_explicit` as one op for torch.compile (called by compiled graphs as is)."""
+    out, importance = _chunked_explicit(q, k, v, scale, mask)
+    return out.contiguous(), importance.contiguous()
+
+
+@_attention_importance_op.register_fake
+def _(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    B, heads, N, _ = q.shape
+    importance_dtype = torch.promote_types(q.dtype, torch.float32)
+    return q.new_empty(B, heads, N, v.shape[-1]), q.new_empty(B, N, dtype=importance_dtype)
+
+
 def attention(
     q: Tensor,
     k: Tensor,
@@ -87,14 +116,12 @@ def attention(
         out = probs @ v
         extras.probs = probs
     elif return_importance:
-        chunk = max(B, 1) if _exporting() else max(1, EXPLICIT_CHUNK_BYTES // (heads * N * N * q.element_size()))
-        parts = [
-            _explicit(q[i : i + chunk], k[i : i + chunk], v[i : i + chunk], scale,
-                      None if mask is None else mask[i : i + chunk])
-            for i in range(0, max(B, 1), chunk)  # one (empty) chunk for an empty batch
-        ]
-        out = torch.cat([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
-        extras.importance = torch.cat([p[1] for p in parts]) if len(parts) > 1 else parts[0][1]
+        if torch.compiler.is_compiling():  # an opaque op: inductor's own softmax is slower here
+            out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, mask)
+        elif _exporting():  # ONNX / tracing: one batch-generic graph, no chunk loop
+            out, extras.importance = _explicit(q, k, v, scale, mask)
+        else:
+            out, extras.importance = _chunked_explicit(q, k, v, scale, mask)
     else:
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         if return_cls_probs:
