@@ -20,7 +20,7 @@ def _section(title: str, command: str, md: Path) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--deploy", nargs="*", default=["runs/deploy_vits"])
+    ap.add_argument("--deploy", nargs="*", default=["runs/deploy_vits", "runs/deploy_compile"])
     ap.add_argument("--table3", default="runs/table3_bf16")
     ap.add_argument("--recall", nargs="*", default=["runs/gardens_bf16"])
     ap.add_argument("--micro", default="runs/micro_merge.md")
@@ -31,7 +31,9 @@ def main() -> None:
     for d in map(Path, args.deploy):
         if (d / "deploy.json").is_file():
             meta = json.loads((d / "deploy.json").read_text())
-            parts.append(_section("Every runtime in one run", meta["command"], d / "deploy.md"))
+            title = ("Eager and compiled torch in one run" if "--compile" in meta["command"]
+                     else "Every runtime in one run")
+            parts.append(_section(title, meta["command"], d / "deploy.md"))
     t3 = Path(args.table3)
     if (t3 / "table3.json").is_file():
         meta = json.loads((t3 / "table3.json").read_text())

@@ -443,7 +443,8 @@ def ablate_cmd(r, readings, **kw):
 @click.option("--cast", is_flag=True, help="cast the weights to --dtype instead of autocast (model.to(dtype))")
 @click.option("--runtime", default="torch", show_default=True, type=click.Choice(["torch", "onnxruntime", "openvino"]),
               help="run eager torch, or each configuration exported to ONNX in ONNX Runtime or OpenVINO")
-@click.option("--compile", "compiled", is_flag=True, help="torch.compile each configuration (torch runtime)")
+@click.option("--compile", "compiled", is_flag=True,
+              help="torch.compile each configuration (torch runtime; inductor freezing, as deployed for inference)")
 @click.option("--no-time", is_flag=True, help="FLOPs and tokens only")
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
 @click.option("--salad-head", is_flag=True, help="also count SALAD's head on the kept tokens (the paper's SALAD row)")
@@ -553,7 +554,7 @@ def _runners(model, configs, images, runtime, dtype, compiled, autocast_dtype, o
         if compiled:  # a compiled graph keeps its model: one patched copy per configuration
             m = copy.deepcopy(model)
             cfg.apply(m)
-            runners[cfg.label] = torch_runner(m, images, autocast_dtype, compiled=True)
+            runners[cfg.label] = torch_runner(m, images, autocast_dtype, compiled=True, freezing=True)
         else:
             with cfg.patched(model):
                 path = export_onnx(model, Path(out) / "onnx" / f"{cfg.label.replace(',', '_')}.onnx",

@@ -59,13 +59,16 @@ def test_bench_rows_and_table():
     for row in rows:  # throughput is the batch over the median of the recorded latencies
         lat = sorted(row["latencies_ms"])
         assert len(lat) == 2 and row["images_per_s"] == pytest.approx(2 / (sum(lat) / 2 / 1000))
-    assert rows[2]["speedup_paired"] == pytest.approx(
-        sorted(b / c for b, c in zip(base["latencies_ms"], rows[2]["latencies_ms"]))[0] / 2
-        + sorted(b / c for b, c in zip(base["latencies_ms"], rows[2]["latencies_ms"]))[1] / 2)
+    # the baseline is timed again right before each config's turn; the speed-up pairs those
+    pairs = sorted(b / c for b, c in zip(rows[2]["baseline_latencies_ms"], rows[2]["latencies_ms"]))
+    assert len(pairs) == 2 and rows[2]["speedup_paired"] == pytest.approx(sum(pairs) / 2)
+    assert rows[2]["vs_tome_paired"] == pytest.approx(rows[2]["speedup_paired"] / rows[1]["speedup_paired"])
+    assert base["baseline_latencies_ms"] == []
     text = markdown_table(rows)
     assert text.count("\n") == 4 and "| pagtm | 0.5 |" in text
     timings = time_configs(model, configs[:2], torch.randn(1, 3, 56, 56), repeats=3)
     assert [len(t.seconds) for t in timings.values()] == [3, 3]
+    assert timings["none"].baseline_seconds is None and len(timings["tome@0.5"].baseline_seconds) == 3
     assert "forward" not in model.blocks[0].__dict__
 
 

@@ -53,7 +53,9 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
             row.update({"cold_ms": 1000 * cold[cfg.label],
                         "latency_ms": 1000 * t.median, "latency_min_ms": 1000 * lo, "latency_max_ms": 1000 * hi,
                         "images_per_s": t.images_per_s, "images_per_s_best": t.batch / lo,
-                        "latencies_ms": [1000 * x for x in t.seconds], "peak_mem_mb": None})
+                        "latencies_ms": [1000 * x for x in t.seconds], "peak_mem_mb": None,
+                        "speedup_adjacent": t.speedup_adjacent,
+                        "baseline_latencies_ms": [1000 * x for x in t.baseline_seconds or []]})
             mem = peak_memory(model, cfg, images)
             row["peak_mem_mb"] = None if mem is None else mem / 2**20
     base = next((r for r in rows if r["method"] == "none" or r["r"] == 0), None)
@@ -74,15 +76,22 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
                 row["gain_vs_ideal_best"] = best / ideal if ideal > 0 else None
                 # Each repeat times every config back to back, so per-repeat ratios cancel the
                 # slow drifts of a shared machine; their median is the most stable estimate.
-                paired = statistics.median(b / c for b, c in zip(base["latencies_ms"], row["latencies_ms"]))
+                # With adjacent pairing (the baseline timed right before each config) the pair is
+                # a second apart instead of a round of configurations: tighter still.
+                paired = row.get("speedup_adjacent") or statistics.median(
+                    b / c for b, c in zip(base["latencies_ms"], row["latencies_ms"]))
                 row["speedup_paired"] = paired
                 row["gain_vs_ideal_paired"] = (paired - 1) / ideal if ideal > 0 else None
         tome = {r["r"]: r for r in rows if r["label"] == f"tome@{r['r']:g}" and "latencies_ms" in r}
         for row in rows:
             ref = tome.get(row["r"])
             if ref is not None and "latencies_ms" in row:
-                # throughput relative to ToMe at the same r (1.0 = as fast as ToMe)
-                row["vs_tome_paired"] = statistics.median(c / t for c, t in zip(ref["latencies_ms"], row["latencies_ms"]))
+                # throughput relative to ToMe at the same r (1.0 = as fast as ToMe): the ratio of
+                # the two paired speed-ups where pairs are adjacent, else per-round latencies
+                if row.get("speedup_adjacent") and ref.get("speedup_adjacent"):
+                    row["vs_tome_paired"] = row["speedup_adjacent"] / ref["speedup_adjacent"]
+                else:
+                    row["vs_tome_paired"] = statistics.median(c / t for c, t in zip(ref["latencies_ms"], row["latencies_ms"]))
     return rows
 
 

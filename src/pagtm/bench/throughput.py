@@ -54,6 +54,14 @@ class Config:
 class Timing:
     seconds: list[float]
     batch: int
+    baseline_seconds: list[float] | None = None  # the baseline timed right before each of ``seconds``
+
+    @property
+    def speedup_adjacent(self) -> float | None:
+        """Median over repeats of baseline / this, each pair timed back to back (None without)."""
+        if not self.baseline_seconds:
+            return None
+        return statistics.median(b / s for b, s in zip(self.baseline_seconds, self.seconds))
 
     @property
     def median(self) -> float:
@@ -77,7 +85,8 @@ def _sync(device: torch.device) -> None:
 @torch.inference_mode()
 def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
                  warmup: int = 1, autocast_dtype: torch.dtype | None = None,
-                 runners: dict | None = None, cold: dict | None = None) -> dict[str, Timing]:
+                 runners: dict | None = None, cold: dict | None = None,
+                 paired: bool = True) -> dict[str, Timing]:
     """Latency of ``model.forward_features(images)`` per config, interleaved over repeats: every
     repeat runs each config once, so slow drifts of the machine hit all configs alike.
 
@@ -85,6 +94,8 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
     ONNX Runtime or OpenVINO, a compiled model); then ``model`` is not called for that label.
     cold: if a dict, receives label -> seconds of the very first forward (before warm-up).
     The warm-up of a config runs its whole forward, so it covers every token count it meets.
+    paired: time the first config (the baseline) again right before each other config's turn
+    (see :func:`time_callables`).
     """
     device = images.device
 
@@ -96,7 +107,8 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
     calls = {c.label: runners.get(c.label, forward) for c in configs}
     # the shared model is patched for each config right before its (untimed) turn
     prepare = {c.label: (lambda c=c: c.apply(model)) for c in configs if c.label not in runners}
-    timings, first = time_callables(calls, images.shape[0], repeats, warmup, lambda: _sync(device), prepare)
+    baseline = configs[0].label if paired and configs else None
+    timings, first = time_callables(calls, images.shape[0], repeats, warmup, lambda: _sync(device), prepare, baseline)
     merging.remove(model)
     if cold is not None:
         cold.update(first)
@@ -119,29 +131,38 @@ def peak_memory(model: torch.nn.Module, cfg: Config, images: torch.Tensor) -> in
 
 
 def time_callables(runners: dict, batch: int, repeats: int = 5, warmup: int = 1,
-                   sync=lambda: None, prepare: dict | None = None) -> tuple[dict[str, Timing], dict[str, float]]:
+                   sync=lambda: None, prepare: dict | None = None,
+                   baseline: str | None = None) -> tuple[dict[str, Timing], dict[str, float]]:
     """Interleaved timing of label -> zero-argument callables (one forward each): every repeat
     runs each once, back to back. ``prepare[label]``, if given, runs untimed before each turn.
     The first call of each is timed apart (cold) and is its warm-up, with ``warmup - 1`` more.
+
+    baseline: a label timed again right before every other label's timed call; each Timing then
+    carries those adjacent baseline times (``baseline_seconds``), so a speed-up can be paired
+    over about a second instead of a whole round of configurations: on a shared machine the
+    load changes faster than a round of a dozen configurations takes.
     Returns (timings, seconds of each one's very first call)."""
     times: dict[str, list[float]] = {label: [] for label in runners}
+    adjacent: dict[str, list[float]] = {label: [] for label in runners}
     cold: dict[str, float] = {}
     prepare = prepare or {}
+
+    def timed(label: str) -> float:
+        if label in prepare:
+            prepare[label]()
+        sync()
+        start = time.perf_counter()
+        runners[label]()
+        sync()
+        return time.perf_counter() - start
+
     for rep in range(repeats):
-        for label, run in runners.items():
-            if label in prepare:
-                prepare[label]()
+        for label in runners:
             if rep == 0:
-                sync()
-                start = time.perf_counter()
-                run()
-                sync()
-                cold[label] = time.perf_counter() - start
+                cold[label] = timed(label)
                 for _ in range(warmup - 1):
-                    run()
-            sync()
-            start = time.perf_counter()
-            run()
-            sync()
-            times[label].append(time.perf_counter() - start)
-    return {label: Timing(ts, batch) for label, ts in times.items()}, cold
+                    runners[label]()
+            if baseline is not None and label != baseline:
+                adjacent[label].append(timed(baseline))
+            times[label].append(timed(label))
+    return {label: Timing(ts, batch, adjacent[label] or None) for label, ts in times.items()}, cold

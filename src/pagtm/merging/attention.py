@@ -116,10 +116,10 @@ def attention(
         out = probs @ v
         extras.probs = probs
     elif return_importance:
-        if torch.compiler.is_compiling():  # an opaque op: inductor's own softmax is slower here
-            out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, mask)
-        elif _exporting():  # ONNX / tracing: one batch-generic graph, no chunk loop
+        if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():  # one batch-generic graph
             out, extras.importance = _explicit(q, k, v, scale, mask)
+        elif torch.compiler.is_compiling():  # an opaque op: inductor's own softmax is slower here
+            out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, mask)
         else:
             out, extras.importance = _chunked_explicit(q, k, v, scale, mask)
     else:
