@@ -34,6 +34,9 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast (AMX CPUs, GPUs)")
     ap.add_argument("--cls-importance", action="store_true",
                     help="also time PAGTM with importance='cls' (CLS-row importance next to SDPA)")
+    ap.add_argument("--runs", type=int, default=1,
+                    help="repeat the whole interleaved timing this many times and add a table of the paired "
+                         "speed-ups of every run with their median (this CPU's speed changes between runs)")
     ap.add_argument("--out", default="runs/table3")
     args = ap.parse_args()
     out = Path(args.out)
@@ -53,16 +56,47 @@ def main() -> None:
             if args.cls_importance:
                 configs.append(Config("pagtm", float(r), {"importance": "cls"}))
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
-        rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None)
+        amp = torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None
+        rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=amp)
+        if args.runs > 1:
+            more = [bench(model, configs, images, repeats=args.repeats, autocast_dtype=amp) for _ in range(args.runs - 1)]
+            every = [rows] + more
+            for i, row in enumerate(rows):
+                row["speedup_paired_runs"] = [run[i].get("speedup_paired") for run in every]
+                row["vs_tome_paired_runs"] = [run[i].get("vs_tome_paired") for run in every]
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
                  f"({env['cuda'] or env['processor']}, {env['threads']} threads)")
         table = markdown_table(rows)
+        if args.runs > 1:
+            table += "\n\n" + runs_table(rows, args.runs)
         print(f"\n{title}\n\n{table}")
         text.append(f"### {title}\n\n{table}")
         results["tables"][name] = rows
     (out / "table3.md").write_text("\n\n".join(text) + "\n")
     (out / "table3.json").write_text(json.dumps(results, indent=2))
+
+
+def runs_table(rows: list[dict], runs: int) -> str:
+    """Paired speed-up of every run (the table above is the first) and their median."""
+    import statistics
+
+    lines = [f"Paired speed-up in each of {runs} runs, and the median (gain / ideal and vs ToMe from the medians):", "",
+             "| Method | r | " + " | ".join(f"run {i + 1}" for i in range(runs)) + " | median | Gain / ideal gain | vs ToMe |",
+             "|---|---|" + "---|" * (runs + 3)]
+    for row in rows:
+        sp = row.get("speedup_paired_runs")
+        if not sp or sp[0] is None:
+            continue
+        med = statistics.median(sp)
+        ideal = row["ideal_gain_pct"] / 100
+        vt = [v for v in row["vs_tome_paired_runs"] if v is not None]
+        label = row["label"].split("@")[0] + (" " + ",".join(f"{k}={v}" for k, v in row["options"].items())
+                                              if row["options"] else "")
+        lines.append(f"| {label} | {row['r']:g} | " + " | ".join(f"x{v:.3f}" for v in sp) + f" | x{med:.3f} | "
+                     + (f"{100 * (med - 1) / ideal:.0f}%" if ideal > 0 else "-") + " | "
+                     + (f"{100 * statistics.median(vt):.0f}%" if vt else "-") + " |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
