@@ -151,7 +151,7 @@ class PAGTM(ReductionMethod):
                 bias = (-b[:, None] * i_dst).unsqueeze(1)  # [B, 1, nd]
                 src_bias = -b[:, None] * i_src
             if cfg.use_pos:  # in place where possible: fresh [B, ns, nd] buffers cost page faults on CPU
-                d = pair_distance(state.pos, state.grid[1], src, dst).to(dtype).reshape(B, -1)
+                d = pair_distance(state.pos, state.grid[1], src, dst).to(dtype).reshape(B, ns * nd)
                 lo, hi = d.amin(dim=1), d.amax(dim=1)
                 d = d.view(B, ns, nd).mul_((-cfg.lambda_pos / (hi - lo + cfg.eps)).view(B, 1, 1))
                 bias = d if bias is None else d.add_(bias)
