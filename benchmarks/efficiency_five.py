@@ -20,7 +20,7 @@ def main() -> None:
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--page", default="docs/efficiency.md")
     args = ap.parse_args()
-    parts = [MARK, "## The five methods at fp32 and bf16 (ViT-S/14)\n",
+    parts = [MARK, "## The five methods at fp32 and bf16\n",
              "All five on the same schedule (same tokens per block, so the same FLOPs up to each method's own "
              "merge step: PiToMe's energy needs an n x n similarity per block), timed in one interleaved run per "
              "precision on this 2-core CPU; columns as in Table III above.\n"]
