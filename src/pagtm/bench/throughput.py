@@ -13,10 +13,10 @@ import torch
 from .. import merging
 
 
-# oneDNN keeps 1024 compiled matmul/conv kernels by default. A benchmark that interleaves many
-# configurations (each a dozen token counts and several ops per block) evicts them, and every
-# forward then rebuilds kernels: up to ~20% slower in bf16, which a single deployed
-# configuration never sees. Benchmarks raise the capacity before the first kernel is built.
+# oneDNN keeps 1024 built matmul/conv kernels by default. A benchmark interleaves many
+# configurations (each a dozen token counts, several ops per block); if they ever outgrew the
+# cache every forward would rebuild kernels, which a single deployed configuration never does.
+# A precaution: on this CPU runs with and without it differed by no more than run-to-run noise.
 ONEDNN_CACHE_CAPACITY = "8192"
 
 
