@@ -11,10 +11,6 @@ the same runtime unreduced. First-call latency (cold) is reported next to the wa
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192")  # see pagtm.bench.throughput.keep_kernels_cached
-
 import argparse
 import copy
 import json
@@ -28,7 +24,7 @@ import torch
 import pagtm
 from pagtm.bench.report import environment
 from pagtm.bench.runtimes import export_onnx, exported_runner, torch_runner
-from pagtm.bench.throughput import time_callables
+from pagtm.bench.throughput import keep_kernels_cached, time_callables
 
 
 def main() -> None:
@@ -44,6 +40,7 @@ def main() -> None:
                     "with inductor freezing); slow to build")
     ap.add_argument("--out", default="runs/deploy")
     args = ap.parse_args()
+    keep_kernels_cached()  # before the first model runs: configurations interleave
     base = (pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model))
     x = torch.randn(args.batch_size, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
     methods = ["none"] + [m for m in args.methods.split(",") if m]

@@ -6,10 +6,6 @@ them) and the embedded ViT-S/14 at 322x322, methods x r, all configurations inte
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192")  # see pagtm.bench.throughput.keep_kernels_cached
-
 import argparse
 import json
 from pathlib import Path
@@ -19,6 +15,7 @@ import torch
 import pagtm
 from pagtm.bench import Config, bench, markdown_table
 from pagtm.bench.report import environment
+from pagtm.bench.throughput import keep_kernels_cached
 
 
 def main() -> None:
@@ -39,6 +36,7 @@ def main() -> None:
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
     ap.add_argument("--out", default="runs/table3")
     args = ap.parse_args()
+    keep_kernels_cached()  # before the first model runs: configurations interleave
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = environment()

@@ -10,20 +10,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdpa_flop_count
+from torch.utils.flop_counter import FlopCounterMode, flop_registry, register_flop_formula, sdpa_flop_count
 
 aten = torch.ops.aten
 _CPU_FLASH = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu", None)
 
 
-def flop_registry_keys():
-    from torch.utils.flop_counter import flop_registry
-
-    return flop_registry
-
 if _CPU_FLASH is not None:
-    from torch.utils.flop_counter import flop_registry
-
     if _CPU_FLASH.default not in flop_registry and _CPU_FLASH not in flop_registry:
 
         @register_flop_formula(_CPU_FLASH)
@@ -31,7 +24,7 @@ if _CPU_FLASH is not None:
             return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
-if aten.baddbmm_ not in flop_registry_keys():
+if aten.baddbmm_ not in flop_registry:
     # In-place baddbmm (PAGTM's fused pair scores) costs what baddbmm costs; the counter only knows the latter.
     @register_flop_formula(aten.baddbmm_)
     def _baddbmm_inplace_flop(self_shape, a_shape, b_shape, out_shape=None, **kwargs) -> int:

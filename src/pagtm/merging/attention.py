@@ -36,8 +36,26 @@ class AttentionExtras:
 EXPLICIT_CHUNK_BYTES = 4 << 20
 
 
+def _tracing_for_export() -> bool:
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+
+
 def _exporting() -> bool:
-    return torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()
+    return _tracing_for_export() or torch.compiler.is_compiling()
+
+
+def map_batch_chunks(fn, per_image_bytes: int, budget: int, *tensors: Tensor | None):
+    """fn over batch chunks of ``tensors`` (first dim B, None passed through) whose working set
+    stays within ``budget`` bytes at ``per_image_bytes`` each, outputs concatenated along dim 0.
+    fn returns a tensor or a tuple of tensors; one (empty) chunk runs for an empty batch."""
+    B = next(t for t in tensors if t is not None).shape[0]
+    step = max(1, budget // max(1, per_image_bytes))
+    parts = [fn(*(None if t is None else t[i : i + step] for t in tensors)) for i in range(0, max(B, 1), step)]
+    if len(parts) == 1:
+        return parts[0]
+    if isinstance(parts[0], tuple):
+        return tuple(torch.cat(p) for p in zip(*parts))
+    return torch.cat(parts)
 
 
 def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
@@ -60,16 +78,9 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None
 
 def _chunked_explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
     """:func:`_explicit` over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` probabilities."""
-    B, heads, N, _ = q.shape
-    chunk = max(1, EXPLICIT_CHUNK_BYTES // max(1, heads * N * N * q.element_size()))
-    parts = [
-        _explicit(q[i : i + chunk], k[i : i + chunk], v[i : i + chunk], scale,
-                  None if mask is None else mask[i : i + chunk])
-        for i in range(0, max(B, 1), chunk)  # one (empty) chunk for an empty batch
-    ]
-    if len(parts) == 1:
-        return parts[0]
-    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    _, heads, N, _ = q.shape
+    return map_batch_chunks(lambda q, k, v, mask: _explicit(q, k, v, scale, mask),
+                            heads * N * N * q.element_size(), EXPLICIT_CHUNK_BYTES, q, k, v, mask)
 
 
 @torch.library.custom_op("pagtm::attention_importance", mutates_args=())
@@ -116,7 +127,7 @@ def attention(
         out = probs @ v
         extras.probs = probs
     elif return_importance:
-        if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():  # one batch-generic graph
+        if _tracing_for_export():  # one batch-generic graph
             out, extras.importance = _explicit(q, k, v, scale, mask)
         elif torch.compiler.is_compiling():  # an opaque op: inductor's own softmax is slower here
             out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, mask)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..attention import _exporting
+from ..attention import _exporting, map_batch_chunks
 from ..base import ReductionMethod
 from ..config import Option
 from ..registry import register
@@ -31,18 +31,19 @@ def energy_scores(keys: Tensor, margin: float, alpha: float) -> Tensor:
     with torch.autocast(keys.device.type, enabled=False):
         k = keys.to(dtype)
         k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        B, n = k.shape[:2]
-        step = max(B, 1) if _exporting() else max(1, ENERGY_CHUNK_BYTES // max(1, n * n * k.element_size()))
-        parts = []
-        for i in range(0, max(B, 1), step):  # one (empty) chunk for an empty batch
-            kc = k[i : i + step]
+        n = k.shape[1]
+
+        def energy(kc: Tensor) -> Tensor:
             sim = kc @ kc.transpose(1, 2)  # [b, n, n]
             low = (sim - margin).expm1_()
             if alpha != 1:
                 low.mul_(alpha)
             f = torch.where(sim >= margin, sim, low)
-            parts.append((f.sum(dim=-1) - f.diagonal(dim1=1, dim2=2)) / n)  # no self-edges
-        return torch.cat(parts) if len(parts) > 1 else parts[0]
+            return (f.sum(dim=-1) - f.diagonal(dim1=1, dim2=2)) / n  # no self-edges
+
+        if _exporting():  # one batch-generic graph
+            return energy(k)
+        return map_batch_chunks(energy, n * n * k.element_size(), ENERGY_CHUNK_BYTES, k)
 
 
 def energy_split(energy: Tensor, m: int) -> tuple[Tensor, Tensor]:
