@@ -24,6 +24,7 @@ import torch
 import pagtm
 from pagtm.bench.report import environment
 from pagtm.bench.runtimes import export_onnx, exported_runner, torch_runner
+from pagtm.bench.allocator import keep_freed_memory
 from pagtm.bench.throughput import keep_kernels_cached, time_callables
 
 
@@ -38,9 +39,13 @@ def main() -> None:
     ap.add_argument("--runtimes", default="eager,bf16,bf16-weights,onnxruntime,openvino,openvino-bf16")
     ap.add_argument("--compile", action="store_true", help="also torch.compile (bf16 autocast, and bf16 weights "
                     "with inductor freezing); slow to build")
+    ap.add_argument("--keep-freed-memory", action="store_true",
+                    help="glibc malloc keeps freed memory (no page faults per forward; pagtm.bench.allocator)")
     ap.add_argument("--out", default="runs/deploy")
     args = ap.parse_args()
     keep_kernels_cached()  # before the first model runs: configurations interleave
+    if args.keep_freed_memory and not keep_freed_memory():
+        raise SystemExit("--keep-freed-memory: this process's malloc is not glibc's (use jemalloc/tcmalloc instead)")
     base = (pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model))
     x = torch.randn(args.batch_size, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
     methods = ["none"] + [m for m in args.methods.split(",") if m]
@@ -82,16 +87,18 @@ def main() -> None:
             "vs_eager_fp32_none": statistics.median(a / b for a, b in zip(ref, t.seconds)),
             "vs_same_runtime_none": statistics.median(a / b for a, b in zip(same, t.seconds)),
             "latencies_ms": [1000 * s for s in t.seconds],
+            "page_faults": statistics.median(t.page_faults),
         })
     env = environment()
     head = (f"{args.model}, {args.size}x{args.size}, batch {args.batch_size}, r = {args.r:g}, {args.repeats} repeats, "
-            f"torch {env['torch']}, {env['threads']} threads")
+            f"torch {env['torch']}, {env['threads']} threads, malloc: "
+            f"{'glibc, freed memory kept' if args.keep_freed_memory else 'glibc default'}")
     lines = [head, "", "| Runtime | Method | Latency ms (median) | First call ms | Imgs/s | vs eager fp32 unreduced "
-             "| vs same runtime unreduced | Build s |", "|---|---|---|---|---|---|---|---|"]
+             "| vs same runtime unreduced | Build s | Page faults / forward |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['runtime']} | {r['method']} | {r['latency_ms']:.0f} | {r['cold_ms']:.0f} | "
                      f"{r['images_per_s']:.2f} | x{r['vs_eager_fp32_none']:.2f} | x{r['vs_same_runtime_none']:.3f} | "
-                     f"{r['build_s']:.0f} |")
+                     f"{r['build_s']:.0f} | {r['page_faults'] / 1000:.1f}k |")
     text = "\n".join(lines)
     print(text)
     out = Path(args.out)

@@ -15,6 +15,7 @@ import torch
 import pagtm
 from pagtm.bench import Config, bench, markdown_table
 from pagtm.bench.report import environment
+from pagtm.bench.allocator import keep_freed_memory
 from pagtm.bench.throughput import keep_kernels_cached
 
 
@@ -34,9 +35,13 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
+    ap.add_argument("--keep-freed-memory", action="store_true",
+                    help="glibc malloc keeps freed memory (no page faults per forward; pagtm.bench.allocator)")
     ap.add_argument("--out", default="runs/table3")
     args = ap.parse_args()
     keep_kernels_cached()  # before the first model runs: configurations interleave
+    if args.keep_freed_memory and not keep_freed_memory():
+        raise SystemExit("--keep-freed-memory: this process's malloc is not glibc's (use jemalloc/tcmalloc instead)")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = environment()
@@ -64,7 +69,8 @@ def main() -> None:
                 row["vs_tome_paired_runs"] = [run[i].get("vs_tome_paired") for run in every]
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
-                 f"({env['cuda'] or env['processor']}, {env['threads']} threads)")
+                 f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: "
+                 f"{'glibc, freed memory kept' if args.keep_freed_memory else 'glibc default'}")
         table = markdown_table(rows)
         if args.runs > 1:
             table += "\n\n" + runs_table(rows, args.runs)

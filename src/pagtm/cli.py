@@ -449,13 +449,24 @@ def ablate_cmd(r, readings, **kw):
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
 @click.option("--salad-head", is_flag=True, help="also count SALAD's head on the kept tokens (the paper's SALAD row)")
 @click.option("--threads", default=None, type=POSITIVE)
+@click.option("--keep-freed-memory", is_flag=True,
+              help="glibc malloc keeps freed memory instead of unmapping it (no page faults per forward; "
+                   "what jemalloc/tcmalloc also give). Off: the default allocator, as most users run")
 @click.option("--out", default="runs/bench", show_default=True, type=click.Path(file_okay=False))
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
-              memory, salad_head, threads, out):
+              memory, salad_head, threads, keep_freed_memory, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from .bench.throughput import keep_kernels_cached
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
+    allocator = "glibc default"
+    if keep_freed_memory:
+        from .bench.allocator import keep_freed_memory as keep
+
+        if not keep():
+            raise click.BadParameter("this process's malloc is not glibc's (or ignores mallopt); use jemalloc or "
+                                     "tcmalloc through LD_PRELOAD instead", param_hint="--keep-freed-memory")
+        allocator = "glibc, freed memory kept"
     import torch
 
     from . import models
@@ -521,7 +532,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device}, "
              f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' and runtime == 'torch' else ''}, "
              f"{runtime}{' compiled' if compiled else ''} "
-             f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}")
+             f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}")
     text = title + "\n\n" + markdown_table(rows)
     text += "\n\nMerge step alone (GMACs per image, inside the paper-convention column): " + ", ".join(
         f"{r['label']} {r['merge_gmacs']:.3f}" for r in rows if r["method"] != "none")
@@ -539,7 +550,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                                                  "model": model_name, "image_size": image_size,
                                                  "batch_size": batch_size, "dtype": dtype, "cast": cast,
                                                  "runtime": runtime, "compile": compiled,
-                                                 "rows": rows}, indent=2))
+                                                 "allocator": allocator, "rows": rows}, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
 
 

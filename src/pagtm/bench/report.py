@@ -55,6 +55,8 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
                         "images_per_s": t.images_per_s, "images_per_s_best": t.batch / lo,
                         "latencies_ms": [1000 * x for x in t.seconds], "peak_mem_mb": None,
                         "speedup_adjacent": t.speedup_adjacent,
+                        "page_faults": statistics.median(t.page_faults) if t.page_faults else None,
+                        "system_ms": 1000 * statistics.median(t.system_seconds) if t.system_seconds else None,
                         "baseline_latencies_ms": [1000 * x for x in t.baseline_seconds or []]})
             mem = peak_memory(model, cfg, images)
             row["peak_mem_mb"] = None if mem is None else mem / 2**20
@@ -106,14 +108,18 @@ def _pct(v: float | None) -> str:
     return "-" if v is None or abs(v) < 1e-9 else f"{v:+.1f}%"
 
 
+def _faults(n: float | None) -> str:
+    return "-" if n is None else f"{n / 1000:.1f}k" if n >= 1000 else f"{n:.0f}"
+
+
 def markdown_table(rows: list[dict]) -> str:
     timed = "images_per_s" in rows[0]
     head = "| Method | r | GMACs, paper conv. | GFLOPs, full | Patch tokens, last block |"
     sep = "|---|---|---|---|---|"
     if timed:
         head += (" Latency ms, median (min-max) | First forward ms | Imgs/s, median | Speed-up, paired | "
-                 "Gain / ideal gain | vs ToMe |")
-        sep += "---|---|---|---|---|---|"
+                 "Gain / ideal gain | vs ToMe | Page faults / forward |")
+        sep += "---|---|---|---|---|---|---|"
     lines = [head, sep]
     for r in rows:
         name = r["label"].split("@")[0] + ("".join(" " + o for o in r["label"].split(",")[1:]))
@@ -125,7 +131,7 @@ def markdown_table(rows: list[dict]) -> str:
                      f"{r['cold_ms']:.0f} | "
                      f"{r['images_per_s']:.2f} ({_pct(r.get('throughput_change_pct'))}) | "
                      f"{'-' if sp is None or g is None else f'x{sp:.3f}'} | {'-' if g is None else f'{100 * g:.0f}%'} | "
-                     f"{'-' if vt is None else f'{100 * vt:.0f}%'} |")
+                     f"{'-' if vt is None else f'{100 * vt:.0f}%'} | {_faults(r.get('page_faults'))} |")
         lines.append(line)
     return "\n".join(lines)
 

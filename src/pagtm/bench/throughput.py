@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .. import merging
+from .allocator import KernelTime
 
 
 # oneDNN keeps 1024 built matmul/conv kernels by default. A benchmark interleaves many
@@ -55,6 +56,8 @@ class Timing:
     seconds: list[float]
     batch: int
     baseline_seconds: list[float] | None = None  # the baseline timed right before each of ``seconds``
+    page_faults: list[int] | None = None  # minor page faults of the process during each of ``seconds``
+    system_seconds: list[float] | None = None  # kernel CPU time (all threads) during each of ``seconds``
 
     @property
     def speedup_adjacent(self) -> float | None:
@@ -144,17 +147,22 @@ def time_callables(runners: dict, batch: int, repeats: int = 5, warmup: int = 1,
     Returns (timings, seconds of each one's very first call)."""
     times: dict[str, list[float]] = {label: [] for label in runners}
     adjacent: dict[str, list[float]] = {label: [] for label in runners}
+    kernel: dict[str, list[KernelTime]] = {label: [] for label in runners}
     cold: dict[str, float] = {}
     prepare = prepare or {}
 
-    def timed(label: str) -> float:
+    def timed(label: str, record: bool = False) -> float:
         if label in prepare:
             prepare[label]()
         sync()
-        start = time.perf_counter()
-        runners[label]()
-        sync()
-        return time.perf_counter() - start
+        with KernelTime() as k:
+            start = time.perf_counter()
+            runners[label]()
+            sync()
+            seconds = time.perf_counter() - start
+        if record:
+            kernel[label].append(k)
+        return seconds
 
     for rep in range(repeats):
         for label in runners:
@@ -164,5 +172,6 @@ def time_callables(runners: dict, batch: int, repeats: int = 5, warmup: int = 1,
                     runners[label]()
             if baseline is not None and label != baseline:
                 adjacent[label].append(timed(baseline))
-            times[label].append(timed(label))
-    return {label: Timing(ts, batch, adjacent[label] or None) for label, ts in times.items()}, cold
+            times[label].append(timed(label, record=True))
+    return {label: Timing(ts, batch, adjacent[label] or None, [k.minor_faults for k in kernel[label]],
+                          [k.system_s for k in kernel[label]]) for label, ts in times.items()}, cold

@@ -1,0 +1,77 @@
+"""keep_freed_memory really stops the per-forward page faults; KernelTime counts them."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from pagtm.bench.allocator import KernelTime
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc and getrusage: Linux")
+
+# Three forwards of a random-weight ViT-S/14 at batch 24 after two warm-ups: its MLP activations
+# (38 MB) are above glibc's largest mmap threshold, so the default allocator maps and faults them
+# in afresh every forward (~500k faults here); with freed memory kept, the heap is reused.
+_SCRIPT = textwrap.dedent("""
+    import json, sys, torch, pagtm
+    from pagtm.bench.allocator import KernelTime, keep_freed_memory
+    kept = keep_freed_memory() if sys.argv[1] == "keep" else None
+    model = pagtm.models.create_model("dinov2_vits14").eval()
+    x = torch.randn(24, 3, 224, 224)
+    with torch.inference_mode():
+        for _ in range(2):
+            model(x)
+        with KernelTime() as k:
+            for _ in range(3):
+                model(x)
+    print(json.dumps({"kept": kept, "faults": k.minor_faults}))
+""")
+
+
+def _faults(mode: str) -> dict:
+    import json
+
+    out = subprocess.run([sys.executable, "-c", _SCRIPT, mode], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@linux_only
+def test_kernel_time_counts_faults_of_fresh_memory():
+    import torch
+
+    with KernelTime() as k:
+        torch.empty(8 << 20).fill_(1.0)  # 32 MB: above glibc's largest mmap threshold, fresh pages
+    assert k.minor_faults >= 4000  # 32 MB / 4 KB = 8192 pages (fewer with huge pages)
+    assert k.system_s >= 0
+
+
+@linux_only
+def test_keep_freed_memory_stops_page_faults():
+    default, kept = _faults("default"), _faults("keep")
+    if kept["kept"] is False:
+        pytest.skip("malloc here is not glibc's (mallopt refused): nothing to test")
+    assert default["faults"] >= 100_000, default  # 38 MB blocks mapped and faulted in every forward
+    assert kept["faults"] < default["faults"] / 20, (kept, default)  # (0 to 9k here: the heap settles)
+
+
+def test_bench_cli_names_the_allocator(tmp_path, monkeypatch):
+    """``pagtm bench --keep-freed-memory`` says so in its table; a refused mallopt is an error."""
+    from click.testing import CliRunner
+
+    import pagtm.bench.allocator as allocator
+    from pagtm.cli import main
+
+    args = ["bench", "--no-time", "--methods", "none,tome", "--r", "0.5", "--size", "224", "--batch-size", "1",
+            "--model", "dinov2_vits14", "--out", str(tmp_path / "b")]
+    calls = []
+    monkeypatch.setattr(allocator, "keep_freed_memory", lambda: calls.append(1) or True)  # the process stays as is
+    res = CliRunner().invoke(main, args + ["--keep-freed-memory"])
+    assert res.exit_code == 0, res.output
+    assert calls and "malloc: glibc, freed memory kept" in res.output
+    assert "malloc: glibc default" in CliRunner().invoke(main, args).output
+    monkeypatch.setattr(allocator, "keep_freed_memory", lambda: False)
+    res = CliRunner().invoke(main, args + ["--keep-freed-memory"])
+    assert res.exit_code != 0 and "not glibc's" in res.output
