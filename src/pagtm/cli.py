@@ -241,8 +241,10 @@ def common_options(f):
                      help="run both directions and pool their queries (twice the queries for every interval and test)"),
         click.option("--no-cache", is_flag=True, help="recompute descriptors instead of reading the cache"),
         click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads"),
-        click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16", "fp16"]),
-                     help="backbone precision: bf16/fp16 run under torch.autocast (bf16: AMX CPUs, fp16: GPUs)"),
+        click.option("--dtype", default="fp32", show_default=True,
+                     type=click.Choice(["fp32", "bf16", "fp16", "bf16-weights"]),
+                     help="backbone precision: bf16/fp16 run under torch.autocast (bf16: AMX CPUs, fp16: GPUs); "
+                          "bf16-weights: the model cast with model.to(torch.bfloat16)"),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -276,6 +278,9 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     dataset = open_dataset(resolve(data))
     dataset = (dataset.reversed() if reverse else dataset).subset(limit)
     model = models.load(model_name, weights)
+    from .vpr.encode import weight_dtype
+
+    model = model.to(weight_dtype(dtype))
     setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
                   cache_dir=None if no_cache else cache_dir(), dtype=dtype)

@@ -85,3 +85,28 @@ def test_both_directions_pool_their_queries(gardens, tmp_path, monkeypatch):
         assert row["cls_R@1"] * 12 / 100 == pytest.approx(round(row["cls_R@1"] * 12 / 100), abs=0.01)  # k of 12
     bad = CliRunner().invoke(main, ["table", "--data", str(gardens), "--reverse", "--both-directions"])
     assert bad.exit_code == 2 and "exclude each other" in bad.output
+
+
+def test_bf16_weights_evaluation(gardens, tmp_path, monkeypatch):
+    """``--dtype bf16-weights`` evaluates the model cast with model.to(torch.bfloat16), cached apart
+    from fp32; an Evaluator whose Setup says otherwise than its model's weights refuses."""
+    import torch
+
+    import pagtm
+
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    runner = CliRunner()
+    rows = {}
+    for dtype in ("fp32", "bf16-weights"):
+        res = runner.invoke(main, ["eval", "--data", str(gardens), "--limit", "6", "--agg", "cls,gem", "--method", "pagtm",
+                                   "--r", "0.5", "--batch-size", "6", "--dtype", dtype, "--out", str(tmp_path / dtype)])
+        assert res.exit_code == 0, res.output
+        data = json.loads((tmp_path / dtype / "eval.json").read_text())
+        assert data["dtype"] == dtype
+        rows[dtype] = data["rows"][0]
+    assert rows["bf16-weights"]["tokens_removed"] == rows["fp32"]["tokens_removed"] == 12 * 22
+    ds = gardens_point(gardens).subset(4)
+    with pytest.raises(ValueError, match=r"cast it with model.to\(torch.bfloat16\)"):
+        Evaluator(pagtm.models.load("dinov2_vits14"), ds, Setup(dtype="bf16-weights"))
+    with pytest.raises(ValueError, match="load it in float32"):
+        Evaluator(pagtm.models.load("dinov2_vits14").to(torch.bfloat16), ds, Setup(dtype="bf16"))

@@ -31,13 +31,26 @@ def load_batches(paths: Sequence[Path], size: int, batch_size: int) -> Iterator[
         yield torch.stack(batch)
 
 
-DTYPES: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+# Backbone precision by name: the autocast dtype ("bf16": torch.autocast, the weights stay
+# float32), and the weights' dtype ("bf16-weights": the model cast with model.to(torch.bfloat16)).
+DTYPES: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16,
+                                         "bf16-weights": None}
+WEIGHT_DTYPES: dict[str, torch.dtype] = {"bf16-weights": torch.bfloat16}
+
+
+def weight_dtype(precision: str) -> torch.dtype:
+    """The parameter dtype a backbone must have for ``precision`` (float32 but for "*-weights")."""
+    return WEIGHT_DTYPES.get(precision, torch.float32)
 
 
 def encode_batch(model: nn.Module, images: torch.Tensor, autocast_dtype: torch.dtype | None = None) -> TokenSet:
     """The float32 TokenSet of one batch, the backbone run under ``torch.autocast`` in
-    ``autocast_dtype`` when given (bf16 on AMX CPUs). Call inside ``torch.inference_mode()``."""
-    device_type = next(model.parameters()).device.type
+    ``autocast_dtype`` when given (bf16 on AMX CPUs). A model cast to a reduced precision
+    (``model.to(torch.bfloat16)``) gets the images in its dtype. Call inside ``torch.inference_mode()``."""
+    param = next(model.parameters())
+    device_type = param.device.type
+    if param.dtype != images.dtype and param.dtype.is_floating_point:
+        images = images.to(param.dtype)
     with torch.autocast(device_type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
         tokens: TokenSet = encode_tokens(model, images)
     return tokens.to_float()

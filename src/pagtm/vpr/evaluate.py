@@ -9,6 +9,7 @@ from typing import Any
 from pathlib import Path
 
 import numpy as np
+import torch
 from torch import nn
 
 from .. import merging
@@ -18,7 +19,7 @@ from ..models import embedded
 from . import aggregators as aggs
 from .datasets import VPRDataset
 from .cache import DescriptorCache, array_digest, combine, file_digest
-from .encode import DTYPES, encode_images
+from .encode import DTYPES, encode_images, weight_dtype
 from .retrieval import RECALL_VALUES, recall_at_n, search
 from .stats import ALPHA, bootstrap_ci, descriptor_drift, hits_at_n, mcnemar_exact, top1_agreement
 
@@ -55,7 +56,7 @@ class Setup:
     model_id: str = "dinov2_vits14:embedded"
     cache_dir: Path | None = None
     vlad_max_tokens: int = 100_000
-    dtype: str = "fp32"  # backbone precision: "fp32", or "bf16"/"fp16" under torch.autocast
+    dtype: str = "fp32"  # backbone precision: "fp32", "bf16"/"fp16" under torch.autocast, "bf16-weights" cast
     index: Any = None  # pagtm.vpr.index.IndexKnobs of an approximate faiss index; None: exact search
     nprobe: int | None = None
 
@@ -115,6 +116,11 @@ class Evaluator:
         self._base_top1: dict[str, np.ndarray] | None = None
         for name in setup.aggregators:
             aggs.build(name, vocabulary=np.zeros((1, 1)))  # fail early on an unknown name
+        want, have = weight_dtype(setup.dtype), next(model.parameters()).dtype
+        if have != want:  # descriptors would be cached under a precision they were not computed in
+            raise ValueError(f"Setup(dtype={setup.dtype!r}) needs the model's weights in {want}, but they are {have}; "
+                             + (f"cast it with model.to({want})" if want != torch.float32 else
+                                "load it in float32 (use dtype='bf16-weights' for a bf16-cast model)"))
         host = find_host(model)
         self.depth = len(host.blocks())
         side = setup.image_size // host.patch_size()
