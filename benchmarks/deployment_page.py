@@ -1,6 +1,7 @@
 """Assemble docs/deployment.md from benchmark outputs (numbers copied, never typed):
 runs/deploy_* (benchmarks/deploy.py), runs/table3_bf16 (benchmarks/table3.py --bf16),
-runs/gardens_bf16 (pagtm table --dtype bf16), runs/micro_merge.md (benchmarks/micro_merge.py) and the prose in docs/deployment_notes.md.
+runs/gardens_bf16* (pagtm table --dtype bf16 / bf16-weights), runs/bench_faults_* (pagtm bench
+[--keep-freed-memory]), runs/micro_merge.md (benchmarks/micro_merge.py) and the prose in docs/deployment_notes.md.
 
     python benchmarks/deployment_page.py --out docs/deployment.md
 """
@@ -20,9 +21,11 @@ def _section(title: str, command: str, md: Path) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--deploy", nargs="*", default=["runs/deploy_vits", "runs/deploy_compile"])
-    ap.add_argument("--table3", default="runs/table3_bf16")
-    ap.add_argument("--recall", nargs="*", default=["runs/gardens_bf16"])
+    ap.add_argument("--deploy", nargs="*", default=["runs/deploy_vits", "runs/deploy_compile", "runs/deploy_compile_kept"])
+    ap.add_argument("--table3", nargs="*", default=["runs/table3_bf16", "runs/table3_bf16_kept"])
+    ap.add_argument("--faults", nargs="*", default=["runs/bench_faults_default", "runs/bench_faults_kept"],
+                    help="pagtm bench folders, with and without --keep-freed-memory")
+    ap.add_argument("--recall", nargs="*", default=["runs/gardens_bf16", "runs/gardens_bf16w"])
     ap.add_argument("--micro", default="runs/micro_merge.md")
     ap.add_argument("--notes", default="docs/deployment_notes.md")
     ap.add_argument("--out", default="docs/deployment.md")
@@ -33,16 +36,27 @@ def main() -> None:
             meta = json.loads((d / "deploy.json").read_text())
             title = ("Eager and compiled torch in one run" if "--compile" in meta["command"]
                      else "Every runtime in one run")
+            if "--keep-freed-memory" in meta["command"]:
+                title += ", freed memory kept (no page faults)"
             parts.append(_section(title, meta["command"], d / "deploy.md"))
-    t3 = Path(args.table3)
-    if (t3 / "table3.json").is_file():
-        meta = json.loads((t3 / "table3.json").read_text())
-        parts.append(_section("Table III under bf16 autocast", meta.get("command", "python benchmarks/table3.py --bf16"),
-                              t3 / "table3.md"))
+    for t3 in map(Path, args.table3):
+        if (t3 / "table3.json").is_file():
+            meta = json.loads((t3 / "table3.json").read_text())
+            kept = meta.get("args", {}).get("keep_freed_memory")
+            title = "Table III under bf16 autocast" + (", freed memory kept (no page faults)" if kept else "")
+            parts.append(_section(title, meta.get("command", "python benchmarks/table3.py --bf16"), t3 / "table3.md"))
+    for d in map(Path, args.faults):
+        if (d / "bench.json").is_file():
+            meta = json.loads((d / "bench.json").read_text())
+            kept = meta.get("allocator", "").endswith("kept")
+            parts.append(_section("pagtm bench, " + ("freed memory kept" if kept else "default malloc"),
+                                  meta["command"], d / "bench.md"))
     for d in map(Path, args.recall):
         if (d / "table.json").is_file():
             meta = json.loads((d / "table.json").read_text())
-            parts.append(_section("Recall at bf16", meta["command"], d / "table.md"))
+            weights = meta.get("dtype") == "bf16-weights"
+            parts.append(_section("Recall at bf16" + (" weights (model.to(torch.bfloat16))" if weights else " autocast"),
+                                  meta["command"], d / "table.md"))
     if Path(args.micro).is_file():
         parts.append(_section("One merging block, piece by piece (ms, minimum of 15)",
                               f"python benchmarks/micro_merge.py --out {args.micro}", Path(args.micro)))

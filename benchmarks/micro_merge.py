@@ -34,6 +34,24 @@ def best_ms(fn, n: int = 15) -> float:
     return 1000 * best
 
 
+def sdpa_lse_importance(q, k, v, scale: float):
+    """Tried in 0.5.0 and not adopted: SDPA's output and log-sum-exp (the CPU flash kernel returns
+    it), then the importance as column sums of exp(q k^T scale - lse) from one more batched matmul,
+    the log-sum-exp folded into it as two bf16 parts (exact maths, in batch chunks as the explicit path)."""
+    out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(q, k, v, scale=scale)
+    hi = lse.to(q.dtype)
+    lo = (lse - hi.float()).to(q.dtype)
+    qa = torch.cat([q * scale, -hi.unsqueeze(-1), -lo.unsqueeze(-1)], dim=-1)
+    ka = torch.cat([k, torch.ones_like(k[..., :2])], dim=-1)
+    heads, n = q.shape[1], q.shape[2]
+
+    def colsum(qa, ka):
+        return (qa @ ka.transpose(-2, -1)).exp_().sum(dim=2).float().sum(dim=1)
+
+    received = A.map_batch_chunks(colsum, heads * n * n * q.element_size(), A.EXPLICIT_CHUNK_BYTES, qa, ka)
+    return out, received / (heads * n)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="runs/micro_merge.md")
@@ -42,10 +60,11 @@ def main() -> None:
     lines = []
     B, N, C = 8, 530, 384
     x = torch.randn(B, N, C, generator=torch.Generator().manual_seed(0))
-    lines.append("| precision | " + " | ".join(["attention (SDPA)", "attention + mean importance", "attention + CLS row",
+    lines.append("| precision | " + " | ".join(["attention (SDPA)", "attention + mean importance",
+                                         "SDPA + lse + column sums (not adopted)", "attention + CLS row",
                                          "MLP", "cosine", "grid + S_pos", "S_att", "select pairs", "PAGTM Eq. 5 + select",
                                          "PAGTM fused select", "bookkeeping", "weighted mean"]) + " |")
-    lines.append("|---" * 13 + "|")
+    lines.append("|---" * 14 + "|")
     for mode in ("fp32", "bf16 autocast", "bf16 weights"):
         blk = copy.deepcopy(model.blocks[3])
         xx = x
@@ -65,6 +84,8 @@ def main() -> None:
             cells = [
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True)),
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_importance=True)),
+                best_ms(lambda: blk.attn.proj(sdpa_lse_importance(*A.fused_qkv(blk.attn, xn), 64**-0.5)[0]
+                                              .transpose(1, 2).reshape(B, N, C))),
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_cls_probs=True)),
                 best_ms(lambda: blk.ls2(blk.mlp(blk.norm2(xr)))),
                 best_ms(lambda: cosine_scores(keys, src, dst)),
