@@ -1,7 +1,7 @@
 """Assemble docs/deployment.md from benchmark outputs (numbers copied, never typed):
 runs/deploy_* (benchmarks/deploy.py), runs/table3_bf16 (benchmarks/table3.py --bf16),
 runs/gardens_bf16* (pagtm table --dtype bf16 / bf16-weights), runs/bench_faults_* (pagtm bench
-[--keep-freed-memory]), runs/micro_merge.md (benchmarks/micro_merge.py) and the prose in docs/deployment_notes.md.
+[--keep-freed-memory]), runs/overhead_bf16* (benchmarks/overhead.py), runs/micro_merge.md (benchmarks/micro_merge.py) and the prose in docs/deployment_notes.md.
 
     python benchmarks/deployment_page.py --out docs/deployment.md
 """
@@ -25,6 +25,8 @@ def main() -> None:
     ap.add_argument("--table3", nargs="*", default=["runs/table3_bf16", "runs/table3_bf16_kept"])
     ap.add_argument("--faults", nargs="*", default=["runs/bench_faults_default", "runs/bench_faults_kept"],
                     help="pagtm bench folders, with and without --keep-freed-memory")
+    ap.add_argument("--overhead", nargs="*", default=["runs/overhead_bf16", "runs/overhead_bf16_2"],
+                    help="benchmarks/overhead.py outputs")
     ap.add_argument("--recall", nargs="*", default=["runs/gardens_bf16", "runs/gardens_bf16w"])
     ap.add_argument("--micro", default="runs/micro_merge.md")
     ap.add_argument("--notes", default="docs/deployment_notes.md")
@@ -51,6 +53,11 @@ def main() -> None:
             kept = meta.get("allocator", "").endswith("kept")
             parts.append(_section("pagtm bench, " + ("freed memory kept" if kept else "default malloc"),
                                   meta["command"], d / "bench.md"))
+    for i, d in enumerate(map(Path, args.overhead)):
+        if (d / "overhead.json").is_file():
+            meta = json.loads((d / "overhead.json").read_text())
+            parts.append(_section(f"What merging costs when it saves nothing (run {i + 1})", meta["command"],
+                                  d / "overhead.md"))
     for d in map(Path, args.recall):
         if (d / "table.json").is_file():
             meta = json.loads((d / "table.json").read_text())

@@ -92,3 +92,29 @@ def test_reduced_precision_matmul_falls_back_to_exact_distances():
         assert torch.equal(pair_distance(pos, 23, src, dst), grid_distance(pos, 23, src, dst))
     finally:
         torch.set_float32_matmul_precision(old)
+
+
+@pytest.mark.parametrize("kind", ["float32", "bfloat16", "ties"])
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_select_pairs_equals_the_full_max(kind, with_bias):
+    """select_pairs looks the best destination up for the chosen sources only: the same picks as
+    one max with indices over every source, ties included (integer scores tie everywhere)."""
+    from pagtm.merging.matching import select_pairs
+
+    g = torch.Generator().manual_seed(7)
+    scores = torch.randn(4, 40, 37, generator=g)
+    if kind == "ties":
+        scores = scores.mul(2).round()
+    scores = scores.to(torch.bfloat16 if kind == "bfloat16" else torch.float32)
+    bias = torch.randn(4, 40, generator=g).to(scores.dtype) if with_bias else None
+    best, best_dst = scores.max(dim=-1)
+    if bias is not None:
+        best = best + bias
+    want_src = best.argsort(dim=-1, descending=True)[:, :9]
+    src, dst = select_pairs(scores, 9, bias)
+    assert torch.equal(src, want_src)
+    assert torch.equal(dst, best_dst.gather(1, want_src))
+    # and on an expanded (broadcast) score tensor, as the feature-free ablation passes
+    flat = scores[:, :1].expand(4, 40, 37)
+    src, dst = select_pairs(flat, 9)
+    assert torch.equal(dst, flat.max(dim=-1).indices.gather(1, src))

@@ -49,12 +49,17 @@ def select_pairs(scores: Tensor, m: int, src_bias: Tensor | None = None) -> tupl
     scores: [B, ns, nd]; src_bias: [B, ns] added to every score of a source (it cannot change
     the source's best destination, so it is added after the max). Returns (src_pick [B, m],
     dst_pick [B, m]) as positions in the source and destination lists.
+
+    The best score of every source is a plain ``amax`` (on the CPU much faster than ``max`` with
+    indices); the best destination is looked up for the m chosen sources only, with ``max`` on
+    their rows, so ties resolve exactly as a full ``scores.max(dim=-1)`` would.
     """
-    best, best_dst = scores.max(dim=-1)
+    best = scores.amax(dim=-1)
     if src_bias is not None:
         best = best + src_bias
     src_pick = best.argsort(dim=-1, descending=True)[:, :m]
-    return src_pick, best_dst.gather(1, src_pick)
+    rows = scores.gather(1, src_pick.unsqueeze(-1).expand(-1, -1, scores.shape[-1]))  # [B, m, nd]
+    return src_pick, rows.max(dim=-1).indices
 
 
 @dataclass
