@@ -443,8 +443,10 @@ def ablate_cmd(r, readings, **kw):
 @click.option("--batch-size", default=8, show_default=True, type=POSITIVE)
 @click.option("--repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per configuration (interleaved)")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N")
-@click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16", "fp16"]),
-              help="precision: bf16/fp16 under torch.autocast (bf16 on AMX CPUs, fp16 on GPUs)")
+@click.option("--dtype", default="fp32", show_default=True,
+              type=click.Choice(["fp32", "bf16", "fp16", "bf16-weights"]),
+              help="precision: bf16/fp16 under torch.autocast (bf16 on AMX CPUs, fp16 on GPUs); "
+                   "bf16-weights: the model cast (same as --dtype bf16 --cast, as in eval/table)")
 @click.option("--cast", is_flag=True, help="cast the weights to --dtype instead of autocast (model.to(dtype))")
 @click.option("--runtime", default="torch", show_default=True, type=click.Choice(["torch", "onnxruntime", "openvino"]),
               help="run eager torch, or each configuration exported to ONNX in ONNX Runtime or OpenVINO")
@@ -488,6 +490,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                                  param_hint="--device")
     if dev.type not in ("cpu", "cuda"):
         raise click.BadParameter(f"{device}: only cpu and cuda are supported", param_hint="--device")
+    if dtype == "bf16-weights":  # eval/table's spelling of --dtype bf16 --cast
+        dtype, cast = "bf16", True
     if dtype == "fp16" and dev.type != "cuda":
         raise click.BadParameter("float16 is for GPUs; on this CPU use --dtype bf16", param_hint="--dtype")
     if cast and dtype == "fp32":

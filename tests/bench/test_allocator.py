@@ -75,3 +75,18 @@ def test_bench_cli_names_the_allocator(tmp_path, monkeypatch):
     monkeypatch.setattr(allocator, "keep_freed_memory", lambda: False)
     res = CliRunner().invoke(main, args + ["--keep-freed-memory"])
     assert res.exit_code != 0 and "not glibc's" in res.output
+
+
+def test_bench_cli_bf16_weights_is_bf16_cast(tmp_path):
+    """``pagtm bench --dtype bf16-weights`` (eval/table's spelling) runs the cast model."""
+    import json
+
+    from click.testing import CliRunner
+
+    from pagtm.cli import main
+
+    res = CliRunner().invoke(main, ["bench", "--no-time", "--methods", "none,pagtm", "--r", "0.5", "--size", "224",
+                                    "--batch-size", "1", "--dtype", "bf16-weights", "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    meta = json.loads((tmp_path / "bench.json").read_text())
+    assert meta["dtype"] == "bf16" and meta["cast"] is True and "bf16 weights" in res.output
