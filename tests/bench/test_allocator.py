@@ -90,3 +90,17 @@ def test_bench_cli_bf16_weights_is_bf16_cast(tmp_path):
     assert res.exit_code == 0, res.output
     meta = json.loads((tmp_path / "bench.json").read_text())
     assert meta["dtype"] == "bf16" and meta["cast"] is True and "bf16 weights" in res.output
+
+
+@linux_only
+def test_keep_freed_memory_declines_under_a_preloaded_allocator():
+    """With jemalloc preloaded glibc's mallopt would reach nothing: the call says so (False)."""
+    import os
+
+    lib = "/usr/lib/x86_64-linux-gnu/libjemalloc.so.2"
+    if not os.path.exists(lib):
+        pytest.skip(f"no jemalloc at {lib} to preload")
+    code = "from pagtm.bench.allocator import keep_freed_memory; print(keep_freed_memory())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "LD_PRELOAD": lib})
+    assert out.stdout.strip().splitlines()[-1] == "False"

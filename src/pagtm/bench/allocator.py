@@ -3,9 +3,9 @@
 PyTorch's CPU allocator has no cache: each tensor is a malloc and each free a free. glibc serves
 large blocks (above a threshold that adapts up to 32 MB) with mmap and unmaps them on free, and
 trims the heap top when it is freed, so a ViT forward maps and faults in fresh zeroed pages for
-most of its activations, every forward. Measured here (``pagtm bench``'s page-fault column, ViT-S/14,
-322 px, batch 8): about 78k page faults and 0.16 s of kernel time per bf16 forward of the
-unreduced model; none once mmap is off and trimming is out of reach. Merged models make smaller
+most of its activations, every forward. Measured here (``pagtm bench --dtype bf16``, ViT-S/14,
+322 px, batch 8; docs/deployment.md): 66.8k page faults and 120 ms of kernel CPU time per
+forward of the unreduced model; none once mmap is off and trimming is out of reach. Merged models make smaller
 tensors that glibc keeps on its heap, so the default allocator also flatters every speed-up.
 
 This is process-wide and a deployment choice (like jemalloc or tcmalloc through LD_PRELOAD, or
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
 from dataclasses import dataclass
 
@@ -27,9 +28,12 @@ _M_MMAP_MAX = -4
 
 def keep_freed_memory() -> bool:
     """Tell glibc malloc never to mmap a block nor to trim the heap (``mallopt``), for the rest of
-    the process. Returns False, changing nothing, where the C library is not glibc (macOS,
-    Windows, musl) or an LD_PRELOADed allocator (jemalloc, tcmalloc) has replaced malloc."""
+    the process. Returns False, changing nothing, where the C library has no glibc ``mallopt``
+    (macOS, Windows, musl) or an allocator preloaded through LD_PRELOAD (jemalloc, tcmalloc)
+    serves malloc instead: glibc's setting would not reach it, use that allocator's own."""
     if not sys.platform.startswith("linux"):
+        return False
+    if any(name in os.environ.get("LD_PRELOAD", "") for name in ("jemalloc", "tcmalloc", "mimalloc")):
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
@@ -37,7 +41,6 @@ def keep_freed_memory() -> bool:
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    # mallopt returns 1 on success; an allocator that is not glibc's has no mallopt or ignores it
     return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
 
 
