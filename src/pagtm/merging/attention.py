@@ -136,7 +136,9 @@ def attention(
     else:
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         if return_cls_probs:
-            logits = (q[:, :, :1] * scale) @ k.transpose(-2, -1)  # [B, H, 1, N]
+            # k is a strided view of the qkv output; a contiguous copy, then its transpose, is ~2.5x
+            # cheaper than the transposing copy bmm makes of k.transpose(-2, -1) itself
+            logits = (q[:, :, :1] * scale) @ k.contiguous().transpose(-2, -1)  # [B, H, 1, N]
             if mask is not None:
                 logits = logits + mask
             extras.cls_probs = logits.softmax(dim=-1)[:, :, 0]
