@@ -24,7 +24,7 @@ import torch
 import pagtm
 from pagtm.bench.report import environment
 from pagtm.bench.runtimes import export_onnx, exported_runner, torch_runner
-from pagtm.bench.allocator import keep_freed_memory
+from pagtm.bench.allocator import choose_allocator
 from pagtm.bench.throughput import keep_kernels_cached, time_callables
 
 
@@ -44,8 +44,10 @@ def main() -> None:
     ap.add_argument("--out", default="runs/deploy")
     args = ap.parse_args()
     keep_kernels_cached()  # before the first model runs: configurations interleave
-    if args.keep_freed_memory and not keep_freed_memory():
-        raise SystemExit("--keep-freed-memory: this process's malloc is not glibc's (use jemalloc/tcmalloc instead)")
+    try:
+        malloc = choose_allocator(args.keep_freed_memory)
+    except RuntimeError as e:
+        raise SystemExit(f"--keep-freed-memory: {e}") from None
     base = (pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model))
     x = torch.randn(args.batch_size, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
     methods = ["none"] + [m for m in args.methods.split(",") if m]
@@ -91,8 +93,7 @@ def main() -> None:
         })
     env = environment()
     head = (f"{args.model}, {args.size}x{args.size}, batch {args.batch_size}, r = {args.r:g}, {args.repeats} repeats, "
-            f"torch {env['torch']}, {env['threads']} threads, malloc: "
-            f"{'glibc, freed memory kept' if args.keep_freed_memory else 'glibc default'}")
+            f"torch {env['torch']}, {env['threads']} threads, malloc: {malloc}")
     lines = [head, "", "| Runtime | Method | Latency ms (median) | First call ms | Imgs/s | vs eager fp32 unreduced "
              "| vs same runtime unreduced | Build s | Page faults / forward |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

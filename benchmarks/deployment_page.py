@@ -14,6 +14,8 @@ from pathlib import Path
 
 from _page import write_page
 
+from pagtm.bench.allocator import KEPT_LABEL
+
 
 def _section(title: str, command: str, md: Path) -> str:
     return f"## {title}\n\nMade by `{command}`:\n\n{md.read_text().strip()}\n"
@@ -50,7 +52,7 @@ def main() -> None:
     for d in map(Path, args.faults):
         if (d / "bench.json").is_file():
             meta = json.loads((d / "bench.json").read_text())
-            kept = meta.get("allocator", "").endswith("kept")
+            kept = meta.get("allocator") == KEPT_LABEL
             parts.append(_section("pagtm bench, " + ("freed memory kept" if kept else "default malloc"),
                                   meta["command"], d / "bench.md"))
     for i, d in enumerate(map(Path, args.overhead)):

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 import pagtm
-from pagtm.bench.allocator import keep_freed_memory
+from pagtm.bench.allocator import choose_allocator
 from pagtm.bench.throughput import keep_kernels_cached, time_callables
 
 
@@ -33,8 +33,10 @@ def main() -> None:
     ap.add_argument("--out", default="runs/overhead")
     args = ap.parse_args()
     keep_kernels_cached()
-    if args.keep_freed_memory and not keep_freed_memory():
-        raise SystemExit("--keep-freed-memory: this process's malloc is not glibc's")
+    try:
+        malloc = choose_allocator(args.keep_freed_memory)
+    except RuntimeError as e:
+        raise SystemExit(f"--keep-freed-memory: {e}") from None
     model = pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model)
     x = torch.randn(args.batch_size, 3, args.size, args.size)
     configs: dict[str, tuple[str, dict] | None] = {"none": None}
@@ -50,7 +52,6 @@ def main() -> None:
             pagtm.remove(model)
             if cfg is not None:
                 method, opts = cfg
-                opts = dict(opts)
                 pagtm.apply(model, method, **opts)
         return run
 
@@ -62,7 +63,6 @@ def main() -> None:
                                 prepare={k: prepare(c) for k, c in configs.items()}, baseline="none")
     pagtm.remove(model)
     precision = "bf16 autocast" if args.bf16 else "fp32"
-    malloc = "glibc, freed memory kept" if args.keep_freed_memory else "glibc default"
     lines = [f"{args.model}, {args.size}x{args.size}, batch {args.batch_size}, {precision}, malloc: {malloc}, "
              f"{args.repeats} paired repeats", "", "| Configuration | Latency ms, median | Speed-up, paired |", "|---|---|---|"]
     rows = []

@@ -15,7 +15,7 @@ import torch
 import pagtm
 from pagtm.bench import Config, bench, markdown_table
 from pagtm.bench.report import environment
-from pagtm.bench.allocator import keep_freed_memory
+from pagtm.bench.allocator import choose_allocator
 from pagtm.bench.throughput import keep_kernels_cached
 
 
@@ -40,8 +40,10 @@ def main() -> None:
     ap.add_argument("--out", default="runs/table3")
     args = ap.parse_args()
     keep_kernels_cached()  # before the first model runs: configurations interleave
-    if args.keep_freed_memory and not keep_freed_memory():
-        raise SystemExit("--keep-freed-memory: this process's malloc is not glibc's (use jemalloc/tcmalloc instead)")
+    try:
+        malloc = choose_allocator(args.keep_freed_memory)
+    except RuntimeError as e:
+        raise SystemExit(f"--keep-freed-memory: {e}") from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = environment()
@@ -69,8 +71,7 @@ def main() -> None:
                 row["vs_tome_paired_runs"] = [run[i].get("vs_tome_paired") for run in every]
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
-                 f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: "
-                 f"{'glibc, freed memory kept' if args.keep_freed_memory else 'glibc default'}")
+                 f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: {malloc}")
         table = markdown_table(rows)
         if args.runs > 1:
             table += "\n\n" + runs_table(rows, args.runs)

@@ -466,14 +466,12 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     from .bench.throughput import keep_kernels_cached
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
-    allocator = "glibc default"
-    if keep_freed_memory:
-        from .bench.allocator import keep_freed_memory as keep
+    from .bench.allocator import choose_allocator
 
-        if not keep():
-            raise click.BadParameter("this process's malloc is not glibc's (or ignores mallopt); use jemalloc or "
-                                     "tcmalloc through LD_PRELOAD instead", param_hint="--keep-freed-memory")
-        allocator = "glibc, freed memory kept"
+    try:
+        allocator = choose_allocator(keep_freed_memory)
+    except RuntimeError as e:
+        raise click.BadParameter(str(e), param_hint="--keep-freed-memory") from None
     import torch
 
     from . import models

@@ -44,6 +44,21 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
 
 
+DEFAULT_LABEL = "glibc default"
+KEPT_LABEL = "glibc, freed memory kept"
+
+
+def choose_allocator(keep: bool) -> str:
+    """The allocator a benchmark runs with, as its tables name it: glibc's default, or (``keep``)
+    freed memory kept via :func:`keep_freed_memory`. Raises RuntimeError where that is refused."""
+    if not keep:
+        return DEFAULT_LABEL
+    if not keep_freed_memory():
+        raise RuntimeError("this process's malloc is not glibc's (or ignores mallopt): with jemalloc or tcmalloc "
+                           "preloaded use that allocator's own settings, elsewhere run without --keep-freed-memory")
+    return KEPT_LABEL
+
+
 @dataclass
 class KernelTime:
     """Minor page faults and kernel (system) CPU time of this process, all threads, over a
