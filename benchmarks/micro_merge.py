@@ -1,5 +1,6 @@
 """Cost of each piece of one merging block (ViT-S block 4, batch 8, 530 tokens), per precision:
-attention with and without PAGTM's importance, the MLP, and every step of the merge.
+attention with and without PAGTM's importance (with the fused softmax kernel, and without it),
+the MLP, and every step of the merge.
 Minimum over repeats, in ms (this CPU is noisy; minima are the most stable).
 
     python benchmarks/micro_merge.py --out runs/micro_merge.md
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 import time
 from pathlib import Path
 
@@ -21,6 +23,7 @@ from pagtm.merging import MergeConfig
 from pagtm.merging.methods.pagtm import PAGTM, attention_penalty, grid_distance, positional_proximity
 from pagtm.merging.state import TokenState
 from pagtm.merging import attention as A
+from pagtm.merging import fused
 
 
 def best_ms(fn, n: int = 15) -> float:
@@ -52,6 +55,19 @@ def sdpa_lse_importance(q, k, v, scale: float):
     return out, received / (heads * n)
 
 
+def unfused(fn):
+    """fn() with the fused softmax kernel turned off (pagtm.merging.fused)."""
+    before = os.environ.get(fused.ENV)
+    os.environ[fused.ENV] = "0"
+    try:
+        return fn()
+    finally:
+        if before is None:
+            del os.environ[fused.ENV]
+        else:
+            os.environ[fused.ENV] = before
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="runs/micro_merge.md")
@@ -61,10 +77,11 @@ def main() -> None:
     B, N, C = 8, 530, 384
     x = torch.randn(B, N, C, generator=torch.Generator().manual_seed(0))
     lines.append("| precision | " + " | ".join(["attention (SDPA)", "attention + mean importance",
+                                         "attention + mean importance, unfused",
                                          "SDPA + lse + column sums (not adopted)", "attention + CLS row",
                                          "MLP", "cosine", "grid + S_pos", "S_att", "select pairs", "PAGTM Eq. 5 + select",
                                          "PAGTM fused select", "bookkeeping", "weighted mean"]) + " |")
-    lines.append("|---" * 14 + "|")
+    lines.append("|---" * 15 + "|")
     for mode in ("fp32", "bf16 autocast", "bf16 weights"):
         blk = copy.deepcopy(model.blocks[3])
         xx = x
@@ -84,6 +101,7 @@ def main() -> None:
             cells = [
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True)),
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_importance=True)),
+                best_ms(lambda: unfused(lambda: A.attend(blk.attn, xn, return_keys=True, return_importance=True))),
                 best_ms(lambda: blk.attn.proj(sdpa_lse_importance(*A.fused_qkv(blk.attn, xn), 64**-0.5)[0]
                                               .transpose(1, 2).reshape(B, N, C))),
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_cls_probs=True)),

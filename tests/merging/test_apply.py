@@ -235,12 +235,12 @@ def test_importance_path_equals_full_probabilities():
     x = torch.randn(5, 30, 64)
     bias = torch.rand(5, 30).log1p()
     full_out, full = attention.attend(attn, x, bias, return_probs=True)
-    old = attention.EXPLICIT_CHUNK_BYTES
-    try:
-        attention.EXPLICIT_CHUNK_BYTES = 2 * 4 * 30 * 30 * 4  # chunks of 2 images: 2 + 2 + 1
+    old = attention.EXPLICIT_CHUNK_BYTES, attention.FUSED_CHUNK_BYTES
+    try:  # chunks of 2 images (2 + 2 + 1), fused kernel or not
+        attention.EXPLICIT_CHUNK_BYTES = attention.FUSED_CHUNK_BYTES = 2 * 4 * 30 * 30 * 4
         out, extras = attention.attend(attn, x, bias, return_importance=True)
     finally:
-        attention.EXPLICIT_CHUNK_BYTES = old
+        attention.EXPLICIT_CHUNK_BYTES, attention.FUSED_CHUNK_BYTES = old
     torch.testing.assert_close(out, full_out)
     torch.testing.assert_close(extras.importance, full.probs.mean(dim=(1, 2)))
     assert torch.allclose(extras.importance.sum(-1), torch.ones(5))  # each query spreads mass 1

@@ -44,6 +44,6 @@ def test_bf16_importance_is_float32_and_close():
 
 def test_importance_op_for_compile_passes_opcheck():
     q, k, v = _qkv(B=2, H=2, N=9, D=4, dtype=torch.float32)
-    bias = torch.rand(2, 1, 1, 9)
-    for mask in (None, bias):
-        torch.library.opcheck(torch.ops.pagtm.attention_importance.default, (q, k, v, 0.5, mask))
+    bias = torch.rand(2, 9)  # [B, N]: one bias per key
+    for key_bias in (None, bias):
+        torch.library.opcheck(torch.ops.pagtm.attention_importance.default, (q, k, v, 0.5, key_bias))

@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from . import fused
+
 
 @dataclass
 class AttentionExtras:
@@ -34,6 +36,9 @@ class AttentionExtras:
 # this many bytes, so they are still in cache when multiplied with V and summed. On the 2-core
 # CPU this is ~1.7x faster than one pass over the whole batch (benchmarks/profile_merging.py).
 EXPLICIT_CHUNK_BYTES = 4 << 20
+# The same with the fused kernel (``fused``): it keeps one row in L1 at a time whatever the chunk,
+# so larger chunks only save op calls (ViT-S bf16 batch 8: one chunk was ~4% faster than 8).
+FUSED_CHUNK_BYTES = 32 << 20
 
 
 def _tracing_for_export() -> bool:
@@ -58,14 +63,20 @@ def map_batch_chunks(fn, per_image_bytes: int, budget: int, *tensors: Tensor | N
     return torch.cat(parts)
 
 
-def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
-    """softmax(q k^T * scale + mask) v and the probabilities' mean over heads and queries.
+def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None,
+              fuse: bool = True) -> tuple[Tensor, Tensor]:
+    """softmax(q k^T * scale + key_bias) v and the probabilities' mean over heads and queries.
 
-    q, k, v: [b, H, N, D] -> ([b, H, N, D], [b, N])."""
+    q, k, v: [b, H, N, D], key_bias: [b, N] or None -> ([b, H, N, D], [b, N]).
+    ``fuse``: the softmax and the column sums from one pass of the fused kernel (``fused``) where
+    it is built; the unfused ops otherwise (and for export, which traces them)."""
     heads, n = q.shape[1], q.shape[2]
     logits = (q * scale) @ k.contiguous().transpose(-2, -1)  # a transposed contiguous k: no copy in bmm
-    if mask is not None:
-        logits = logits + mask
+    received = fused.softmax_colsum_(logits, key_bias) if fuse else None  # in place: logits -> probs
+    if received is not None:
+        return logits @ v, received.sum(dim=1) * (1.0 / (heads * n))
+    if key_bias is not None:
+        logits = logits + key_bias[:, None, None, :].to(q.dtype)
     probs = logits.softmax(dim=-1)
     # Sum over queries (dim 2: contiguous rows) in the activation dtype, then over heads in float32.
     # mean(dim=(1, 2)) gives the same numbers but first converts a bf16 tensor to float32 (4x slower
@@ -76,23 +87,25 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None
     return probs @ v, received.sum(dim=1) * (1.0 / (heads * n))
 
 
-def _chunked_explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
-    """:func:`_explicit` over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` probabilities."""
+def _chunked_explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
+    """:func:`_explicit` over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` probabilities
+    (``FUSED_CHUNK_BYTES`` where the fused kernel runs)."""
     _, heads, N, _ = q.shape
-    return map_batch_chunks(lambda q, k, v, mask: _explicit(q, k, v, scale, mask),
-                            heads * N * N * q.element_size(), EXPLICIT_CHUNK_BYTES, q, k, v, mask)
+    budget = FUSED_CHUNK_BYTES if fused.applies(q) else EXPLICIT_CHUNK_BYTES
+    return map_batch_chunks(lambda q, k, v, key_bias: _explicit(q, k, v, scale, key_bias),
+                            heads * N * N * q.element_size(), budget, q, k, v, key_bias)
 
 
 @torch.library.custom_op("pagtm::attention_importance", mutates_args=())
 def _attention_importance_op(q: Tensor, k: Tensor, v: Tensor, scale: float,
-                             mask: Tensor | None) -> tuple[Tensor, Tensor]:
+                             key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
     """:func:`_chunked_explicit` as one op for torch.compile (called by compiled graphs as is)."""
-    out, importance = _chunked_explicit(q, k, v, scale, mask)
+    out, importance = _chunked_explicit(q, k, v, scale, key_bias)
     return out.contiguous(), importance.contiguous()
 
 
 @_attention_importance_op.register_fake
-def _(q: Tensor, k: Tensor, v: Tensor, scale: float, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+def _(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
     B, heads, N, _ = q.shape
     importance_dtype = torch.promote_types(q.dtype, torch.float32)
     return q.new_empty(B, heads, N, v.shape[-1]), q.new_empty(B, N, dtype=importance_dtype)
@@ -127,12 +140,12 @@ def attention(
         out = probs @ v
         extras.probs = probs
     elif return_importance:
-        if _tracing_for_export():  # one batch-generic graph
-            out, extras.importance = _explicit(q, k, v, scale, mask)
+        if _tracing_for_export():  # one batch-generic graph of standard ops
+            out, extras.importance = _explicit(q, k, v, scale, key_bias, fuse=False)
         elif torch.compiler.is_compiling():  # an opaque op: inductor's own softmax is slower here
-            out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, mask)
+            out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, key_bias)
         else:
-            out, extras.importance = _chunked_explicit(q, k, v, scale, mask)
+            out, extras.importance = _chunked_explicit(q, k, v, scale, key_bias)
     else:
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         if return_cls_probs:

@@ -1,0 +1,147 @@
+// Row softmax of attention logits, in place, that also returns the column sums of the
+// probabilities (the attention each key receives, summed over the queries): PAGTM's importance
+// from the same pass as the softmax, instead of a softmax plus a second read of [B, H, N, N].
+//
+// Built on first use by pagtm/merging/fused.py (torch.utils.cpp_extension.load), which passes
+// -DCPU_CAPABILITY_AVX512 / _AVX2 and the matching -m flags for the CPU torch reports, so the
+// ATen vector types below are the ones that CPU runs; otherwise the portable fallbacks.
+// The vector code lives in its own inline namespace (CPU_CAPABILITY) so it cannot clash with
+// the copies inside libtorch.
+#define CPU_CAPABILITY pagtm_fused
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <ATen/cpu/vec/vec.h>
+#include <ATen/cpu/vec/functional.h>
+#include <torch/library.h>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+namespace {
+using Vec = at::vec::Vectorized<float>;
+constexpr int64_t V = Vec::size();
+constexpr int64_t W = 2 * V;  // elements per step: one Vectorized<bf16/half>, or two of float
+
+template <typename T>
+inline void load2(const T* p, Vec& a, Vec& b) {
+  if constexpr (std::is_same_v<T, float>) {
+    a = Vec::loadu(p);
+    b = Vec::loadu(p + V);
+  } else {
+    std::tie(a, b) = at::vec::convert_to_float<T>(at::vec::Vectorized<T>::loadu(p));
+  }
+}
+
+template <typename T>
+inline void store2(T* p, const Vec& a, const Vec& b) {
+  if constexpr (std::is_same_v<T, float>) {
+    a.store(p);
+    b.store(p + V);
+  } else {
+    at::vec::convert_from_float<T>(a, b).store(p);
+  }
+}
+
+// One row x[0:M] (+ bias) -> its softmax written back in T, the float32 probabilities added to
+// acc. Three passes over a row that stays in L1: convert + max, exp + sum, scale + accumulate + store.
+template <typename T>
+inline void softmax_row(T* row, const float* bias, float* buf, float* acc, int64_t M) {
+  const int64_t Mv = M - M % W;
+  Vec m0(-std::numeric_limits<float>::infinity()), m1 = m0;
+  for (int64_t d = 0; d < Mv; d += W) {
+    Vec a, b;
+    load2(row + d, a, b);
+    if (bias) {
+      a = a + Vec::loadu(bias + d);
+      b = b + Vec::loadu(bias + d + V);
+    }
+    a.store(buf + d);
+    b.store(buf + d + V);
+    m0 = at::vec::maximum(m0, a);
+    m1 = at::vec::maximum(m1, b);
+  }
+  float m = at::vec::vec_reduce_all<float>([](Vec& x, Vec& y) { return at::vec::maximum(x, y); },
+                                           at::vec::maximum(m0, m1));
+  for (int64_t d = Mv; d < M; ++d) {
+    buf[d] = static_cast<float>(row[d]) + (bias ? bias[d] : 0.f);
+    m = std::max(m, buf[d]);
+  }
+  const Vec vm(m);
+  Vec s0(0.f), s1(0.f);
+  for (int64_t d = 0; d < Mv; d += W) {
+    Vec a = Vec::loadu(buf + d) - vm, b = Vec::loadu(buf + d + V) - vm;
+    if constexpr (std::is_same_v<T, float>) {
+      a = a.exp_u20();
+      b = b.exp_u20();
+    } else {  // probabilities rounded to 8 significant bits: a 3rd-degree exp is accurate enough
+      a = a.fexp_u20();
+      b = b.fexp_u20();
+    }
+    a.store(buf + d);
+    b.store(buf + d + V);
+    s0 = s0 + a;
+    s1 = s1 + b;
+  }
+  float s = at::vec::vec_reduce_all<float>([](Vec& x, Vec& y) { return x + y; }, s0 + s1);
+  for (int64_t d = Mv; d < M; ++d) {
+    buf[d] = std::exp(buf[d] - m);
+    s += buf[d];
+  }
+  const float inv = 1.f / s;
+  const Vec vinv(inv);
+  for (int64_t d = 0; d < Mv; d += W) {
+    Vec a = Vec::loadu(buf + d) * vinv;
+    Vec b = Vec::loadu(buf + d + V) * vinv;
+    (Vec::loadu(acc + d) + a).store(acc + d);
+    (Vec::loadu(acc + d + V) + b).store(acc + d + V);
+    store2(row + d, a, b);
+  }
+  for (int64_t d = Mv; d < M; ++d) {
+    const float p = buf[d] * inv;
+    acc[d] += p;
+    row[d] = static_cast<T>(p);
+  }
+}
+
+// logits: [BH, N, M] in place; colsum: [BH, M]; bias: [BH / heads, M] or null (image = bh / heads).
+// One (image, head) per task, so each task owns its colsum row.
+template <typename T>
+void softmax_colsum(T* logits, float* colsum, const float* bias, int64_t BH, int64_t N, int64_t M, int64_t heads) {
+  at::parallel_for(0, BH, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> buf(M);
+    for (int64_t bh = begin; bh < end; ++bh) {
+      float* acc = colsum + bh * M;
+      std::fill(acc, acc + M, 0.f);
+      const float* b = bias ? bias + (bh / heads) * M : nullptr;
+      for (int64_t i = 0; i < N; ++i) softmax_row(logits + (bh * N + i) * M, b, buf.data(), acc, M);
+    }
+  });
+}
+
+at::Tensor softmax_colsum_(at::Tensor logits, const std::optional<at::Tensor>& bias, int64_t heads) {
+  TORCH_CHECK(logits.dim() == 3 && logits.is_contiguous(), "logits must be a contiguous [BH, N, M] tensor");
+  int64_t BH = logits.size(0), N = logits.size(1), M = logits.size(2);
+  auto colsum = at::empty({BH, M}, logits.options().dtype(at::kFloat));
+  at::Tensor b;
+  if (bias.has_value() && bias->defined()) {
+    b = bias->to(at::kFloat).contiguous();
+    TORCH_CHECK(b.dim() == 2 && b.size(1) == M && b.size(0) * heads == BH, "bias must be [B, M]");
+  }
+  const float* bp = b.defined() ? b.data_ptr<float>() : nullptr;
+  if (logits.scalar_type() == at::kFloat) {
+    softmax_colsum<float>(logits.data_ptr<float>(), colsum.data_ptr<float>(), bp, BH, N, M, heads);
+  } else if (logits.scalar_type() == at::kBFloat16) {
+    softmax_colsum<at::BFloat16>(logits.data_ptr<at::BFloat16>(), colsum.data_ptr<float>(), bp, BH, N, M, heads);
+  } else if (logits.scalar_type() == at::kHalf) {
+    softmax_colsum<at::Half>(logits.data_ptr<at::Half>(), colsum.data_ptr<float>(), bp, BH, N, M, heads);
+  } else {
+    TORCH_CHECK(false, "softmax_colsum_: float32, bfloat16 or float16 logits, got ", logits.scalar_type());
+  }
+  return colsum;
+}
+}  // namespace
+
+TORCH_LIBRARY(pagtm_kernels, m) {
+  m.def("softmax_colsum_(Tensor(a!) logits, Tensor? bias, int heads) -> Tensor");
+  m.impl("softmax_colsum_", c10::DispatchKey::CPU, &softmax_colsum_);
+}

@@ -1,0 +1,126 @@
+"""A fused softmax + column-sum kernel for PAGTM's explicit attention (CPU), built on first use.
+
+PAGTM's mean importance needs the column sums of every merging block's attention
+probabilities, which PyTorch's SDPA does not return, so those blocks run the attention
+explicitly: logits, softmax, probabilities @ V. This kernel replaces the softmax and the second
+read of the [B, H, N, N] probabilities that summing them takes: one pass per row converts,
+exponentiates, normalises, writes the probabilities back in place and adds them to a float32
+column sum. The maths is the softmax's; the exponential is ATen's ``exp_u20`` for float32
+logits (as PyTorch's own CPU flash attention uses) and its 3rd-degree ``fexp_u20`` for bf16 and
+fp16 logits, whose probabilities are rounded to 8 (11) significant bits anyway.
+
+The C++ source (``csrc/softmax_colsum.cpp``) is compiled once per machine and CPU capability
+with ``torch.utils.cpp_extension.load`` (a C++ compiler and ninja; cached under
+``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``). Where it cannot be built, the
+explicit path runs unfused, with one warning that says why. ``PAGTM_FUSED_SOFTMAX=0`` turns it
+off (the unfused path, e.g. to compare).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("csrc") / "softmax_colsum.cpp"
+ENV = "PAGTM_FUSED_SOFTMAX"
+
+# Compiler flags per CPU capability torch reports: ATen's vector types for that instruction set
+# (its CPU_CAPABILITY_* macros) and the -m flags they need. Explicit, not -march=native, so a
+# build cached in a shared home directory only ever runs where its capability does.
+_CAPABILITY_FLAGS = {
+    "AVX512": ["-DCPU_CAPABILITY_AVX512", "-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mfma"],
+    "AVX2": ["-DCPU_CAPABILITY_AVX2", "-mavx2", "-mfma", "-mf16c"],
+}
+
+_lock = threading.Lock()
+_state: dict = {"tried": False, "op": None, "error": None, "build_s": None}
+
+
+def enabled() -> bool:
+    """False when ``PAGTM_FUSED_SOFTMAX=0`` (or ``false``/``off``) asks for the unfused path."""
+    return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "off", "no")
+
+
+def capability() -> str:
+    """The CPU capability the kernel is built for ("AVX512", "AVX2", or another: portable code)."""
+    return torch.backends.cpu.get_cpu_capability()
+
+
+def load(verbose: bool = False):
+    """The compiled op (``torch.ops.pagtm_kernels.softmax_colsum_``), building it on first call;
+    raises RuntimeError naming the cause and the fix when it cannot be built."""
+    with _lock:
+        if not _state["tried"]:
+            _state["tried"] = True
+            start = time.perf_counter()
+            try:
+                _state["op"] = _build(verbose)
+                _state["build_s"] = time.perf_counter() - start
+            except Exception as exc:  # compiler, ninja or headers missing: reported, never hidden
+                _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+        if _state["op"] is None:
+            raise RuntimeError(
+                f"pagtm's fused softmax kernel could not be built ({_state['error']}); it needs a C++ compiler "
+                "and ninja (pip install ninja). PAGTM runs unfused without it (same maths, slower); set "
+                f"{ENV}=0 to choose that and silence this")
+        return _state["op"]
+
+
+def _build(verbose: bool):
+    from torch.utils.cpp_extension import load as load_extension
+
+    cap = capability()
+    flags = ["-O3", "-fvisibility=hidden", "-fopenmp"] + _CAPABILITY_FLAGS.get(cap, [])
+    # -fopenmp: ATen's parallel_for is OpenMP code inlined from its headers; linking libgomp
+    # resolves to the libgomp.so.1 torch has already loaded (one OpenMP runtime, torch's threads).
+    load_extension(name=f"pagtm_softmax_colsum_{cap.lower()}", sources=[str(SOURCE)], extra_cflags=flags,
+                   extra_ldflags=["-fopenmp"], is_python_module=False, verbose=verbose)
+    return torch.ops.pagtm_kernels.softmax_colsum_
+
+
+def status() -> dict:
+    """What the kernel's state is in this process: tried, available, error, build seconds."""
+    return {"enabled": enabled(), "capability": capability(), "tried": _state["tried"],
+            "available": _state["op"] is not None, "error": _state["error"], "build_s": _state["build_s"]}
+
+
+def _op_or_none():
+    if not enabled():
+        return None
+    if _state["tried"]:
+        return _state["op"]
+    try:
+        return load()
+    except RuntimeError as exc:
+        warnings.warn(str(exc), RuntimeWarning, stacklevel=3)
+        return None
+
+
+def applies(logits: Tensor) -> bool:
+    """Whether :func:`softmax_colsum_` would run the kernel on logits like these: turned on, built
+    (building it now if not tried yet), on the CPU, float32/bf16/fp16, autograd not recording."""
+    if (logits.device.type != "cpu" or logits.dtype not in (torch.float32, torch.bfloat16, torch.float16)
+            or (torch.is_grad_enabled() and logits.requires_grad)):
+        return False
+    return _op_or_none() is not None
+
+
+def softmax_colsum_(logits: Tensor, key_bias: Tensor | None = None) -> Tensor | None:
+    """Softmax over the last dim of ``logits`` in place, and the probabilities summed over the queries.
+
+    logits: [b, H, N, M] contiguous, float32/bf16/fp16 on the CPU; key_bias: [b, M] added to every
+    row of an image before the softmax (ToMe's proportional attention), or None.
+    Returns the float32 column sums [b, H, M], or None (logits untouched) where the fused kernel
+    does not apply (:func:`applies`, or logits not a contiguous 4-d tensor).
+    """
+    if logits.dim() != 4 or not logits.is_contiguous() or not applies(logits):
+        return None
+    b, heads, n, m = logits.shape
+    bias = None if key_bias is None else key_bias.to(torch.float32).contiguous()
+    return _state["op"](logits.view(b * heads, n, m), bias, heads).view(b, heads, m)

@@ -1,0 +1,119 @@
+"""The fused softmax + column-sum kernel behind PAGTM's explicit attention (merging/fused.py)."""
+
+import pytest
+import torch
+
+import pagtm
+import pagtm.merging.attention as A
+import pagtm.merging.fused as fused
+
+
+@pytest.fixture(scope="module")
+def kernel():
+    try:
+        return fused.load()
+    except RuntimeError as exc:  # no compiler here: said, not passed
+        pytest.skip(f"fused kernel not built on this machine: {exc}")
+
+
+def _logits(shape, dtype, seed=0, spread=4.0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(*shape, generator=g, dtype=torch.float64) * spread).to(dtype)
+
+
+@pytest.mark.parametrize("dtype,p_tol,sum_rel", [(torch.float32, 2e-6, 2e-5), (torch.bfloat16, 4e-3, 5e-4),
+                                                 (torch.float16, 1e-3, 5e-4)])
+@pytest.mark.parametrize("shape", [(2, 3, 530, 530), (1, 2, 7, 13), (2, 1, 33, 64), (1, 1, 1, 1)])
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_softmax_and_column_sums_match_float64(kernel, dtype, p_tol, sum_rel, shape, with_bias):
+    x = _logits(shape, dtype)
+    bias = torch.rand(shape[0], shape[3], dtype=torch.float64).log() if with_bias else None
+    ref = x.double() + (0 if bias is None else bias[:, None, None, :])
+    probs = ref.softmax(-1)
+    y = x.clone()
+    sums = fused.softmax_colsum_(y, bias)
+    assert sums is not None and sums.dtype == torch.float32 and sums.shape == (shape[0], shape[1], shape[3])
+    assert y.dtype == dtype
+    assert (y.double() - probs).abs().max().item() < p_tol  # in place: the probabilities, rounded to dtype
+    want = probs.sum(dim=2)
+    assert ((sums.double() - want).abs() / want).max().item() < sum_rel  # summed in float32 before rounding
+
+
+def test_large_logits_do_not_overflow(kernel):
+    x = _logits((1, 2, 40, 70), torch.float32, spread=300.0)
+    y = x.clone()
+    sums = fused.softmax_colsum_(y)
+    assert torch.isfinite(y).all() and torch.isfinite(sums).all()
+    torch.testing.assert_close(y, x.softmax(-1), rtol=1e-5, atol=1e-6)
+
+
+def test_not_applied_where_it_does_not_fit(kernel, monkeypatch):
+    x = _logits((1, 2, 5, 5), torch.float32)
+    assert fused.softmax_colsum_(x.double()) is None  # float64: the unfused path
+    assert fused.softmax_colsum_(x.transpose(-2, -1)) is None  # not contiguous
+    assert fused.softmax_colsum_(x.clone().requires_grad_()) is None  # autograd records: unfused
+    monkeypatch.setenv(fused.ENV, "0")
+    y = x.clone()
+    assert fused.softmax_colsum_(y) is None
+    assert torch.equal(y, x)  # untouched when not applied
+
+
+def test_attention_importance_same_fused_or_not(kernel, monkeypatch):
+    g = torch.Generator().manual_seed(1)
+    qkv = torch.randn(3, 200, 3, 6, 64, generator=g).permute(2, 0, 3, 1, 4)
+    q, k, v = qkv[0], qkv[1], qkv[2]
+    bias = torch.rand(3, 200, generator=g).log()
+    out_f, ex_f = A.attention(q, k, v, bias, return_importance=True)
+    monkeypatch.setenv(fused.ENV, "0")
+    out_u, ex_u = A.attention(q, k, v, bias, return_importance=True)
+    torch.testing.assert_close(ex_f.importance, ex_u.importance, rtol=1e-5, atol=1e-8)
+    torch.testing.assert_close(out_f, out_u, rtol=1e-5, atol=1e-5)
+
+
+def test_fused_kernel_is_what_a_pagtm_forward_runs(kernel, vits14, monkeypatch):
+    """A patched model's explicit attention goes through the kernel (not silently unfused), and
+    in float32 it merges exactly the tokens the unfused path merges (real weights: a random
+    ViT attends almost uniformly and would hide a wrong softmax)."""
+    applied = []
+    real = fused.softmax_colsum_
+
+    def spy(*args):
+        sums = real(*args)
+        applied.append(sums is not None)
+        return sums
+
+    monkeypatch.setattr(fused, "softmax_colsum_", spy)
+    x = torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode(), pagtm.patched(vits14, "pagtm", r=0.5):
+        out_f = vits14.forward_features(x)["x_norm_patchtokens"]
+        assign_f = pagtm.last_state(vits14).assign.clone()
+        assert applied and all(applied), "PAGTM's importance did not run the fused kernel"
+        monkeypatch.setenv(fused.ENV, "0")
+        applied.clear()
+        out_u = vits14.forward_features(x)["x_norm_patchtokens"]
+        assert applied and not any(applied)
+        assert torch.equal(pagtm.last_state(vits14).assign, assign_f)
+    torch.testing.assert_close(out_f, out_u, rtol=1e-4, atol=1e-4)
+
+
+def test_a_failed_build_warns_once_and_runs_unfused(monkeypatch):
+    def no_compiler(verbose):
+        raise OSError("c++: not found")
+
+    monkeypatch.setattr(fused, "_state", {"tried": False, "op": None, "error": None, "build_s": None})
+    monkeypatch.setattr(fused, "_build", no_compiler)
+    monkeypatch.delenv(fused.ENV, raising=False)
+    x = _logits((1, 2, 5, 5), torch.float32)
+    with pytest.warns(RuntimeWarning, match=r"could not be built \(OSError: c\+\+: not found\).*pip install ninja"):
+        assert fused.softmax_colsum_(x.clone()) is None
+    with pytest.raises(RuntimeError, match="PAGTM_FUSED_SOFTMAX=0"):
+        fused.load()
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once per process, not per block
+        assert fused.softmax_colsum_(x.clone()) is None
+    q = k = v = x
+    _, extras = A.attention(q, k, v, return_importance=True)  # the unfused path, same numbers
+    want = (q @ k.transpose(-2, -1) * q.shape[-1] ** -0.5).softmax(-1).mean(dim=(1, 2))
+    torch.testing.assert_close(extras.importance, want)
