@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import os
 import time
 from pathlib import Path
 
@@ -57,15 +56,8 @@ def sdpa_lse_importance(q, k, v, scale: float):
 
 def unfused(fn):
     """fn() with the fused softmax kernel turned off (pagtm.merging.fused)."""
-    before = os.environ.get(fused.ENV)
-    os.environ[fused.ENV] = "0"
-    try:
+    with fused.turned_off():
         return fn()
-    finally:
-        if before is None:
-            del os.environ[fused.ENV]
-        else:
-            os.environ[fused.ENV] = before
 
 
 def main() -> None:

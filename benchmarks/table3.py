@@ -32,6 +32,8 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast (AMX CPUs, GPUs)")
     ap.add_argument("--cls-importance", action="store_true",
                     help="also time PAGTM with importance='cls' (CLS-row importance next to SDPA)")
+    ap.add_argument("--unfused", action="store_true",
+                    help="also time PAGTM without the fused softmax kernel (pagtm.merging.fused), in the same run")
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
@@ -60,6 +62,8 @@ def main() -> None:
             configs += [Config(m, float(r)) for m in args.methods.split(",")]
             if args.cls_importance:
                 configs.append(Config("pagtm", float(r), {"importance": "cls"}))
+            if args.unfused:
+                configs.append(Config("pagtm", float(r), fused=False))
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
         amp = torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None
         rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=amp)
@@ -97,7 +101,7 @@ def runs_table(rows: list[dict], runs: int) -> str:
         ideal = row["ideal_gain_pct"] / 100
         vt = [v for v in row["vs_tome_paired_runs"] if v is not None]
         label = row["label"].split("@")[0] + (" " + ",".join(f"{k}={v}" for k, v in row["options"].items())
-                                              if row["options"] else "")
+                                              if row["options"] else "") + ("" if row.get("fused", True) else " unfused")
         lines.append(f"| {label} | {row['r']:g} | " + " | ".join(f"x{v:.3f}" for v in sp) + f" | x{med:.3f} | "
                      + (f"{100 * (med - 1) / ideal:.0f}%" if ideal > 0 else "-") + " | "
                      + (f"{100 * statistics.median(vt):.0f}%" if vt else "-") + " |")

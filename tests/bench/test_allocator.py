@@ -8,7 +8,6 @@ import textwrap
 
 import pytest
 
-from pagtm.bench.allocator import KernelTime
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc and getrusage: Linux")
 
@@ -38,14 +37,25 @@ def _faults(mode: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@linux_only
-def test_kernel_time_counts_faults_of_fresh_memory():
-    import torch
-
+_FRESH = textwrap.dedent("""
+    import json, torch
+    from pagtm.bench.allocator import KernelTime
     with KernelTime() as k:
         torch.empty(8 << 20).fill_(1.0)  # 32 MB: above glibc's largest mmap threshold, fresh pages
-    assert k.minor_faults >= 4000  # 32 MB / 4 KB = 8192 pages (fewer with huge pages)
-    assert k.system_s >= 0
+    print(json.dumps({"faults": k.minor_faults, "system_s": k.system_s}))
+""")
+
+
+@linux_only
+def test_kernel_time_counts_faults_of_fresh_memory():
+    # In a fresh process: after other tests glibc's heap may hold 32 MB of freed, already touched
+    # memory (its trim threshold grows with the mmap threshold), which serves the block faultlessly.
+    import json
+
+    out = subprocess.run([sys.executable, "-c", _FRESH], capture_output=True, text=True, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["faults"] >= 4000, got  # 32 MB / 4 KB = 8192 pages (fewer with huge pages)
+    assert got["system_s"] >= 0
 
 
 @linux_only

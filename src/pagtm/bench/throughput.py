@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .. import merging
+from ..merging import fused
 from .allocator import KernelTime
 
 
@@ -32,13 +33,14 @@ class Config:
     method: str  # "none", "tome", "tofu", "pagtm"
     r: float
     options: dict = field(default_factory=dict)
+    fused: bool = True  # False: PAGTM's explicit attention without the fused softmax kernel (to compare)
 
     @property
     def label(self) -> str:
         if self.method == "none":
             return "none"
         extra = "".join(f",{k}={v}" for k, v in sorted(self.options.items()))
-        return f"{self.method}@{self.r:g}{extra}"
+        return f"{self.method}@{self.r:g}{extra}" + ("" if self.fused else ",unfused")
 
     def patched(self, model: torch.nn.Module):
         """``with cfg.patched(model):`` this configuration, restored afterwards."""
@@ -106,8 +108,12 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
         with torch.autocast(device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
             return model.forward_features(images)
 
+    def unfused_forward():
+        with fused.turned_off():
+            return forward()
+
     runners = runners or {}
-    calls = {c.label: runners.get(c.label, forward) for c in configs}
+    calls = {c.label: runners.get(c.label, forward if c.fused else unfused_forward) for c in configs}
     # the shared model is patched for each config right before its (untimed) turn
     prepare = {c.label: (lambda c=c: c.apply(model)) for c in configs if c.label not in runners}
     baseline = configs[0].label if paired and configs else None

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import threading
+from contextlib import contextmanager
 import time
 import warnings
 from pathlib import Path
@@ -45,6 +46,20 @@ _state: dict = {"tried": False, "op": None, "error": None, "build_s": None}
 def enabled() -> bool:
     """False when ``PAGTM_FUSED_SOFTMAX=0`` (or ``false``/``off``) asks for the unfused path."""
     return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "off", "no")
+
+
+@contextmanager
+def turned_off():
+    """``with turned_off():`` the unfused path (``PAGTM_FUSED_SOFTMAX=0``), restored afterwards."""
+    before = os.environ.get(ENV)
+    os.environ[ENV] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = before
 
 
 def capability() -> str:
