@@ -17,6 +17,7 @@ from pagtm.bench import Config, bench, markdown_table
 from pagtm.bench.report import environment
 from pagtm.bench.allocator import choose_allocator
 from pagtm.bench.throughput import keep_kernels_cached
+from pagtm.merging import fused
 
 
 def main() -> None:
@@ -75,13 +76,15 @@ def main() -> None:
                 row["vs_tome_paired_runs"] = [run[i].get("vs_tome_paired") for run in every]
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
-                 f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: {malloc}")
+                 f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: {malloc}, "
+                 f"PAGTM softmax: {fused.describe()}" + (" (rows 'unfused': without it)" if args.unfused else ""))
         table = markdown_table(rows)
         if args.runs > 1:
             table += "\n\n" + runs_table(rows, args.runs)
         print(f"\n{title}\n\n{table}")
         text.append(f"### {title}\n\n{table}")
         results["tables"][name] = rows
+    results["fused_softmax"] = fused.status()
     (out / "table3.md").write_text("\n\n".join(text) + "\n")
     (out / "table3.json").write_text(json.dumps(results, indent=2))
 

@@ -464,6 +464,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
               memory, salad_head, threads, keep_freed_memory, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from .bench.throughput import keep_kernels_cached
+    from .merging import fused
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
     from .bench.allocator import choose_allocator
@@ -539,7 +540,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device}, "
              f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' and runtime == 'torch' else ''}, "
              f"{runtime}{' compiled' if compiled else ''} "
-             f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}")
+             f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}, "
+             f"PAGTM softmax: {fused.describe()}")
     text = title + "\n\n" + markdown_table(rows)
     text += "\n\nMerge step alone (GMACs per image, inside the paper-convention column): " + ", ".join(
         f"{r['label']} {r['merge_gmacs']:.3f}" for r in rows if r["method"] != "none")
@@ -557,7 +559,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                                                  "model": model_name, "image_size": image_size,
                                                  "batch_size": batch_size, "dtype": dtype, "cast": cast,
                                                  "runtime": runtime, "compile": compiled,
-                                                 "allocator": allocator, "rows": rows}, indent=2))
+                                                 "allocator": allocator, "fused_softmax": fused.status(),
+                                                 "rows": rows}, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
 
 

@@ -117,3 +117,11 @@ def test_a_failed_build_warns_once_and_runs_unfused(monkeypatch):
     _, extras = A.attention(q, k, v, return_importance=True)  # the unfused path, same numbers
     want = (q @ k.transpose(-2, -1) * q.shape[-1] ** -0.5).softmax(-1).mean(dim=(1, 2))
     torch.testing.assert_close(extras.importance, want)
+
+
+def test_tables_say_which_softmax_ran(kernel, monkeypatch):
+    assert fused.describe() == f"fused kernel ({fused.capability()})"
+    with fused.turned_off():
+        assert fused.describe() == "unfused (PAGTM_FUSED_SOFTMAX=0)"
+        assert not fused.applies(torch.zeros(1, 1, 2, 2))
+    assert fused.applies(torch.zeros(1, 1, 2, 2))  # restored

@@ -105,6 +105,15 @@ def status() -> dict:
             "available": _state["op"] is not None, "error": _state["error"], "build_s": _state["build_s"]}
 
 
+def describe() -> str:
+    """A table's note on PAGTM's softmax in this process: fused kernel, or unfused and why."""
+    if not enabled():
+        return f"unfused ({ENV}=0)"
+    if not _state["tried"]:
+        return "not run"
+    return f"fused kernel ({capability()})" if _state["op"] is not None else "unfused (kernel not built)"
+
+
 def _op_or_none():
     if not enabled():
         return None
