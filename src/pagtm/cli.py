@@ -245,6 +245,9 @@ def common_options(f):
                      type=click.Choice(["fp32", "bf16", "fp16", "bf16-weights"]),
                      help="backbone precision: bf16/fp16 run under torch.autocast (bf16: AMX CPUs, fp16: GPUs); "
                           "bf16-weights: the model cast with model.to(torch.bfloat16)"),
+        click.option("--compile", "compiled", is_flag=True,
+                     help="run the backbone through torch.compile, as deployed (one graph per configuration, "
+                          "inductor freezing with bf16-weights; minutes to build each)"),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -252,7 +255,7 @@ def common_options(f):
 
 
 def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
-               reverse, both_directions, no_cache, threads, dtype, out, methods, rs, options):
+               reverse, both_directions, no_cache, threads, dtype, compiled, out, methods, rs, options):
     """Check everything that can be checked, then build the Evaluator (hashes the images)."""
     import torch
 
@@ -283,9 +286,9 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     model = model.to(weight_dtype(dtype))
     setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
-                  cache_dir=None if no_cache else cache_dir(), dtype=dtype)
+                  cache_dir=None if no_cache else cache_dir(), dtype=dtype, compile=compiled)
     click.echo(f"{dataset.name}: {len(dataset.queries)} queries, {len(dataset.database)} database images; "
-               f"{model_name} at {image_size}x{image_size}, {dtype}"
+               f"{model_name} at {image_size}x{image_size}, {dtype}{', compiled' if compiled else ''}"
                + (", and the reverse direction (pooled)" if both_directions else ""), err=True)
     ev = Evaluator(model, dataset, setup)
     return [ev, Evaluator(model, dataset.reversed(), setup)] if both_directions else [ev]

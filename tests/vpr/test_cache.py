@@ -71,6 +71,24 @@ def test_package_upgrade_never_reads_old_entries(vits14, small_set, tmp_path, mo
     assert len(count_encodes) == 2  # another version: recomputed
 
 
+def test_pagtm_softmax_kind_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
+    """The fused and the unfused softmax round differently: PAGTM's descriptors are cached apart,
+    ToMe's (no explicit attention) are shared."""
+    from pagtm.merging import fused
+
+    cache = tmp_path / "cache"
+    opts = dict(tokens_per_layer=2)
+    for _ in range(2):
+        _evaluator(vits14, small_set, cache).descriptors("pagtm", 0.5, **opts)
+        _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
+    assert len(count_encodes) == 2  # once each, then read back
+    monkeypatch.setenv(fused.ENV, "0")
+    _evaluator(vits14, small_set, cache).descriptors("pagtm", 0.5, **opts)
+    _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
+    expected = 3 if fused.status()["available"] else 2  # where the kernel is not built both are unfused
+    assert len(count_encodes) == expected
+
+
 def test_vlad_vocabulary_key_holds_its_batch_size(vits14, small_set, tmp_path):
     cache = tmp_path / "cache"
     ev4 = _evaluator(vits14, small_set, cache, batch_size=4, aggs=("vlad",))
@@ -128,3 +146,33 @@ def test_cache_info_and_clear(vits14, small_set, tmp_path, monkeypatch):
     assert not (cache / "descriptors").exists()
     assert "nothing cached" in runner.invoke(main, ["cache", "info"]).output or "total: 0.0 MB" in runner.invoke(
         main, ["cache", "info"]).output
+
+
+@pytest.mark.slow
+def test_compiled_backbone_gives_eager_descriptors_cached_apart(vits14, small_set, tmp_path, monkeypatch, count_encodes):
+    """Setup(compile=True) really runs torch.compile'd graphs (one per configuration), gives the
+    eager descriptors in float32, and caches them apart from eager ones."""
+    import torch
+
+    compiled = []
+    real = torch.compile
+
+    def spy(fn, **kw):
+        compiled.append(kw)
+        return real(fn, **kw)
+
+    monkeypatch.setattr(torch, "compile", spy)
+    cache = tmp_path / "cache"
+    ds = index_aligned(small_set / "db", small_set / "q", tolerance=1)
+
+    def evaluator(compile_):
+        return Evaluator(vits14, ds, Setup(aggregators=["cls", "gem"], image_size=SIZE, batch_size=4,
+                                           cache_dir=cache, compile=compile_))
+
+    eager, _ = evaluator(False).descriptors("tome", 0.5, tokens_per_layer=2)
+    assert not compiled
+    got, _ = evaluator(True).descriptors("tome", 0.5, tokens_per_layer=2)
+    assert compiled == [{"dynamic": False}] and len(count_encodes) == 2  # not read from the eager entry
+    assert "forward_features" not in vars(vits14)  # the eager method is back
+    for agg in ("cls", "gem"):
+        np.testing.assert_allclose(got[agg], eager[agg], atol=1e-4)

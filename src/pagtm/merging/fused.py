@@ -105,6 +105,14 @@ def status() -> dict:
             "available": _state["op"] is not None, "error": _state["error"], "build_s": _state["build_s"]}
 
 
+def mode(device_type: str = "cpu") -> str:
+    """"fused" or "unfused": which softmax PAGTM's importance runs on that device in this process
+    (builds the kernel if not tried yet). Caches of results key on it: the two round differently."""
+    if device_type != "cpu" or not enabled():
+        return "unfused"
+    return "fused" if _op_or_none() is not None else "unfused"
+
+
 def describe() -> str:
     """A table's note on PAGTM's softmax in this process: fused kernel, or unfused and why."""
     if not enabled():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any
 from pathlib import Path
@@ -13,13 +14,13 @@ import torch
 from torch import nn
 
 from .. import merging
-from ..merging import MergeConfig
+from ..merging import MergeConfig, fused
 from ..merging.hosts import find_host
 from ..models import embedded
 from . import aggregators as aggs
 from .datasets import VPRDataset
 from .cache import DescriptorCache, array_digest, combine, file_digest
-from .encode import DTYPES, encode_images, weight_dtype
+from .encode import DTYPES, WEIGHT_DTYPES, encode_images, weight_dtype
 from .retrieval import RECALL_VALUES, recall_at_n, search
 from .stats import ALPHA, bootstrap_ci, descriptor_drift, hits_at_n, mcnemar_exact, top1_agreement
 
@@ -59,6 +60,7 @@ class Setup:
     dtype: str = "fp32"  # backbone precision: "fp32", "bf16"/"fp16" under torch.autocast, "bf16-weights" cast
     index: Any = None  # pagtm.vpr.index.IndexKnobs of an approximate faiss index; None: exact search
     nprobe: int | None = None
+    compile: bool = False  # every backbone pass through torch.compile (the deployed runtime), graphs per configuration
 
 
 class NothingMergedWarning(UserWarning):
@@ -142,7 +144,7 @@ class Evaluator:
         parts = dict(kind="vlad_vocab", model=self.setup.model_id, size=self.setup.image_size,
                      k=self.setup.vlad_clusters, batch_size=self.setup.batch_size,
                      max_tokens=self.setup.vlad_max_tokens, seed=0, dtype=self.setup.dtype,
-                     files=self.db_fingerprint)
+                     compiled=self.setup.compile, files=self.db_fingerprint)
         key = self.cache.key(**parts)
         vocab = self.cache.get(key)
         if vocab is None:
@@ -155,9 +157,10 @@ class Evaluator:
                 collected.append(t[rng.choice(len(t), min(len(t), per_batch), replace=False)])
 
             merging.remove(self.model)
-            encode_images(self.model, self.dataset.database, {}, self.setup.image_size, self.setup.batch_size,
-                          desc="VLAD vocabulary (database, unreduced)", on_tokens=take,
-                          autocast_dtype=DTYPES[self.setup.dtype])
+            with self._runtime():
+                encode_images(self.model, self.dataset.database, {}, self.setup.image_size, self.setup.batch_size,
+                              desc="VLAD vocabulary (database, unreduced)", on_tokens=take,
+                              autocast_dtype=DTYPES[self.setup.dtype])
             vocab = aggs.fit_vocabulary(np.concatenate(collected), self.setup.vlad_clusters)
             self.cache.put(key, vocab, **parts)
         self._vocab = vocab
@@ -181,12 +184,14 @@ class Evaluator:
                 "block: this row is the unreduced model (marked in the table). Use a larger r or --size.",
                 NothingMergedWarning, stacklevel=3)
         cfg_dict = {} if cfg is None else asdict(cfg)
+        softmax = self._softmax(cfg)
         aggregators = self._aggregators()
         vocab_id = None if self._vocab is None else array_digest(self._vocab)
         parts = {
             name: dict(kind="desc", model=self.setup.model_id, size=self.setup.image_size, method=method,
                        cfg=cfg_dict, agg=name, size_weighted=self.setup.size_weighted,
-                       batch_size=self.setup.batch_size, dtype=self.setup.dtype,
+                       batch_size=self.setup.batch_size, dtype=self.setup.dtype, softmax=softmax,
+                       compiled=self.setup.compile,
                        vocab=vocab_id if name in aggs.NEEDS_VOCABULARY else None,
                        files=self.fingerprint)
             for name in aggregators
@@ -194,7 +199,7 @@ class Evaluator:
         keys = {name: self.cache.key(**p) for name, p in parts.items()}
         cached = {name: self.cache.get(k) for name, k in keys.items()}
         if any(v is None for v in cached.values()):
-            with merging.patched(self.model, method, r, **options):
+            with merging.patched(self.model, method, r, **options), self._runtime():
                 paths = self.dataset.database + self.dataset.queries
                 desc = encode_images(self.model, paths, aggregators, self.setup.image_size, self.setup.batch_size,
                                      desc=f"{label or method} r={r}", autocast_dtype=DTYPES[self.setup.dtype])
@@ -204,6 +209,44 @@ class Evaluator:
         if method == "none":
             self._baseline = cached
         return cached, removed
+
+    @contextmanager
+    def _runtime(self):
+        """Inside: ``model.forward_features`` as the backbone passes run it: eager, or with
+        ``Setup.compile`` one torch.compile'd graph of the model as patched now (static shapes; a
+        last, smaller batch compiles once more), with inductor freezing where the weights are
+        cast (bf16-weights, as deployed). Graphs are dropped on exit, so no configuration reuses
+        another's or runs into dynamo's recompile limit (which would fall back to eager)."""
+        if not self.setup.compile:
+            yield
+            return
+        import torch._inductor.config as inductor_config
+
+        model = self.model
+        dtype = next(model.parameters()).dtype
+        amp = DTYPES[self.setup.dtype]
+        side = self.setup.image_size
+        with torch.inference_mode(), torch.autocast("cpu", dtype=amp or torch.float32, enabled=amp is not None):
+            # one eager call caches the merge plan of this input size: the graph then does not change
+            model.forward_features(torch.zeros(1, 3, side, side, dtype=dtype))
+        torch._dynamo.reset()
+        model.forward_features = torch.compile(model.forward_features, dynamic=False)  # shadows the method
+        try:
+            with inductor_config.patch(freezing=self.setup.dtype in WEIGHT_DTYPES):
+                yield
+        finally:
+            del model.forward_features
+            torch._dynamo.reset()
+
+    def _softmax(self, cfg: MergeConfig | None) -> str | None:
+        """Which softmax the explicit attention of this configuration runs ("fused" kernel or
+        "unfused"; None where no block needs PAGTM's mean importance): part of the cache key."""
+        if cfg is None:
+            return None
+        method = merging.method_class(cfg.method)(cfg, self.depth)
+        if not any(method.attention_request(layer)["return_importance"] for layer in range(self.depth)):
+            return None
+        return fused.mode(next(self.model.parameters()).device.type)
 
     def _baseline_top1(self, base: dict[str, np.ndarray], n_db: int) -> dict[str, np.ndarray]:
         """Top-1 database match of every query for the unreduced model, searched once per evaluator."""
