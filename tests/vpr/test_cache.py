@@ -77,7 +77,7 @@ def test_pagtm_softmax_kind_is_part_of_the_key(vits14, small_set, tmp_path, monk
     from pagtm.merging import fused
 
     cache = tmp_path / "cache"
-    opts = dict(tokens_per_layer=2)
+    opts = dict(tokens_per_layer=1)
     for _ in range(2):
         _evaluator(vits14, small_set, cache).descriptors("pagtm", 0.5, **opts)
         _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
@@ -169,9 +169,9 @@ def test_compiled_backbone_gives_eager_descriptors_cached_apart(vits14, small_se
         return Evaluator(vits14, ds, Setup(aggregators=["cls", "gem"], image_size=SIZE, batch_size=4,
                                            cache_dir=cache, compile=compile_))
 
-    eager, _ = evaluator(False).descriptors("tome", 0.5, tokens_per_layer=2)
+    eager, _ = evaluator(False).descriptors("tome", 0.5, tokens_per_layer=1)
     assert not compiled
-    got, _ = evaluator(True).descriptors("tome", 0.5, tokens_per_layer=2)
+    got, _ = evaluator(True).descriptors("tome", 0.5, tokens_per_layer=1)
     assert compiled == [{"dynamic": False}] and len(count_encodes) == 2  # not read from the eager entry
     assert "forward_features" not in vars(vits14)  # the eager method is back
     for agg in ("cls", "gem"):

@@ -243,7 +243,7 @@ class Evaluator:
         "unfused"; None where no block needs PAGTM's mean importance): part of the cache key."""
         if cfg is None:
             return None
-        method = merging.method_class(cfg.method)(cfg, self.depth)
+        method = merging.registry.method_class(cfg.method)(cfg, self.depth)
         if not any(method.attention_request(layer)["return_importance"] for layer in range(self.depth)):
             return None
         return fused.mode(next(self.model.parameters()).device.type)
