@@ -125,3 +125,17 @@ def test_tables_say_which_softmax_ran(kernel, monkeypatch):
         assert fused.describe() == "unfused (PAGTM_FUSED_SOFTMAX=0)"
         assert not fused.applies(torch.zeros(1, 1, 2, 2))
     assert fused.applies(torch.zeros(1, 1, 2, 2))  # restored
+
+
+def test_not_built_off_linux_and_says_nothing(monkeypatch):
+    import sys
+    import warnings
+
+    monkeypatch.setattr(fused, "_state", {"tried": False, "op": None, "error": None, "build_s": None})
+    monkeypatch.setattr(sys, "platform", "darwin")
+    monkeypatch.delenv(fused.ENV, raising=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert fused.softmax_colsum_(_logits((1, 1, 3, 3), torch.float32)) is None
+    assert fused.status()["error"] == "OSError: built on Linux only, this is darwin"
+    assert fused.describe() == "unfused (kernel not built)"

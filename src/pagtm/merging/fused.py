@@ -12,13 +12,14 @@ fp16 logits, whose probabilities are rounded to 8 (11) significant bits anyway.
 The C++ source (``csrc/softmax_colsum.cpp``) is compiled once per machine and CPU capability
 with ``torch.utils.cpp_extension.load`` (a C++ compiler and ninja; cached under
 ``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``). Where it cannot be built, the
-explicit path runs unfused, with one warning that says why. ``PAGTM_FUSED_SOFTMAX=0`` turns it
-off (the unfused path, e.g. to compare).
+explicit path runs unfused, with one warning that says why (Linux; on other platforms it is not
+built and PAGTM runs unfused). ``PAGTM_FUSED_SOFTMAX=0`` turns it off (e.g. to compare).
 """
 
 from __future__ import annotations
 
 import os
+import sys
 import threading
 from contextlib import contextmanager
 import time
@@ -88,6 +89,9 @@ def load(verbose: bool = False):
 
 
 def _build(verbose: bool):
+    if not sys.platform.startswith("linux"):
+        # the build links torch's libgomp with -fopenmp, which Apple clang and MSVC do not take
+        raise OSError(f"built on Linux only, this is {sys.platform}")
     from torch.utils.cpp_extension import load as load_extension
 
     cap = capability()
@@ -130,7 +134,8 @@ def _op_or_none():
     try:
         return load()
     except RuntimeError as exc:
-        warnings.warn(str(exc), RuntimeWarning, stacklevel=3)
+        if sys.platform.startswith("linux"):  # elsewhere it is never built: nothing to fix, nothing to say
+            warnings.warn(str(exc), RuntimeWarning, stacklevel=3)
         return None
 
 
