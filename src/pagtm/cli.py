@@ -861,6 +861,27 @@ def localize_cmd(index_dir, query, top_k, out, nprobe, ef_search, rerank, method
     click.echo(f"wrote {out}: {len(ok)} queries x top {idx.shape[1]}")
 
 
+@main.command("kernel")
+def kernel_cmd():
+    """Build PAGTM's fused softmax kernel now (once per machine; e.g. while building a container
+    image, instead of at the first PAGTM forward) and say how it stands."""
+    from torch.utils.cpp_extension import get_default_build_root
+
+    from .merging import fused
+
+    if not fused.enabled():
+        click.echo(f"{fused.ENV}=0: PAGTM runs its softmax unfused; nothing to build")
+        return
+    try:
+        fused.load()
+    except RuntimeError as exc:
+        raise click.ClickException(str(exc)) from None
+    st = fused.status()
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
+    click.echo(f"fused softmax kernel: ready for {st['capability']} ({st['build_s']:.1f} s to build or load; "
+               f"builds are cached under {root}, later processes only load them)")
+
+
 @main.group("cache")
 def cache_group() -> None:
     """The descriptor and weights cache ($PAGTM_CACHE, default ~/.cache/pagtm)."""
