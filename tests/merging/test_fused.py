@@ -71,29 +71,64 @@ def test_attention_importance_same_fused_or_not(kernel, monkeypatch):
 
 
 def test_fused_kernel_is_what_a_pagtm_forward_runs(kernel, vits14, monkeypatch):
-    """A patched model's explicit attention goes through the kernel (not silently unfused), and
-    in float32 it merges exactly the tokens the unfused path merges (real weights: a random
-    ViT attends almost uniformly and would hide a wrong softmax)."""
-    applied = []
-    real = fused.softmax_colsum_
+    """A patched model's explicit attention goes through the kernels (not silently unfused): the
+    per-(image, head) attention in float32, the fused softmax under bf16 autocast; in float32 it
+    merges exactly the tokens the unfused path merges (real weights: a random ViT attends almost
+    uniformly and would hide a wrong softmax)."""
+    ran = []
+    real_softmax, real_whole = fused.softmax_colsum_, fused.attention_colsum
 
-    def spy(*args):
-        sums = real(*args)
-        applied.append(sums is not None)
-        return sums
+    def spy_softmax(*args):
+        out = real_softmax(*args)
+        ran.append(("softmax", out is not None))
+        return out
 
-    monkeypatch.setattr(fused, "softmax_colsum_", spy)
+    def spy_whole(*args):
+        out = real_whole(*args)
+        ran.append(("whole", out is not None))
+        return out
+
+    monkeypatch.setattr(fused, "softmax_colsum_", spy_softmax)
+    monkeypatch.setattr(fused, "attention_colsum", spy_whole)
     x = torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(0))
     with torch.inference_mode(), pagtm.patched(vits14, "pagtm", r=0.5):
         out_f = vits14.forward_features(x)["x_norm_patchtokens"]
         assign_f = pagtm.last_state(vits14).assign.clone()
-        assert applied and all(applied), "PAGTM's importance did not run the fused kernel"
+        assert ran and set(ran) == {("whole", True)}, ran  # float32: the whole attention per head
+        ran.clear()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            vits14.forward_features(x)
+        assert ("softmax", True) in ran and ("whole", True) not in ran, ran  # bf16: the fused softmax
         monkeypatch.setenv(fused.ENV, "0")
-        applied.clear()
+        ran.clear()
         out_u = vits14.forward_features(x)["x_norm_patchtokens"]
-        assert applied and not any(applied)
+        assert ran and not any(applied for _, applied in ran)
         assert torch.equal(pagtm.last_state(vits14).assign, assign_f)
     torch.testing.assert_close(out_f, out_u, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 2e-5), (torch.bfloat16, 3e-2)])
+@pytest.mark.parametrize("n", [1, 33, 530])
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_whole_attention_matches_float64(kernel, dtype, tol, n, with_bias):
+    g = torch.Generator().manual_seed(n)
+    qkv = torch.randn(2, n, 3, 3, 64, generator=g, dtype=torch.float64).permute(2, 0, 3, 1, 4)  # strided views
+    q, k, v = (t.to(dtype) for t in qkv)
+    bias = torch.rand(2, n, generator=g, dtype=torch.float64).log() if with_bias else None
+    probs = (q.double() @ k.double().transpose(-2, -1) * 64**-0.5 + (0 if bias is None else bias[:, None, None, :])).softmax(-1)
+    # the op itself in every dtype it takes; fused.attention_colsum sends only float32 to it
+    out, sums = torch.ops.pagtm_kernels.attention_colsum(q * 64**-0.5, k, v, bias)
+    assert out.shape == (2, n, 3, 64) and sums.dtype == torch.float32
+    assert (out.transpose(1, 2).double() - probs @ v.double()).abs().max().item() < tol
+    want = probs.sum(dim=2)
+    # bf16: the logits themselves are rounded to bf16 by the first matmul (as on the batched path)
+    assert ((sums.double() - want).abs() / want).max().item() < (1e-2 if dtype != torch.float32 else 2e-5)
+    got = fused.attention_colsum(q, k, v, 64**-0.5, bias)
+    if dtype in fused.WHOLE_ATTENTION_DTYPES:
+        torch.testing.assert_close(got[0], out.transpose(1, 2))
+        assert got[0].transpose(1, 2).is_contiguous()  # the layout the output projection reads
+    else:
+        assert got is None
 
 
 def test_a_failed_build_warns_once_and_runs_unfused(monkeypatch):

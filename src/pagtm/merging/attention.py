@@ -89,8 +89,13 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | 
 
 def _chunked_explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
     """:func:`_explicit` over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` probabilities
-    (``FUSED_CHUNK_BYTES`` where the fused kernel runs)."""
+    (``FUSED_CHUNK_BYTES`` where the fused kernel runs); in float32 on the CPU the fused
+    per-(image, head) attention (``fused.attention_colsum``) instead."""
     _, heads, N, _ = q.shape
+    whole = fused.attention_colsum(q, k, v, scale, key_bias)  # float32: the per-head kernel, no chunks
+    if whole is not None:
+        out, received = whole
+        return out, received.sum(dim=1) * (1.0 / (heads * N))
     budget = FUSED_CHUNK_BYTES if fused.applies(q) else EXPLICIT_CHUNK_BYTES
     return map_batch_chunks(lambda q, k, v, key_bias: _explicit(q, k, v, scale, key_bias),
                             heads * N * N * q.element_size(), budget, q, k, v, key_bias)

@@ -161,3 +161,28 @@ def softmax_colsum_(logits: Tensor, key_bias: Tensor | None = None) -> Tensor | 
     b, heads, n, m = logits.shape
     bias = None if key_bias is None else key_bias.to(torch.float32).contiguous()
     return _state["op"](logits.view(b * heads, n, m), bias, heads).view(b, heads, m)
+
+
+# Dtypes whose whole explicit attention runs in the per-(image, head) kernel: measured faster than
+# the batched path (bmm, this softmax, bmm) in float32 on this CPU, slower in bf16 (there the many
+# small oneDNN matmuls cost more than the batched ones). Others take :func:`softmax_colsum_`.
+WHOLE_ATTENTION_DTYPES = (torch.float32,)
+
+
+def attention_colsum(q: Tensor, k: Tensor, v: Tensor, scale: float,
+                     key_bias: Tensor | None = None) -> tuple[Tensor, Tensor] | None:
+    """softmax(q k^T * scale + key_bias) v and the probabilities' column sums, one (image, head)
+    at a time so that its [N, N] logits stay in cache from the first matmul to the last.
+
+    q, k, v: [B, H, N, D] (strided views of the qkv projection are fine); key_bias: [B, N] or None.
+    Returns (out [B, H, N, D], a view of a [B, N, H, D] tensor, so ``out.transpose(1, 2)`` is
+    contiguous; column sums [B, H, N] float32), or None where it does not apply (not float32, see
+    :data:`WHOLE_ATTENTION_DTYPES`; or :func:`applies` says no).
+    """
+    if q.dtype not in WHOLE_ATTENTION_DTYPES or q.dim() != 4 or any(t.stride(-1) != 1 for t in (q, k, v)):
+        return None
+    if not applies(q):
+        return None
+    bias = None if key_bias is None else key_bias.to(torch.float32).contiguous()
+    out, sums = torch.ops.pagtm_kernels.attention_colsum(q * scale, k, v, bias)
+    return out.transpose(1, 2), sums

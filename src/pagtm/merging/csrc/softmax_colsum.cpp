@@ -12,6 +12,7 @@
 #include <ATen/Parallel.h>
 #include <ATen/cpu/vec/vec.h>
 #include <ATen/cpu/vec/functional.h>
+#include <ATen/ThreadLocalState.h>
 #include <torch/library.h>
 #include <cmath>
 #include <limits>
@@ -139,9 +140,62 @@ at::Tensor softmax_colsum_(at::Tensor logits, const std::optional<at::Tensor>& b
   }
   return colsum;
 }
+// The whole explicit attention, one (image, head) per task: its [N, N] logits (1.1 MB in float32)
+// stay in L2 from the q k^T matmul through the softmax to the probabilities @ v, which is written
+// straight into the [B, N, H, D] layout the output projection reads. Faster than the batched
+// path in float32 on a 2-core AMX CPU; slower in bf16 there (many small oneDNN matmuls).
+// q (already scaled), k, v: [B, H, N, D] with a contiguous last dim (the qkv projection's views);
+// bias: [B, N] float32 or undefined. Returns {out [B, N, H, D], column sums [B, H, N] float32}.
+template <typename T>
+void attention_rows(at::Tensor& S, const float* bias, float* buf, float* acc, int64_t N) {
+  T* sp = S.data_ptr<T>();
+  for (int64_t i = 0; i < N; ++i) softmax_row(sp + i * N, bias, buf, acc, N);
+}
+
+std::vector<at::Tensor> attention_colsum(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                         const std::optional<at::Tensor>& bias) {
+  TORCH_CHECK(q.dim() == 4 && k.sizes() == q.sizes() && v.sizes() == q.sizes(), "q, k, v must be [B, H, N, D] alike");
+  TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), "q, k, v must share a dtype");
+  const int64_t B = q.size(0), H = q.size(1), N = q.size(2), D = q.size(3);
+  at::Tensor b;
+  if (bias.has_value() && bias->defined()) {
+    b = bias->to(at::kFloat).contiguous();
+    TORCH_CHECK(b.dim() == 2 && b.size(0) == B && b.size(1) == N, "bias must be [B, N]");
+  }
+  const float* bp = b.defined() ? b.data_ptr<float>() : nullptr;
+  auto out = at::empty({B, N, H, D}, q.options());
+  auto colsum = at::empty({B, H, N}, q.options().dtype(at::kFloat));
+  const auto dtype = q.scalar_type();
+  TORCH_CHECK(dtype == at::kFloat || dtype == at::kBFloat16 || dtype == at::kHalf,
+              "attention_colsum: float32, bfloat16 or float16, got ", dtype);
+  const at::ThreadLocalState tls;  // inference mode and dispatch state for the matmuls of the worker threads
+  at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
+    at::ThreadLocalStateGuard guard(tls);
+    std::vector<float> buf(N);
+    for (int64_t bh = begin; bh < end; ++bh) {
+      const int64_t img = bh / H, h = bh % H;
+      at::Tensor S = at::mm(q[img][h], k[img][h].t());  // [N, N]
+      float* acc = colsum.data_ptr<float>() + bh * N;
+      std::fill(acc, acc + N, 0.f);
+      const float* row_bias = bp ? bp + img * N : nullptr;
+      if (dtype == at::kFloat) {
+        attention_rows<float>(S, row_bias, buf.data(), acc, N);
+      } else if (dtype == at::kBFloat16) {
+        attention_rows<at::BFloat16>(S, row_bias, buf.data(), acc, N);
+      } else {
+        attention_rows<at::Half>(S, row_bias, buf.data(), acc, N);
+      }
+      at::Tensor o = out.select(0, img).select(1, h);  // [N, D], row stride H * D
+      at::mm_out(o, S, v[img][h]);
+    }
+  });
+  return {out, colsum};
+}
 }  // namespace
 
 TORCH_LIBRARY(pagtm_kernels, m) {
   m.def("softmax_colsum_(Tensor(a!) logits, Tensor? bias, int heads) -> Tensor");
   m.impl("softmax_colsum_", c10::DispatchKey::CPU, &softmax_colsum_);
+  m.def("attention_colsum(Tensor q, Tensor k, Tensor v, Tensor? bias) -> Tensor[]");
+  m.impl("attention_colsum", c10::DispatchKey::CPU, &attention_colsum);
 }
