@@ -18,6 +18,19 @@ def test_attention_is_counted(vitb):
     assert f.merge == 0 and f.total == f.linear + f.patch_embed + f.attention
 
 
+def test_pagtm_attention_is_counted_like_tomes():
+    """PAGTM's explicit attention (fused kernels on the CPU) counts the same QK^T and PV FLOPs as
+    ToMe's SDPA at the same token counts: the kernels are opaque to the FLOP counter."""
+    model = pagtm.models.create_model("dinov2_vits14")
+    x = torch.randn(1, 3, 322, 322)
+    counts = {}
+    for method in ("tome", "pagtm"):
+        with pagtm.patched(model, method, r=0.5):
+            counts[method] = count_flops(model, x)
+    assert counts["pagtm"].attention == counts["tome"].attention > 0
+    assert counts["pagtm"].linear == counts["tome"].linear
+
+
 @pytest.mark.parametrize("method", pagtm.merging.METHODS)
 def test_flops_fall_with_r_and_tokens_follow_schedule(method):
     vitb = pagtm.models.create_model("dinov2_vits14")

@@ -87,7 +87,7 @@ def _op_name(op) -> str:
 @torch.no_grad()
 def count_flops(model: torch.nn.Module, images: torch.Tensor) -> FlopReport:
     """Count one forward of ``model.forward_features(images)``, merging step included."""
-    from ..merging import context
+    from ..merging import context, fused
 
     ctx = context(model)
     merge = 0
@@ -103,7 +103,9 @@ def count_flops(model: torch.nn.Module, images: torch.Tensor) -> FlopReport:
 
         ctx.method.reduce = counted
     try:
-        with FlopCounterMode(display=False) as counter:
+        # the fused kernels (merging/fused.py) are opaque to the counter: count the standard ops
+        # of the same maths instead
+        with FlopCounterMode(display=False) as counter, fused.turned_off():
             model.forward_features(images)
     finally:
         if ctx is not None:
