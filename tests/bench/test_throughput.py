@@ -10,14 +10,17 @@ from pagtm.merging import fused
 
 def test_unfused_config_runs_without_the_kernel(monkeypatch):
     ran = []
-    real = fused.softmax_colsum_
 
-    def spy(*args):
-        sums = real(*args)
-        ran.append((fused.enabled(), sums is not None))
-        return sums
+    def spy(real):
+        def call(*args):
+            out = real(*args)
+            ran.append((fused.enabled(), out is not None))
+            return out
+        return call
 
-    monkeypatch.setattr(fused, "softmax_colsum_", spy)
+    # float32: the whole attention per head; the fused softmax is the fallback behind it
+    monkeypatch.setattr(fused, "attention_colsum", spy(fused.attention_colsum))
+    monkeypatch.setattr(fused, "softmax_colsum_", spy(fused.softmax_colsum_))
     model = pagtm.models.create_model("dinov2_vits14", depth=4).eval()
     configs = [Config("none", 0.0), Config("pagtm", 0.5), Config("pagtm", 0.5, fused=False)]
     assert [c.label for c in configs] == ["none", "pagtm@0.5", "pagtm@0.5,unfused"]
