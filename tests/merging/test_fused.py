@@ -174,3 +174,34 @@ def test_not_built_off_linux_and_says_nothing(monkeypatch):
         assert fused.softmax_colsum_(_logits((1, 1, 3, 3), torch.float32)) is None
     assert fused.status()["error"] == "OSError: built on Linux only, this is darwin"
     assert fused.describe() == "unfused (kernel not built)"
+
+
+_OTHER_CAPABILITY = """
+import sys, torch
+import pagtm.merging.fused as fused
+fused._build(False, sys.argv[1])
+x = torch.randn(2, 3, 40, 45, dtype=torch.float64)
+y = x.float().clone()
+sums = torch.ops.pagtm_kernels.softmax_colsum_(y.view(6, 40, 45), None, 3).view(2, 3, 45)
+assert (y.double() - x.softmax(-1)).abs().max() < 2e-6
+assert ((sums.double() - x.softmax(-1).sum(2)).abs() / x.softmax(-1).sum(2)).max() < 2e-5
+q, k, v = torch.randn(3, 2, 3, 37, 16, dtype=torch.float64).unbind(0)
+out, colsum = torch.ops.pagtm_kernels.attention_colsum(q.float() * 0.25, k.float(), v.float(), None)
+probs = (q @ k.transpose(-2, -1) * 0.25).softmax(-1)
+assert (out.transpose(1, 2).double() - probs @ v).abs().max() < 1e-5
+print("ok")
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cap", ["AVX2", "DEFAULT"])
+def test_builds_and_is_right_for_other_cpu_capabilities(kernel, cap, tmp_path):
+    """The AVX2 and the portable (no vector flags) builds compile and give the same numbers, so a
+    user on another x86 CPU gets a working kernel (run here, where AVX512 covers both)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TORCH_EXTENSIONS_DIR=str(tmp_path))  # never the user's cache
+    res = subprocess.run([sys.executable, "-c", _OTHER_CAPABILITY, cap], capture_output=True, text=True, env=env)
+    assert res.returncode == 0 and res.stdout.strip().endswith("ok"), res.stderr[-2000:]

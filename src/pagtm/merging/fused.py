@@ -88,13 +88,14 @@ def load(verbose: bool = False):
         return _state["op"]
 
 
-def _build(verbose: bool):
+def _build(verbose: bool, cap: str | None = None):
+    """Compile and load the extension for CPU capability ``cap`` (default: this CPU's)."""
     if not sys.platform.startswith("linux"):
         # the build links torch's libgomp with -fopenmp, which Apple clang and MSVC do not take
         raise OSError(f"built on Linux only, this is {sys.platform}")
     from torch.utils.cpp_extension import load as load_extension
 
-    cap = capability()
+    cap = cap or capability()
     flags = ["-O3", "-fvisibility=hidden", "-fopenmp"] + _CAPABILITY_FLAGS.get(cap, [])
     # -fopenmp: ATen's parallel_for is OpenMP code inlined from its headers; linking libgomp
     # resolves to the libgomp.so.1 torch has already loaded (one OpenMP runtime, torch's threads).
