@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--cls-importance", action="store_true",
                     help="also time PAGTM with importance='cls' (CLS-row importance next to SDPA)")
     ap.add_argument("--unfused", action="store_true",
-                    help="also time PAGTM without the fused softmax kernel (pagtm.merging.fused), in the same run")
+                    help="also time PAGTM without the fused kernels (pagtm.merging.fused), in the same run")
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")

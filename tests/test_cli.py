@@ -251,7 +251,7 @@ def test_corrupt_image_in_a_dataset_is_named(runner, gardens, tmp_path):
 def test_kernel_command_builds_or_says_why(monkeypatch):
     from pagtm.merging import fused
 
-    monkeypatch.setattr(fused, "_state", {"tried": False, "op": None, "error": None, "build_s": None})
+    monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
     res = CliRunner().invoke(main, ["kernel"])
     if res.exit_code == 0:
         assert f"fused softmax kernel: ready for {fused.capability()}" in res.output
@@ -259,7 +259,7 @@ def test_kernel_command_builds_or_says_why(monkeypatch):
     else:  # no compiler here: the reason and the fix, not a traceback
         assert "could not be built" in res.output and "ninja" in res.output
     monkeypatch.setattr(fused, "_build", lambda verbose: (_ for _ in ()).throw(OSError("c++: not found")))
-    monkeypatch.setattr(fused, "_state", {"tried": False, "op": None, "error": None, "build_s": None})
+    monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
     res = CliRunner().invoke(main, ["kernel"])
     assert res.exit_code == 1 and "OSError: c++: not found" in res.output
     monkeypatch.setenv(fused.ENV, "0")

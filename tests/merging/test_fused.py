@@ -135,7 +135,7 @@ def test_a_failed_build_warns_once_and_runs_unfused(monkeypatch):
     def no_compiler(verbose):
         raise OSError("c++: not found")
 
-    monkeypatch.setattr(fused, "_state", {"tried": False, "op": None, "error": None, "build_s": None})
+    monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
     monkeypatch.setattr(fused, "_build", no_compiler)
     monkeypatch.delenv(fused.ENV, raising=False)
     x = _logits((1, 2, 5, 5), torch.float32)
@@ -166,7 +166,7 @@ def test_not_built_off_linux_and_says_nothing(monkeypatch):
     import sys
     import warnings
 
-    monkeypatch.setattr(fused, "_state", {"tried": False, "op": None, "error": None, "build_s": None})
+    monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
     monkeypatch.setattr(sys, "platform", "darwin")
     monkeypatch.delenv(fused.ENV, raising=False)
     with warnings.catch_warnings():

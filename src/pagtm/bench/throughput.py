@@ -33,7 +33,7 @@ class Config:
     method: str  # "none", "tome", "tofu", "pagtm"
     r: float
     options: dict = field(default_factory=dict)
-    fused: bool = True  # False: PAGTM's explicit attention without the fused softmax kernel (to compare)
+    fused: bool = True  # False: PAGTM's explicit attention without the fused kernels (to compare)
 
     @property
     def label(self) -> str:

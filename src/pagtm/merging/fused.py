@@ -21,9 +21,9 @@ from __future__ import annotations
 import os
 import sys
 import threading
-from contextlib import contextmanager
 import time
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -41,7 +41,7 @@ _CAPABILITY_FLAGS = {
 }
 
 _lock = threading.Lock()
-_state: dict = {"tried": False, "op": None, "error": None, "build_s": None}
+_state: dict = {"tried": False, "ops": None, "error": None, "build_s": None}  # ops: torch.ops.pagtm_kernels
 
 
 def enabled() -> bool:
@@ -69,23 +69,24 @@ def capability() -> str:
 
 
 def load(verbose: bool = False):
-    """The compiled op (``torch.ops.pagtm_kernels.softmax_colsum_``), building it on first call;
-    raises RuntimeError naming the cause and the fix when it cannot be built."""
+    """The compiled ops (``torch.ops.pagtm_kernels``: ``softmax_colsum_``, ``attention_colsum``),
+    building them on first call; raises RuntimeError naming the cause and the fix when they cannot
+    be built."""
     with _lock:
         if not _state["tried"]:
             _state["tried"] = True
             start = time.perf_counter()
             try:
-                _state["op"] = _build(verbose)
+                _state["ops"] = _build(verbose)
                 _state["build_s"] = time.perf_counter() - start
             except Exception as exc:  # compiler, ninja or headers missing: reported, never hidden
                 _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
-        if _state["op"] is None:
+        if _state["ops"] is None:
             raise RuntimeError(
                 f"pagtm's fused softmax kernel could not be built ({_state['error']}); it needs a C++ compiler "
                 "and ninja (pip install ninja). PAGTM runs unfused without it (same maths, slower); set "
                 f"{ENV}=0 to choose that and silence this")
-        return _state["op"]
+        return _state["ops"]
 
 
 def _build(verbose: bool, cap: str | None = None):
@@ -101,13 +102,13 @@ def _build(verbose: bool, cap: str | None = None):
     # resolves to the libgomp.so.1 torch has already loaded (one OpenMP runtime, torch's threads).
     load_extension(name=f"pagtm_softmax_colsum_{cap.lower()}", sources=[str(SOURCE)], extra_cflags=flags,
                    extra_ldflags=["-fopenmp"], is_python_module=False, verbose=verbose)
-    return torch.ops.pagtm_kernels.softmax_colsum_
+    return torch.ops.pagtm_kernels
 
 
 def status() -> dict:
     """What the kernel's state is in this process: tried, available, error, build seconds."""
     return {"enabled": enabled(), "capability": capability(), "tried": _state["tried"],
-            "available": _state["op"] is not None, "error": _state["error"], "build_s": _state["build_s"]}
+            "available": _state["ops"] is not None, "error": _state["error"], "build_s": _state["build_s"]}
 
 
 def mode(device_type: str = "cpu") -> str:
@@ -124,14 +125,14 @@ def describe() -> str:
         return f"unfused ({ENV}=0)"
     if not _state["tried"]:
         return "not run"
-    return f"fused kernel ({capability()})" if _state["op"] is not None else "unfused (kernel not built)"
+    return f"fused kernel ({capability()})" if _state["ops"] is not None else "unfused (kernel not built)"
 
 
 def _op_or_none():
     if not enabled():
         return None
     if _state["tried"]:
-        return _state["op"]
+        return _state["ops"]
     try:
         return load()
     except RuntimeError as exc:
@@ -160,8 +161,7 @@ def softmax_colsum_(logits: Tensor, key_bias: Tensor | None = None) -> Tensor | 
     if logits.dim() != 4 or not logits.is_contiguous() or not applies(logits):
         return None
     b, heads, n, m = logits.shape
-    bias = None if key_bias is None else key_bias.to(torch.float32).contiguous()
-    return _state["op"](logits.view(b * heads, n, m), bias, heads).view(b, heads, m)
+    return _state["ops"].softmax_colsum_(logits.view(b * heads, n, m), key_bias, heads).view(b, heads, m)
 
 
 # Dtypes whose whole explicit attention runs in the per-(image, head) kernel: measured faster than
@@ -184,6 +184,5 @@ def attention_colsum(q: Tensor, k: Tensor, v: Tensor, scale: float,
         return None
     if not applies(q):
         return None
-    bias = None if key_bias is None else key_bias.to(torch.float32).contiguous()
-    out, sums = torch.ops.pagtm_kernels.attention_colsum(q * scale, k, v, bias)
+    out, sums = _state["ops"].attention_colsum(q * scale, k, v, key_bias)  # the bias made float32 there
     return out.transpose(1, 2), sums

@@ -43,6 +43,25 @@ inline void store2(T* p, const Vec& a, const Vec& b) {
   }
 }
 
+// The key bias as float32 [rows, M] (shape checked by the caller), or undefined when absent.
+at::Tensor float_bias(const std::optional<at::Tensor>& bias) {
+  return bias.has_value() && bias->defined() ? bias->to(at::kFloat).contiguous() : at::Tensor();
+}
+
+// f(T{}) for the element type T of ``dtype`` (float32, bfloat16 or float16), else ``what`` fails.
+template <typename F>
+void dispatch_float(at::ScalarType dtype, const char* what, F&& f) {
+  if (dtype == at::kFloat) {
+    f(float{});
+  } else if (dtype == at::kBFloat16) {
+    f(at::BFloat16{});
+  } else if (dtype == at::kHalf) {
+    f(at::Half{});
+  } else {
+    TORCH_CHECK(false, what, dtype);
+  }
+}
+
 // One row x[0:M] (+ bias) -> its softmax written back in T, the float32 probabilities added to
 // acc. Three passes over a row that stays in L1: convert + max, exp + sum, scale + accumulate + store.
 template <typename T>
@@ -123,71 +142,54 @@ at::Tensor softmax_colsum_(at::Tensor logits, const std::optional<at::Tensor>& b
   TORCH_CHECK(logits.dim() == 3 && logits.is_contiguous(), "logits must be a contiguous [BH, N, M] tensor");
   int64_t BH = logits.size(0), N = logits.size(1), M = logits.size(2);
   auto colsum = at::empty({BH, M}, logits.options().dtype(at::kFloat));
-  at::Tensor b;
-  if (bias.has_value() && bias->defined()) {
-    b = bias->to(at::kFloat).contiguous();
+  const at::Tensor b = float_bias(bias);
+  if (b.defined()) {
     TORCH_CHECK(b.dim() == 2 && b.size(1) == M && b.size(0) * heads == BH, "bias must be [B, M]");
   }
   const float* bp = b.defined() ? b.data_ptr<float>() : nullptr;
-  if (logits.scalar_type() == at::kFloat) {
-    softmax_colsum<float>(logits.data_ptr<float>(), colsum.data_ptr<float>(), bp, BH, N, M, heads);
-  } else if (logits.scalar_type() == at::kBFloat16) {
-    softmax_colsum<at::BFloat16>(logits.data_ptr<at::BFloat16>(), colsum.data_ptr<float>(), bp, BH, N, M, heads);
-  } else if (logits.scalar_type() == at::kHalf) {
-    softmax_colsum<at::Half>(logits.data_ptr<at::Half>(), colsum.data_ptr<float>(), bp, BH, N, M, heads);
-  } else {
-    TORCH_CHECK(false, "softmax_colsum_: float32, bfloat16 or float16 logits, got ", logits.scalar_type());
-  }
+  dispatch_float(logits.scalar_type(), "softmax_colsum_: float32, bfloat16 or float16 logits, got ", [&](auto tag) {
+    using T = decltype(tag);
+    softmax_colsum<T>(logits.data_ptr<T>(), colsum.data_ptr<float>(), bp, BH, N, M, heads);
+  });
   return colsum;
 }
+
 // The whole explicit attention, one (image, head) per task: its [N, N] logits (1.1 MB in float32)
 // stay in L2 from the q k^T matmul through the softmax to the probabilities @ v, which is written
 // straight into the [B, N, H, D] layout the output projection reads. Faster than the batched
 // path in float32 on a 2-core AMX CPU; slower in bf16 there (many small oneDNN matmuls).
 // q (already scaled), k, v: [B, H, N, D] with a contiguous last dim (the qkv projection's views);
 // bias: [B, N] float32 or undefined. Returns {out [B, N, H, D], column sums [B, H, N] float32}.
-template <typename T>
-void attention_rows(at::Tensor& S, const float* bias, float* buf, float* acc, int64_t N) {
-  T* sp = S.data_ptr<T>();
-  for (int64_t i = 0; i < N; ++i) softmax_row(sp + i * N, bias, buf, acc, N);
-}
-
 std::vector<at::Tensor> attention_colsum(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                                          const std::optional<at::Tensor>& bias) {
   TORCH_CHECK(q.dim() == 4 && k.sizes() == q.sizes() && v.sizes() == q.sizes(), "q, k, v must be [B, H, N, D] alike");
   TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), "q, k, v must share a dtype");
   const int64_t B = q.size(0), H = q.size(1), N = q.size(2), D = q.size(3);
-  at::Tensor b;
-  if (bias.has_value() && bias->defined()) {
-    b = bias->to(at::kFloat).contiguous();
+  const at::Tensor b = float_bias(bias);
+  if (b.defined()) {
     TORCH_CHECK(b.dim() == 2 && b.size(0) == B && b.size(1) == N, "bias must be [B, N]");
   }
   const float* bp = b.defined() ? b.data_ptr<float>() : nullptr;
   auto out = at::empty({B, N, H, D}, q.options());
   auto colsum = at::empty({B, H, N}, q.options().dtype(at::kFloat));
-  const auto dtype = q.scalar_type();
-  TORCH_CHECK(dtype == at::kFloat || dtype == at::kBFloat16 || dtype == at::kHalf,
-              "attention_colsum: float32, bfloat16 or float16, got ", dtype);
-  const at::ThreadLocalState tls;  // inference mode and dispatch state for the matmuls of the worker threads
-  at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
-    at::ThreadLocalStateGuard guard(tls);
-    std::vector<float> buf(N);
-    for (int64_t bh = begin; bh < end; ++bh) {
-      const int64_t img = bh / H, h = bh % H;
-      at::Tensor S = at::mm(q[img][h], k[img][h].t());  // [N, N]
-      float* acc = colsum.data_ptr<float>() + bh * N;
-      std::fill(acc, acc + N, 0.f);
-      const float* row_bias = bp ? bp + img * N : nullptr;
-      if (dtype == at::kFloat) {
-        attention_rows<float>(S, row_bias, buf.data(), acc, N);
-      } else if (dtype == at::kBFloat16) {
-        attention_rows<at::BFloat16>(S, row_bias, buf.data(), acc, N);
-      } else {
-        attention_rows<at::Half>(S, row_bias, buf.data(), acc, N);
+  dispatch_float(q.scalar_type(), "attention_colsum: float32, bfloat16 or float16, got ", [&](auto tag) {
+    using T = decltype(tag);
+    const at::ThreadLocalState tls;  // inference mode and dispatch state for the matmuls of the worker threads
+    at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
+      at::ThreadLocalStateGuard guard(tls);
+      std::vector<float> buf(N);
+      for (int64_t bh = begin; bh < end; ++bh) {
+        const int64_t img = bh / H, h = bh % H;
+        at::Tensor S = at::mm(q[img][h], k[img][h].t());  // [N, N]
+        float* acc = colsum.data_ptr<float>() + bh * N;
+        std::fill(acc, acc + N, 0.f);
+        const float* row_bias = bp ? bp + img * N : nullptr;
+        T* rows = S.data_ptr<T>();
+        for (int64_t i = 0; i < N; ++i) softmax_row(rows + i * N, row_bias, buf.data(), acc, N);
+        at::Tensor o = out.select(0, img).select(1, h);  // [N, D], row stride H * D
+        at::mm_out(o, S, v[img][h]);
       }
-      at::Tensor o = out.select(0, img).select(1, h);  // [N, D], row stride H * D
-      at::mm_out(o, S, v[img][h]);
-    }
+    });
   });
   return {out, colsum};
 }
