@@ -37,7 +37,7 @@ class AttentionExtras:
 # CPU this is ~1.7x faster than one pass over the whole batch (benchmarks/profile_merging.py).
 EXPLICIT_CHUNK_BYTES = 4 << 20
 # The same with the fused kernel (``fused``): it keeps one row in L1 at a time whatever the chunk,
-# so larger chunks only save op calls (ViT-S bf16 batch 8: one chunk was ~4% faster than 8).
+# so larger chunks only save op calls (informal A/B runs: chunk size made no difference beyond noise).
 FUSED_CHUNK_BYTES = 32 << 20
 
 
