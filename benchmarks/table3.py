@@ -17,7 +17,7 @@ from pagtm.bench import Config, bench, markdown_table
 from pagtm.bench.report import environment
 from pagtm.bench.allocator import choose_allocator
 from pagtm.bench.throughput import keep_kernels_cached
-from pagtm.merging import fused
+from pagtm.merging import fused, sdpa
 
 
 def main() -> None:
@@ -35,6 +35,9 @@ def main() -> None:
                     help="also time PAGTM with importance='cls' (CLS-row importance next to SDPA)")
     ap.add_argument("--unfused", action="store_true",
                     help="also time PAGTM without the fused kernels (pagtm.merging.fused), in the same run")
+    ap.add_argument("--unpadded", default="",
+                    help="also time these methods (comma-separated) with SDPA on unpadded keys in bf16/fp16 "
+                         "(pagtm.merging.sdpa), in the same run")
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
@@ -65,6 +68,7 @@ def main() -> None:
                 configs.append(Config("pagtm", float(r), {"importance": "cls"}))
             if args.unfused:
                 configs.append(Config("pagtm", float(r), fused=False))
+            configs += [Config(m, float(r), padded_keys=False) for m in args.unpadded.split(",") if m]
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
         amp = torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None
         rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=amp)
@@ -77,7 +81,9 @@ def main() -> None:
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
                  f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: {malloc}, "
-                 f"PAGTM softmax: {fused.describe()}" + (" (rows 'unfused': without it)" if args.unfused else ""))
+                 f"PAGTM softmax: {fused.describe()}" + (" (rows 'unfused': without it)" if args.unfused else "")
+                 + (f", SDPA keys padded to a multiple of {sdpa.KEY_MULTIPLE} (rows 'unpadded': not)"
+                    if amp is not None and sdpa.applies(args.device, amp) else ""))
         table = markdown_table(rows)
         if args.runs > 1:
             table += "\n\n" + runs_table(rows, args.runs)
@@ -104,7 +110,7 @@ def runs_table(rows: list[dict], runs: int) -> str:
         ideal = row["ideal_gain_pct"] / 100
         vt = [v for v in row["vs_tome_paired_runs"] if v is not None]
         label = row["label"].split("@")[0] + (" " + ",".join(f"{k}={v}" for k, v in row["options"].items())
-                                              if row["options"] else "") + ("" if row.get("fused", True) else " unfused")
+                                              if row["options"] else "") + (" " + row["variant"] if row.get("variant") else "")
         lines.append(f"| {label} | {row['r']:g} | " + " | ".join(f"x{v:.3f}" for v in sp) + f" | x{med:.3f} | "
                      + (f"{100 * (med - 1) / ideal:.0f}%" if ideal > 0 else "-") + " | "
                      + (f"{100 * statistics.median(vt):.0f}%" if vt else "-") + " |")

@@ -23,7 +23,10 @@ def _logits(shape, dtype, seed=0, spread=4.0):
 
 @pytest.mark.parametrize("dtype,p_tol,sum_rel", [(torch.float32, 2e-6, 2e-5), (torch.bfloat16, 4e-3, 5e-4),
                                                  (torch.float16, 1e-3, 5e-4)])
-@pytest.mark.parametrize("shape", [(2, 3, 530, 530), (1, 2, 7, 13), (2, 1, 33, 64), (1, 1, 1, 1)])
+# rows whose length leaves every kind of tail after whole 32-element steps: none, under one
+# 16-lane vector, exactly one, one and a bit (the masked tail step of softmax_row)
+@pytest.mark.parametrize("shape", [(2, 3, 530, 530), (1, 2, 7, 13), (2, 1, 33, 64), (1, 1, 1, 1),
+                                   (1, 2, 5, 47), (1, 2, 5, 48), (1, 2, 5, 49), (1, 1, 3, 63), (1, 1, 3, 400)])
 @pytest.mark.parametrize("with_bias", [False, True])
 def test_softmax_and_column_sums_match_float64(kernel, dtype, p_tol, sum_rel, shape, with_bias):
     x = _logits(shape, dtype)

@@ -28,10 +28,10 @@ def small_set(gardens, tmp_path):
     return tmp_path
 
 
-def _evaluator(model, root, cache_dir, batch_size=6, aggs=("cls",)):
+def _evaluator(model, root, cache_dir, batch_size=6, aggs=("cls",), dtype="fp32"):
     ds = index_aligned(root / "db", root / "q", tolerance=1)
     return Evaluator(model, ds, Setup(aggregators=list(aggs), image_size=SIZE, batch_size=batch_size, vlad_clusters=4,
-                                      cache_dir=cache_dir))
+                                      cache_dir=cache_dir, dtype=dtype))
 
 
 @pytest.fixture()
@@ -87,6 +87,24 @@ def test_pagtm_softmax_kind_is_part_of_the_key(vits14, small_set, tmp_path, monk
     _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
     expected = 3 if fused.status()["available"] else 2  # where the kernel is not built both are unfused
     assert len(count_encodes) == expected
+
+
+def test_padded_sdpa_keys_are_part_of_the_bf16_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
+    """bf16 merging blocks round differently with padded and unpadded keys: cached apart; float32
+    never pads, and the unreduced model never runs merging blocks: shared."""
+    from pagtm.merging import sdpa
+
+    cache = tmp_path / "cache"
+    for _ in range(2):
+        for dtype in ("bf16", "fp32"):
+            _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
+        _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)
+    assert len(count_encodes) == 3  # once each, then read back
+    monkeypatch.setenv(sdpa.ENV, "0")
+    for dtype in ("bf16", "fp32"):
+        _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
+    _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)
+    assert len(count_encodes) == 4  # only bf16 ToMe again
 
 
 def test_vlad_vocabulary_key_holds_its_batch_size(vits14, small_set, tmp_path):

@@ -6,12 +6,13 @@ from __future__ import annotations
 import os
 import statistics
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 
 import torch
 
 from .. import merging
-from ..merging import fused
+from ..merging import fused, sdpa
 from .allocator import KernelTime
 
 
@@ -34,13 +35,29 @@ class Config:
     r: float
     options: dict = field(default_factory=dict)
     fused: bool = True  # False: PAGTM's explicit attention without the fused kernels (to compare)
+    padded_keys: bool = True  # False: SDPA on unpadded keys in bf16/fp16 (merging.sdpa; to compare)
 
     @property
     def label(self) -> str:
         if self.method == "none":
             return "none"
         extra = "".join(f",{k}={v}" for k, v in sorted(self.options.items()))
-        return f"{self.method}@{self.r:g}{extra}" + ("" if self.fused else ",unfused")
+        return (f"{self.method}@{self.r:g}{extra}" + ("" if self.fused else ",unfused")
+                + ("" if self.padded_keys else ",unpadded"))
+
+    @property
+    def variant(self) -> str:
+        """What this row turns off, for tables: "", "unfused", "unpadded" or both."""
+        return " ".join(w for w, on in (("unfused", self.fused), ("unpadded", self.padded_keys)) if not on)
+
+    def switches(self) -> ExitStack:
+        """``with cfg.switches():`` the kernels this configuration turns off are off."""
+        stack = ExitStack()
+        if not self.fused:
+            stack.enter_context(fused.turned_off())
+        if not self.padded_keys:
+            stack.enter_context(sdpa.turned_off())
+        return stack
 
     def patched(self, model: torch.nn.Module):
         """``with cfg.patched(model):`` this configuration, restored afterwards."""
@@ -108,12 +125,14 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
         with torch.autocast(device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
             return model.forward_features(images)
 
-    def unfused_forward():
-        with fused.turned_off():
-            return forward()
+    def switched(cfg: Config):
+        def run():
+            with cfg.switches():
+                return forward()
+        return run
 
     runners = runners or {}
-    calls = {c.label: runners.get(c.label, forward if c.fused else unfused_forward) for c in configs}
+    calls = {c.label: runners.get(c.label, forward if not c.variant else switched(c)) for c in configs}
     # the shared model is patched for each config right before its (untimed) turn
     prepare = {c.label: (lambda c=c: c.apply(model)) for c in configs if c.label not in runners}
     baseline = configs[0].label if paired and configs else None

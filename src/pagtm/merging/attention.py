@@ -10,10 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from . import fused
+from . import fused, sdpa
 
 
 @dataclass
@@ -129,7 +128,7 @@ def attention(
     """Multi-head attention of q, k, v: [B, H, N, D] -> ([B, N, H*D] before the output projection, extras).
 
     key_bias: [B, N] added to the logits of every query for each key (ToMe's proportional
-    attention passes log(size)). Uses SDPA unless probabilities are needed: the full tensor
+    attention passes log(size)). Uses SDPA (``sdpa.attention``) unless probabilities are needed: the full tensor
     (``return_probs``, for figures) or their mean received per token (``return_importance``,
     PAGTM), both from one explicit softmax whose result also gives the output.
     """
@@ -152,7 +151,7 @@ def attention(
         else:
             out, extras.importance = _chunked_explicit(q, k, v, scale, key_bias)
     else:
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        out = sdpa.attention(q, k, v, key_bias)  # keys padded to the CPU kernel's multiple in bf16
         if return_cls_probs:
             # k is a strided view of the qkv output; a contiguous copy, then its transpose, is ~2.5x
             # cheaper than the transposing copy bmm makes of k.transpose(-2, -1) itself

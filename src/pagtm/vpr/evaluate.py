@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from .. import merging
-from ..merging import MergeConfig, fused
+from ..merging import MergeConfig, fused, sdpa
 from ..merging.hosts import find_host
 from ..models import embedded
 from . import aggregators as aggs
@@ -191,6 +191,7 @@ class Evaluator:
             name: dict(kind="desc", model=self.setup.model_id, size=self.setup.image_size, method=method,
                        cfg=cfg_dict, agg=name, size_weighted=self.setup.size_weighted,
                        batch_size=self.setup.batch_size, dtype=self.setup.dtype, softmax=softmax,
+                       keys_padded=self._keys_padded(cfg),
                        compiled=self.setup.compile,
                        vocab=vocab_id if name in aggs.NEEDS_VOCABULARY else None,
                        files=self.fingerprint)
@@ -247,6 +248,14 @@ class Evaluator:
         if not any(method.attention_request(layer)["return_importance"] for layer in range(self.depth)):
             return None
         return fused.mode(next(self.model.parameters()).device.type)
+
+    def _keys_padded(self, cfg: MergeConfig | None) -> str | None:
+        """Whether merging blocks pad SDPA's keys ("padded"/"unpadded", see ``merging.sdpa``; None
+        for the unreduced model and where it never applies, e.g. float32): part of the cache key."""
+        if cfg is None:
+            return None
+        activations = DTYPES[self.setup.dtype] or WEIGHT_DTYPES.get(self.setup.dtype)
+        return sdpa.mode(next(self.model.parameters()).device, activations)
 
     def _baseline_top1(self, base: dict[str, np.ndarray], n_db: int) -> dict[str, np.ndarray]:
         """Top-1 database match of every query for the unreduced model, searched once per evaluator."""

@@ -43,6 +43,9 @@ inline void store2(T* p, const Vec& a, const Vec& b) {
   }
 }
 
+// softmax_row's scratch size for rows of M elements: M rounded up to whole steps of W.
+constexpr int64_t row_buffer(int64_t M) { return (M + W - 1) / W * W; }
+
 // The key bias as float32 [rows, M] (shape checked by the caller), or undefined when absent.
 at::Tensor float_bias(const std::optional<at::Tensor>& bias) {
   return bias.has_value() && bias->defined() ? bias->to(at::kFloat).contiguous() : at::Tensor();
@@ -62,11 +65,23 @@ void dispatch_float(at::ScalarType dtype, const char* what, F&& f) {
   }
 }
 
+template <typename T>
+inline Vec exp_of(const Vec& x) {
+  if constexpr (std::is_same_v<T, float>) {
+    return x.exp_u20();
+  } else {  // probabilities rounded to 8 significant bits: a 3rd-degree exp is accurate enough
+    return x.fexp_u20();
+  }
+}
+
 // One row x[0:M] (+ bias) -> its softmax written back in T, the float32 probabilities added to
 // acc. Three passes over a row that stays in L1: convert + max, exp + sum, scale + accumulate + store.
+// buf holds M rounded up to a multiple of W: the exponentials of a row's tail (M % W elements)
+// run as one masked vector step, not one scalar exp each (a scalar tail made rows whose length
+// is not a multiple of W up to 1.6x slower per element; benchmarks/attention_lengths.py).
 template <typename T>
 inline void softmax_row(T* row, const float* bias, float* buf, float* acc, int64_t M) {
-  const int64_t Mv = M - M % W;
+  const int64_t Mv = M - M % W, tail = M - Mv;
   Vec m0(-std::numeric_limits<float>::infinity()), m1 = m0;
   for (int64_t d = 0; d < Mv; d += W) {
     Vec a, b;
@@ -89,24 +104,22 @@ inline void softmax_row(T* row, const float* bias, float* buf, float* acc, int64
   const Vec vm(m);
   Vec s0(0.f), s1(0.f);
   for (int64_t d = 0; d < Mv; d += W) {
-    Vec a = Vec::loadu(buf + d) - vm, b = Vec::loadu(buf + d + V) - vm;
-    if constexpr (std::is_same_v<T, float>) {
-      a = a.exp_u20();
-      b = b.exp_u20();
-    } else {  // probabilities rounded to 8 significant bits: a 3rd-degree exp is accurate enough
-      a = a.fexp_u20();
-      b = b.fexp_u20();
-    }
+    Vec a = exp_of<T>(Vec::loadu(buf + d) - vm), b = exp_of<T>(Vec::loadu(buf + d + V) - vm);
     a.store(buf + d);
     b.store(buf + d + V);
     s0 = s0 + a;
     s1 = s1 + b;
   }
-  float s = at::vec::vec_reduce_all<float>([](Vec& x, Vec& y) { return x + y; }, s0 + s1);
-  for (int64_t d = Mv; d < M; ++d) {
-    buf[d] = std::exp(buf[d] - m);
-    s += buf[d];
+  if (tail > 0) {  // lanes past M hold stale values: their exponentials are replaced by 0
+    Vec a = exp_of<T>(Vec::loadu(buf + Mv) - vm), b = exp_of<T>(Vec::loadu(buf + Mv + V) - vm);
+    a = Vec::set(Vec(0.f), a, std::min<int64_t>(tail, V));
+    b = Vec::set(Vec(0.f), b, std::max<int64_t>(tail - V, 0));
+    a.store(buf + Mv);
+    b.store(buf + Mv + V);
+    s0 = s0 + a;
+    s1 = s1 + b;
   }
+  float s = at::vec::vec_reduce_all<float>([](Vec& x, Vec& y) { return x + y; }, s0 + s1);
   const float inv = 1.f / s;
   const Vec vinv(inv);
   for (int64_t d = 0; d < Mv; d += W) {
@@ -128,7 +141,7 @@ inline void softmax_row(T* row, const float* bias, float* buf, float* acc, int64
 template <typename T>
 void softmax_colsum(T* logits, float* colsum, const float* bias, int64_t BH, int64_t N, int64_t M, int64_t heads) {
   at::parallel_for(0, BH, 1, [&](int64_t begin, int64_t end) {
-    std::vector<float> buf(M);
+    std::vector<float> buf(row_buffer(M));
     for (int64_t bh = begin; bh < end; ++bh) {
       float* acc = colsum + bh * M;
       std::fill(acc, acc + M, 0.f);
@@ -177,7 +190,7 @@ std::vector<at::Tensor> attention_colsum(const at::Tensor& q, const at::Tensor& 
     const at::ThreadLocalState tls;  // inference mode and dispatch state for the matmuls of the worker threads
     at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
       at::ThreadLocalStateGuard guard(tls);
-      std::vector<float> buf(N);
+      std::vector<float> buf(row_buffer(N));
       for (int64_t bh = begin; bh < end; ++bh) {
         const int64_t img = bh / H, h = bh % H;
         at::Tensor S = at::mm(q[img][h], k[img][h].t());  // [N, N]

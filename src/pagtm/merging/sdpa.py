@@ -1,0 +1,77 @@
+"""SDPA for merged token counts: the key length padded to a multiple of 16 in bf16/fp16 on the CPU.
+
+PyTorch's CPU flash attention runs its reduced-precision (AMX/VNNI) path at full speed only when
+the key length is a multiple of 16; at other lengths it takes about 1.5-2x longer per N^2
+(``python benchmarks/attention_lengths.py``; float32 shows no such step). The unreduced DINOv2 at
+322x322 has 530 tokens, but a merging schedule visits arbitrary counts (530, 508, 486, ...), most
+of them off the multiple. So merging blocks pad the keys and values with zero rows up to the
+next multiple and mask those rows out (-inf bias): the softmax gives them weight exactly 0, so
+the output is the same attention, only rounded in another order. The queries are not padded
+(their count does not matter to the kernel), so the output keeps its N rows.
+
+Only on the CPU and in bf16/fp16 (elsewhere padding would only cost), never while exporting to
+ONNX (other runtimes have other kernels). ``PAGTM_PAD_KEYS=0`` turns it off (e.g. to compare).
+"""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+ENV = "PAGTM_PAD_KEYS"
+KEY_MULTIPLE = 16  # the step in benchmarks/attention_lengths.py's sweep
+REDUCED = (torch.bfloat16, torch.float16)
+
+
+def enabled() -> bool:
+    """False when ``PAGTM_PAD_KEYS=0`` (or ``false``/``off``) asks for unpadded keys."""
+    return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "off", "no")
+
+
+@contextmanager
+def turned_off():
+    """``with turned_off():`` SDPA on the keys as they are, restored afterwards."""
+    before = os.environ.get(ENV)
+    os.environ[ENV] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = before
+
+
+def applies(device: torch.device | str, dtype: torch.dtype) -> bool:
+    """Whether merging blocks pad the keys for activations of ``dtype`` on ``device``."""
+    return torch.device(device).type == "cpu" and dtype in REDUCED and enabled()
+
+
+def mode(device: torch.device | str, dtype: torch.dtype | None) -> str | None:
+    """"padded" or "unpadded" where the choice applies (CPU, bf16/fp16), else None (cache keys)."""
+    if torch.device(device).type != "cpu" or dtype not in REDUCED:
+        return None
+    return "padded" if enabled() else "unpadded"
+
+
+def attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None = None) -> Tensor:
+    """softmax(q k^T / sqrt(D) + key_bias) v with SDPA. q: [B, H, Nq, D], k, v: [B, H, N, D],
+    key_bias: [B, N] or None -> [B, H, Nq, D]. Keys padded to a multiple of ``KEY_MULTIPLE``
+    where :func:`applies` (and not while tracing for ONNX export)."""
+    n = k.shape[2]
+    pad = -n % KEY_MULTIPLE
+    if pad == 0 or not applies(q.device, q.dtype) or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+        mask = None if key_bias is None else key_bias[:, None, None, :].to(q.dtype)
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    if key_bias is None:
+        bias = q.new_zeros(1, n)  # one row, broadcast over the batch
+    else:
+        bias = key_bias.to(q.dtype)
+    mask = F.pad(bias, (0, pad), value=float("-inf"))[:, None, None, :]
+    k = F.pad(k, (0, 0, 0, pad))
+    v = F.pad(v, (0, 0, 0, pad))
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
