@@ -1,0 +1,110 @@
+"""Attention time per token count: why merging blocks pad SDPA's keys in bf16 (pagtm.merging.sdpa).
+
+python benchmarks/attention_lengths.py --out runs/attention_lengths
+python benchmarks/attention_lengths.py --heads 12 --out runs/attention_lengths_vitb
+
+For each token count N (the 322x322 ViT-S schedule at r = 0.5 visits 530, 508, 486, ...; next to
+each, the nearest multiple of 16), one attention of a [batch, heads, N, head_dim] q/k/v in bf16
+and float32: SDPA on the keys as they are, SDPA with the keys padded to a multiple of 16 and
+masked (what merging blocks run), each without and with a key bias (ToMe's proportional
+attention), and PAGTM's explicit attention with importance (fused kernel where built). q/k/v are
+strided views of one qkv tensor, as in a ViT. Median ms over interleaved repeats, and ns per N^2
+so counts compare; CPU only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from pagtm.bench.report import environment
+from pagtm.merging import attention as A
+from pagtm.merging import fused, sdpa
+
+COUNTS = [264, 272, 288, 304, 310, 320, 332, 336, 354, 368, 376, 384, 398, 400, 420, 432, 442, 448, 464, 486, 496,
+          508, 512, 530, 544]
+
+
+def variants(q, k, v, bias):
+    scale = q.shape[-1] ** -0.5
+
+    def unpadded(b):
+        mask = None if b is None else b[:, None, None, :].to(q.dtype)
+        return lambda: F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+    def padded(b):
+        def run():
+            if not sdpa.applies(q.device, q.dtype):
+                raise RuntimeError(f"key padding does not apply to {q.dtype} (PAGTM_PAD_KEYS=0?)")
+            return sdpa.attention(q, k, v, b)
+        return run
+
+    out = {"sdpa": unpadded(None), "sdpa, bias": unpadded(bias)}
+    if q.dtype in sdpa.REDUCED:
+        out.update({"padded": padded(None), "padded, bias": padded(bias)})
+    out["explicit + importance"] = lambda: A._chunked_explicit(q, k, v, scale, None)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--counts", default=",".join(map(str, COUNTS)), help="token counts N, comma-separated")
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--heads", type=int, default=6, help="6: ViT-S/14, 12: ViT-B/14")
+    ap.add_argument("--head-dim", type=int, default=64)
+    ap.add_argument("--dtypes", default="bf16,fp32")
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--out", default="runs/attention_lengths")
+    args = ap.parse_args()
+    counts = [int(c) for c in args.counts.split(",")]
+    dtypes = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
+    B, H, D = args.batch_size, args.heads, args.head_dim
+    g = torch.Generator().manual_seed(0)
+    results = {"env": environment(), "command": "python benchmarks/attention_lengths.py " + " ".join(sys.argv[1:]),
+               "shape": {"batch": B, "heads": H, "head_dim": D}, "fused_softmax": fused.status(), "rows": []}
+    text = []
+    for name in args.dtypes.split(","):
+        dtype = dtypes[name]
+        calls = {}
+        for n in counts:
+            qkv = torch.randn(B, n, 3, H, D, generator=g).to(dtype).permute(2, 0, 3, 1, 4)
+            bias = torch.rand(B, n, generator=g).log()
+            for label, fn in variants(qkv[0], qkv[1], qkv[2], bias).items():
+                calls[(n, label)] = fn
+        times = {key: [] for key in calls}
+        with torch.inference_mode():
+            for fn in calls.values():  # warm-up: every shape once
+                fn()
+            for _ in range(args.repeats):
+                for key, fn in calls.items():  # interleaved: drifts of the machine hit all alike
+                    start = time.perf_counter()
+                    fn()
+                    times[key].append(time.perf_counter() - start)
+        labels = list(dict.fromkeys(label for _, label in calls))
+        lines = [f"### {name}, batch {B}, {H} heads x {D}, {results['env']['threads']} threads "
+                 f"(median of {args.repeats} interleaved repeats; ms, and ns per N^2 in brackets)", "",
+                 "| N | N mod 16 | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
+        for n in counts:
+            cells = []
+            for label in labels:
+                ms = statistics.median(times[(n, label)]) * 1e3
+                results["rows"].append({"dtype": name, "n": n, "variant": label, "ms": ms, "ns_per_n2": ms * 1e6 / n**2})
+                cells.append(f"{ms:.2f} ({ms * 1e6 / n**2:.1f})")
+            lines.append(f"| {n} | {n % 16} | " + " | ".join(cells) + " |")
+        text.append("\n".join(lines))
+        print("\n" + text[-1], flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "attention_lengths.md").write_text("\n\n".join(text) + "\n")
+    (out / "attention_lengths.json").write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
