@@ -94,3 +94,25 @@ def test_preprocess_resizes_or_refuses(tmp_path):
 def test_wrong_image_size_is_explained(vits14):
     with pytest.raises(ValueError, match="not a multiple of the patch size 14; resize to 224x224"):
         vits14(torch.zeros(1, 3, 225, 225))
+
+
+def test_position_embeddings_kept_per_grid_without_autograd_and_refreshed_when_changed():
+    from pagtm.models.config import ViTConfig
+    from pagtm.models.pos_embed import interpolate_pos_embed
+    from pagtm.models.vit import DinoVisionTransformer
+
+    model = DinoVisionTransformer(ViTConfig(embed_dim=32, depth=1, num_heads=2, pos_grid=8)).eval()
+    fresh = lambda grid: interpolate_pos_embed(model.pos_embed[:, 1:], grid, model.cfg.interpolation)  # noqa: E731
+    with torch.no_grad():
+        first = model.patch_pos_embed((5, 5))
+        assert model.patch_pos_embed((5, 5)) is first  # kept
+        torch.testing.assert_close(first, fresh((5, 5)), rtol=0, atol=0)
+        assert model.patch_pos_embed((6, 4)).shape == (1, 24, 32)  # another grid, another entry
+        model.load_state_dict({**model.state_dict(), "pos_embed": torch.randn_like(model.pos_embed)})
+        again = model.patch_pos_embed((5, 5))  # in-place load: version changed, recomputed
+        torch.testing.assert_close(again, fresh((5, 5)), rtol=0, atol=0)
+        assert not torch.equal(again, first)
+        model.pos_embed.data = torch.randn_like(model.pos_embed)  # new storage
+        torch.testing.assert_close(model.patch_pos_embed((5, 5)), fresh((5, 5)), rtol=0, atol=0)
+    with_grad = model.patch_pos_embed((5, 5))
+    assert with_grad.requires_grad and with_grad.grad_fn is not None  # training: never a kept tensor

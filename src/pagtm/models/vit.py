@@ -121,6 +121,7 @@ class DinoVisionTransformer(nn.Module):
         self.mask_token = nn.Parameter(torch.zeros(1, dim))
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(dim, eps=cfg.norm_eps)
+        self._pos_cache: dict = {}  # (grid, device, dtype) -> ((version, data_ptr) of pos_embed, [1, h*w, C])
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -138,14 +139,32 @@ class DinoVisionTransformer(nn.Module):
         """CLS plus register tokens: the tokens that are never merged."""
         return 1 + self.num_register_tokens
 
+    def patch_pos_embed(self, grid: tuple[int, int]) -> Tensor:
+        """[1, h*w, C] position embeddings of the patch grid (h, w), interpolated from the
+        training grid. Without autograd the result is kept per grid, device and dtype: the bicubic
+        resize is the same every forward, and inside torch.compile it is ~5% of a bf16 ViT-S
+        forward at 322x322 (inductor decomposes it into index arithmetic). An in-place change of
+        ``pos_embed`` (``load_state_dict``) or new storage is seen by its version and pointer; compiled graphs read
+        the entry an eager call left (their guards see a replaced entry and recompile)."""
+        pos = self.pos_embed
+        if torch.is_grad_enabled():
+            return interpolate_pos_embed(pos[:, 1:], grid, self.cfg.interpolation)
+        key = (grid, pos.device, pos.dtype)
+        hit = self._pos_cache.get(key)
+        if hit is not None and (torch.compiler.is_compiling() or hit[0] == (pos._version, pos.data_ptr())):
+            return hit[1]
+        patch_pos = interpolate_pos_embed(pos[:, 1:], grid, self.cfg.interpolation)
+        if not torch.compiler.is_compiling():
+            self._pos_cache[key] = ((pos._version, pos.data_ptr()), patch_pos)
+        return patch_pos
+
     def prepare_tokens(self, images: Tensor) -> Tensor:
         """images: [B, 3, H, W] -> tokens [B, 1 + R + h*w, C] (CLS, registers, patches)."""
         B, _, H, W = images.shape
         x = self.patch_embed(images)
         grid = (H // self.patch_size, W // self.patch_size)
         pos = self.pos_embed
-        patch_pos = interpolate_pos_embed(pos[:, 1:], grid, self.cfg.interpolation)
-        x = x + patch_pos.to(x.dtype)
+        x = x + self.patch_pos_embed(grid).to(x.dtype)
         cls = (self.cls_token + pos[:, :1]).expand(B, -1, -1)
         parts = [cls]
         if self.num_register_tokens:
