@@ -76,3 +76,41 @@ def test_a_merged_bf16_forward_pads_its_merging_blocks(vits14, method, key_lengt
         with sdpa.turned_off():
             plain = vits14.forward_features(x)["x_norm_clstoken"].float()
     assert F.cosine_similarity(padded, plain).min().item() > 0.999
+
+
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_pagtm_explicit_attention_pads_its_keys_too(with_bias, monkeypatch):
+    """PAGTM's explicit attention (bf16 + fused kernel) runs its matmuls and softmax rows on padded
+    keys as well; the padding gets no probability and no importance."""
+    import pagtm.merging.attention as A
+    import pagtm.merging.fused as fused
+
+    try:
+        fused.load()
+    except RuntimeError as exc:
+        pytest.skip(f"fused kernel not built on this machine: {exc}")
+    widths = []
+    real = fused.softmax_colsum_
+
+    def spy(logits, bias=None):
+        widths.append(logits.shape[-1])
+        return real(logits, bias)
+
+    monkeypatch.setattr(fused, "softmax_colsum_", spy)
+    n = 37
+    q, k, v = _qkv(n, torch.bfloat16)
+    bias = torch.rand(2, n).log() if with_bias else None
+    with torch.inference_mode():
+        out, imp = A._chunked_explicit(q, k, v, q.shape[-1] ** -0.5, bias)
+        with sdpa.turned_off():
+            out_u, imp_u = A._chunked_explicit(q, k, v, q.shape[-1] ** -0.5, bias)
+    assert widths == [48, n]
+    assert imp.shape == (2, n) and imp.dtype == torch.float32
+    logits = q.double() @ k.double().transpose(-2, -1) * q.shape[-1] ** -0.5
+    if bias is not None:
+        logits = logits + bias.double()[:, None, None, :]
+    probs = logits.softmax(-1)
+    torch.testing.assert_close(imp.double(), probs.mean(dim=(1, 2)), rtol=2e-2, atol=1e-3)
+    torch.testing.assert_close(imp, imp_u, rtol=2e-2, atol=1e-3)
+    assert (out.double() - probs @ v.double()).abs().max().item() < 2e-2
+    assert (out.float() - out_u.float()).abs().max().item() < 2e-2

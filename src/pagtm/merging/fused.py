@@ -18,16 +18,16 @@ built and PAGTM runs unfused). ``PAGTM_FUSED_SOFTMAX=0`` turns it off (e.g. to c
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
 import warnings
-from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 from torch import Tensor
+
+from .switches import env_enabled, env_turned_off
 
 SOURCE = Path(__file__).with_name("csrc") / "softmax_colsum.cpp"
 ENV = "PAGTM_FUSED_SOFTMAX"
@@ -46,21 +46,12 @@ _state: dict = {"tried": False, "ops": None, "error": None, "build_s": None}  # 
 
 def enabled() -> bool:
     """False when ``PAGTM_FUSED_SOFTMAX=0`` (or ``false``/``off``) asks for the unfused path."""
-    return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "off", "no")
+    return env_enabled(ENV)
 
 
-@contextmanager
 def turned_off():
     """``with turned_off():`` the unfused path (``PAGTM_FUSED_SOFTMAX=0``), restored afterwards."""
-    before = os.environ.get(ENV)
-    os.environ[ENV] = "0"
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop(ENV, None)
-        else:
-            os.environ[ENV] = before
+    return env_turned_off(ENV)
 
 
 def capability() -> str:

@@ -15,12 +15,11 @@ ONNX (other runtimes have other kernels). ``PAGTM_PAD_KEYS=0`` turns it off (e.g
 
 from __future__ import annotations
 
-import os
-from contextlib import contextmanager
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from .switches import env_enabled, env_turned_off
 
 ENV = "PAGTM_PAD_KEYS"
 KEY_MULTIPLE = 16  # the step in benchmarks/attention_lengths.py's sweep
@@ -29,21 +28,12 @@ REDUCED = (torch.bfloat16, torch.float16)
 
 def enabled() -> bool:
     """False when ``PAGTM_PAD_KEYS=0`` (or ``false``/``off``) asks for unpadded keys."""
-    return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "off", "no")
+    return env_enabled(ENV)
 
 
-@contextmanager
 def turned_off():
     """``with turned_off():`` SDPA on the keys as they are, restored afterwards."""
-    before = os.environ.get(ENV)
-    os.environ[ENV] = "0"
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop(ENV, None)
-        else:
-            os.environ[ENV] = before
+    return env_turned_off(ENV)
 
 
 def applies(device: torch.device | str, dtype: torch.dtype) -> bool:
@@ -58,20 +48,35 @@ def mode(device: torch.device | str, dtype: torch.dtype | None) -> str | None:
     return "padded" if enabled() else "unpadded"
 
 
+def key_padding(q: Tensor, n: int) -> int:
+    """Rows to add to n keys for queries like q: 0 where padding does not apply (:func:`applies`,
+    ONNX export) or n is already a multiple of ``KEY_MULTIPLE``."""
+    pad = -n % KEY_MULTIPLE
+    if pad == 0 or not applies(q.device, q.dtype) or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+        return 0
+    return pad
+
+
+def pad_keys(k: Tensor, v: Tensor, key_bias: Tensor | None, pad: int, dtype: torch.dtype,
+             batch: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """k, v: [B, H, N, D] with ``pad`` zero rows appended (contiguous), and the key bias [B or 1,
+    N + pad] in ``dtype``: key_bias (zeros if None; ``batch`` rows if given, else one row) with
+    -inf on the padding, so that a softmax gives those keys exactly 0."""
+    n = k.shape[2]
+    if key_bias is None:
+        bias = k.new_zeros(1 if batch is None else batch, n, dtype=dtype)
+    else:
+        bias = key_bias.to(dtype)
+    return F.pad(k, (0, 0, 0, pad)), F.pad(v, (0, 0, 0, pad)), F.pad(bias, (0, pad), value=float("-inf"))
+
+
 def attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None = None) -> Tensor:
     """softmax(q k^T / sqrt(D) + key_bias) v with SDPA. q: [B, H, Nq, D], k, v: [B, H, N, D],
     key_bias: [B, N] or None -> [B, H, Nq, D]. Keys padded to a multiple of ``KEY_MULTIPLE``
     where :func:`applies` (and not while tracing for ONNX export)."""
-    n = k.shape[2]
-    pad = -n % KEY_MULTIPLE
-    if pad == 0 or not applies(q.device, q.dtype) or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+    pad = key_padding(q, k.shape[2])
+    if pad == 0:
         mask = None if key_bias is None else key_bias[:, None, None, :].to(q.dtype)
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-    if key_bias is None:
-        bias = q.new_zeros(1, n)  # one row, broadcast over the batch
-    else:
-        bias = key_bias.to(q.dtype)
-    mask = F.pad(bias, (0, pad), value=float("-inf"))[:, None, None, :]
-    k = F.pad(k, (0, 0, 0, pad))
-    v = F.pad(v, (0, 0, 0, pad))
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    k, v, bias = pad_keys(k, v, key_bias, pad, q.dtype)  # one bias row when there is none: broadcast
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=bias[:, None, None, :])
