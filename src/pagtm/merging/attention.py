@@ -70,13 +70,10 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | 
     ``fuse``: the softmax and the column sums from one pass of the fused kernel (``fused``) where
     it is built; the unfused ops otherwise (and for export, which traces them)."""
     heads, n = q.shape[1], q.shape[2]
-    pad = sdpa.key_padding(q, n) if fuse and fused.applies(q) else 0
-    if pad:  # as SDPA's: matmuls and kernel rows on a multiple of 16 keys (``sdpa``), padding masked
-        k, v, key_bias = sdpa.pad_keys(k, v, key_bias, pad, torch.float32, batch=q.shape[0])
     logits = (q * scale) @ k.contiguous().transpose(-2, -1)  # a transposed contiguous k: no copy in bmm
     received = fused.softmax_colsum_(logits, key_bias) if fuse else None  # in place: logits -> probs
     if received is not None:
-        return logits @ v, received[..., :n].sum(dim=1) * (1.0 / (heads * n))
+        return logits @ v, received.sum(dim=1) * (1.0 / (heads * n))
     if key_bias is not None:
         logits = logits + key_bias[:, None, None, :].to(q.dtype)
     probs = logits.softmax(dim=-1)
@@ -84,7 +81,7 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | 
     # mean(dim=(1, 2)) gives the same numbers but first converts a bf16 tensor to float32 (4x slower
     # there); a bf16 row sum is accumulated in float32 and rounded once (relative error ~2e-3, the
     # rounding of the bf16 probabilities themselves).
-    received = probs.sum(dim=2)[..., :n]  # the real keys (all of them unless padded above)
+    received = probs.sum(dim=2)
     received = received.to(torch.promote_types(received.dtype, torch.float32))
     return probs @ v, received.sum(dim=1) * (1.0 / (heads * n))
 

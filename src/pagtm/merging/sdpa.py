@@ -57,16 +57,13 @@ def key_padding(q: Tensor, n: int) -> int:
     return pad
 
 
-def pad_keys(k: Tensor, v: Tensor, key_bias: Tensor | None, pad: int, dtype: torch.dtype,
-             batch: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
+def pad_keys(k: Tensor, v: Tensor, key_bias: Tensor | None, pad: int,
+             dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
     """k, v: [B, H, N, D] with ``pad`` zero rows appended (contiguous), and the key bias [B or 1,
-    N + pad] in ``dtype``: key_bias (zeros if None; ``batch`` rows if given, else one row) with
-    -inf on the padding, so that a softmax gives those keys exactly 0."""
+    N + pad] in ``dtype``: key_bias (one row of zeros if None) with -inf on the padding, so that
+    a softmax gives those keys exactly 0."""
     n = k.shape[2]
-    if key_bias is None:
-        bias = k.new_zeros(1 if batch is None else batch, n, dtype=dtype)
-    else:
-        bias = key_bias.to(dtype)
+    bias = k.new_zeros(1, n, dtype=dtype) if key_bias is None else key_bias.to(dtype)
     return F.pad(k, (0, 0, 0, pad)), F.pad(v, (0, 0, 0, pad)), F.pad(bias, (0, pad), value=float("-inf"))
 
 

@@ -77,8 +77,8 @@ inline Vec exp_of(const Vec& x) {
 // One row x[0:M] (+ bias) -> its softmax written back in T, the float32 probabilities added to
 // acc. Three passes over a row that stays in L1: convert + max, exp + sum, scale + accumulate + store.
 // buf holds M rounded up to a multiple of W: the exponentials of a row's tail (M % W elements)
-// run as one masked vector step, not one scalar exp each (a scalar tail made rows whose length
-// is not a multiple of W up to 1.6x slower per element; benchmarks/attention_lengths.py).
+// run as one masked vector step instead of up to W - 1 scalar std::exp calls per row (31 with
+// AVX512), which made rows whose length is off a multiple of W noticeably slower per element.
 template <typename T>
 inline void softmax_row(T* row, const float* bias, float* buf, float* acc, int64_t M) {
   const int64_t Mv = M - M % W, tail = M - Mv;
