@@ -467,7 +467,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
               memory, salad_head, threads, keep_freed_memory, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from .bench.throughput import keep_kernels_cached
-    from .merging import fused
+    from .merging import fused, sdpa
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
     from .bench.allocator import choose_allocator
@@ -545,6 +545,9 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
              f"{runtime}{' compiled' if compiled else ''} "
              f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}, "
              f"PAGTM softmax: {fused.describe()}")
+    keys = sdpa.describe(device, torch_dtype) if runtime == "torch" else None
+    if keys:
+        title += f", SDPA keys: {keys}"
     text = title + "\n\n" + markdown_table(rows)
     text += "\n\nMerge step alone (GMACs per image, inside the paper-convention column): " + ", ".join(
         f"{r['label']} {r['merge_gmacs']:.3f}" for r in rows if r["method"] != "none")
@@ -563,6 +566,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                                                  "batch_size": batch_size, "dtype": dtype, "cast": cast,
                                                  "runtime": runtime, "compile": compiled,
                                                  "allocator": allocator, "fused_softmax": fused.status(),
+                                                 "keys_padded": sdpa.mode(device, torch_dtype) if runtime == "torch" else None,
                                                  "rows": rows}, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
 

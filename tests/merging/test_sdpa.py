@@ -58,8 +58,11 @@ def test_only_reduced_precision_on_the_cpu_and_only_off_the_multiple(key_lengths
     assert key_lengths == [37, 48, 37]
     assert sdpa.mode("cpu", torch.float32) is None and sdpa.mode("cuda", torch.bfloat16) is None
     assert sdpa.mode("cpu", torch.bfloat16) == "padded"
+    assert sdpa.describe("cpu", torch.bfloat16) == "padded to a multiple of 16"
+    assert sdpa.describe("cpu", torch.float32) is None
     monkeypatch.setenv(sdpa.ENV, "0")
     assert sdpa.mode("cpu", torch.bfloat16) == "unpadded" and not sdpa.applies("cpu", torch.bfloat16)
+    assert sdpa.describe("cpu", torch.bfloat16) == "unpadded (PAGTM_PAD_KEYS=0)"
 
 
 @pytest.mark.parametrize("method", ["tome", "pagtm"])

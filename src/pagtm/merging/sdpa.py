@@ -48,6 +48,14 @@ def mode(device: torch.device | str, dtype: torch.dtype | None) -> str | None:
     return "padded" if enabled() else "unpadded"
 
 
+def describe(device: torch.device | str, dtype: torch.dtype | None) -> str | None:
+    """For table titles: whether merging blocks pad SDPA's keys here; None where it never applies."""
+    m = mode(device, dtype)
+    if m is None:
+        return None
+    return f"padded to a multiple of {KEY_MULTIPLE}" if m == "padded" else f"unpadded ({ENV}=0)"
+
+
 def key_padding(q: Tensor, n: int) -> int:
     """Rows to add to n keys for queries like q: 0 where padding does not apply (:func:`applies`,
     ONNX export) or n is already a multiple of ``KEY_MULTIPLE``."""
