@@ -134,7 +134,9 @@ def attention(
     """
     B, heads, N, D = q.shape
     scale = D**-0.5
-    mask = None if key_bias is None else key_bias[:, None, None, :].to(q.dtype)
+    # the bias as a float mask, for the paths below that add it themselves (SDPA's path makes its own)
+    needs_mask = key_bias is not None and (return_probs or (return_cls_probs and not return_importance))
+    mask = key_bias[:, None, None, :].to(q.dtype) if needs_mask else None
     extras = AttentionExtras()
     if return_probs:
         logits = (q * scale) @ k.transpose(-2, -1)

@@ -36,16 +36,16 @@ def turned_off():
     return env_turned_off(ENV)
 
 
-def applies(device: torch.device | str, dtype: torch.dtype) -> bool:
-    """Whether merging blocks pad the keys for activations of ``dtype`` on ``device``."""
-    return torch.device(device).type == "cpu" and dtype in REDUCED and enabled()
-
-
 def mode(device: torch.device | str, dtype: torch.dtype | None) -> str | None:
     """"padded" or "unpadded" where the choice applies (CPU, bf16/fp16), else None (cache keys)."""
     if torch.device(device).type != "cpu" or dtype not in REDUCED:
         return None
     return "padded" if enabled() else "unpadded"
+
+
+def applies(device: torch.device | str, dtype: torch.dtype) -> bool:
+    """Whether merging blocks pad the keys for activations of ``dtype`` on ``device``."""
+    return mode(device, dtype) == "padded"
 
 
 def describe(device: torch.device | str, dtype: torch.dtype | None) -> str | None:
@@ -56,32 +56,16 @@ def describe(device: torch.device | str, dtype: torch.dtype | None) -> str | Non
     return f"padded to a multiple of {KEY_MULTIPLE}" if m == "padded" else f"unpadded ({ENV}=0)"
 
 
-def key_padding(q: Tensor, n: int) -> int:
-    """Rows to add to n keys for queries like q: 0 where padding does not apply (:func:`applies`,
-    ONNX export) or n is already a multiple of ``KEY_MULTIPLE``."""
-    pad = -n % KEY_MULTIPLE
-    if pad == 0 or not applies(q.device, q.dtype) or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
-        return 0
-    return pad
-
-
-def pad_keys(k: Tensor, v: Tensor, key_bias: Tensor | None, pad: int,
-             dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
-    """k, v: [B, H, N, D] with ``pad`` zero rows appended (contiguous), and the key bias [B or 1,
-    N + pad] in ``dtype``: key_bias (one row of zeros if None) with -inf on the padding, so that
-    a softmax gives those keys exactly 0."""
-    n = k.shape[2]
-    bias = k.new_zeros(1, n, dtype=dtype) if key_bias is None else key_bias.to(dtype)
-    return F.pad(k, (0, 0, 0, pad)), F.pad(v, (0, 0, 0, pad)), F.pad(bias, (0, pad), value=float("-inf"))
-
-
 def attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None = None) -> Tensor:
     """softmax(q k^T / sqrt(D) + key_bias) v with SDPA. q: [B, H, Nq, D], k, v: [B, H, N, D],
     key_bias: [B, N] or None -> [B, H, Nq, D]. Keys padded to a multiple of ``KEY_MULTIPLE``
     where :func:`applies` (and not while tracing for ONNX export)."""
-    pad = key_padding(q, k.shape[2])
-    if pad == 0:
+    n = k.shape[2]
+    pad = -n % KEY_MULTIPLE
+    if pad == 0 or not applies(q.device, q.dtype) or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
         mask = None if key_bias is None else key_bias[:, None, None, :].to(q.dtype)
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-    k, v, bias = pad_keys(k, v, key_bias, pad, q.dtype)  # one bias row when there is none: broadcast
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=bias[:, None, None, :])
+    bias = q.new_zeros(1, n) if key_bias is None else key_bias.to(q.dtype)  # one row without a bias: broadcast
+    mask = F.pad(bias, (0, pad), value=float("-inf"))[:, None, None, :]  # padded keys get weight exactly 0
+    k, v = F.pad(k, (0, 0, 0, pad)), F.pad(v, (0, 0, 0, pad))
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)

@@ -151,11 +151,13 @@ class DinoVisionTransformer(nn.Module):
             return interpolate_pos_embed(pos[:, 1:], grid, self.cfg.interpolation)
         key = (grid, pos.device, pos.dtype)
         hit = self._pos_cache.get(key)
-        if hit is not None and (torch.compiler.is_compiling() or hit[0] == (pos._version, pos.data_ptr())):
+        if torch.compiler.is_compiling():  # dynamo cannot read the version counter: trust the entry
+            return hit[1] if hit is not None else interpolate_pos_embed(pos[:, 1:], grid, self.cfg.interpolation)
+        stamp = (pos._version, pos.data_ptr())
+        if hit is not None and hit[0] == stamp:
             return hit[1]
         patch_pos = interpolate_pos_embed(pos[:, 1:], grid, self.cfg.interpolation)
-        if not torch.compiler.is_compiling():
-            self._pos_cache[key] = ((pos._version, pos.data_ptr()), patch_pos)
+        self._pos_cache[key] = (stamp, patch_pos)
         return patch_pos
 
     def prepare_tokens(self, images: Tensor) -> Tensor:

@@ -254,7 +254,7 @@ class Evaluator:
         for the unreduced model and where it never applies, e.g. float32): part of the cache key."""
         if cfg is None:
             return None
-        activations = DTYPES[self.setup.dtype] or WEIGHT_DTYPES.get(self.setup.dtype)
+        activations = DTYPES[self.setup.dtype] or weight_dtype(self.setup.dtype)  # autocast's, else the weights'
         return sdpa.mode(next(self.model.parameters()).device, activations)
 
     def _baseline_top1(self, base: dict[str, np.ndarray], n_db: int) -> dict[str, np.ndarray]:
