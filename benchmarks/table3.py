@@ -38,6 +38,9 @@ def main() -> None:
     ap.add_argument("--unpadded", default="",
                     help="also time these methods (comma-separated) with SDPA on unpadded keys in bf16/fp16 "
                          "(pagtm.merging.sdpa), in the same run")
+    ap.add_argument("--batched", action="store_true",
+                    help="also time PAGTM with its bf16/fp16 attention batched (bmm, fused softmax, bmm) instead "
+                         "of the brgemm kernel (pagtm.merging.fused), in the same run")
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
@@ -69,6 +72,8 @@ def main() -> None:
             if args.unfused:
                 configs.append(Config("pagtm", float(r), fused=False))
             configs += [Config(m, float(r), padded_keys=False) for m in args.unpadded.split(",") if m]
+            if args.batched:
+                configs.append(Config("pagtm", float(r), brgemm=False))
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
         amp = torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None
         rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=amp)
@@ -81,7 +86,9 @@ def main() -> None:
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
                  f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: {malloc}, "
-                 f"PAGTM softmax: {fused.describe()}" + (" (rows 'unfused': without it)" if args.unfused else "")
+                 f"PAGTM softmax: {fused.describe(amp if args.device == 'cpu' else None)}"
+                 + (" (rows 'unfused': without it)" if args.unfused else "")
+                 + (" (rows 'batched': bf16 attention without it)" if args.batched else "")
                  + (f", SDPA keys padded to a multiple of {sdpa.KEY_MULTIPLE} (rows 'unpadded': not)"
                     if amp is not None and sdpa.applies(args.device, amp) else ""))
         table = markdown_table(rows)

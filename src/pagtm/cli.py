@@ -544,7 +544,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
              f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' and runtime == 'torch' else ''}, "
              f"{runtime}{' compiled' if compiled else ''} "
              f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}, "
-             f"PAGTM softmax: {fused.describe()}")
+             f"PAGTM softmax: {fused.describe(torch_dtype if runtime == 'torch' and device == 'cpu' else None)}")
     keys = sdpa.describe(device, torch_dtype) if runtime == "torch" else None
     if keys:
         title += f", SDPA keys: {keys}"
@@ -567,6 +567,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                                                  "runtime": runtime, "compile": compiled,
                                                  "allocator": allocator, "fused_softmax": fused.status(),
                                                  "keys_padded": sdpa.mode(device, torch_dtype) if runtime == "torch" else None,
+                                                 "pagtm_attention": fused.attention_mode(device, torch_dtype)
+                                                 if runtime == "torch" else None,
                                                  "rows": rows}, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
 

@@ -101,7 +101,14 @@ def test_fused_kernel_is_what_a_pagtm_forward_runs(kernel, vits14, monkeypatch):
         ran.clear()
         with torch.autocast("cpu", dtype=torch.bfloat16):
             vits14.forward_features(x)
-        assert ("softmax", True) in ran and ("whole", True) not in ran, ran  # bf16: the fused softmax
+            if fused.brgemm_applies(torch.bfloat16):
+                assert ran and set(ran) == {("whole", True)}, ran  # bf16: the brgemm kernel per head
+                ran.clear()
+                with fused.brgemm_turned_off():
+                    vits14.forward_features(x)
+                assert ("whole", False) in ran and ("softmax", True) in ran, ran  # batched, fused softmax
+            else:
+                assert ("softmax", True) in ran and ("whole", True) not in ran, ran  # bf16: the fused softmax
         monkeypatch.setenv(fused.ENV, "0")
         ran.clear()
         out_u = vits14.forward_features(x)["x_norm_patchtokens"]
@@ -119,7 +126,8 @@ def test_whole_attention_matches_float64(kernel, dtype, tol, n, with_bias):
     q, k, v = (t.to(dtype) for t in qkv)
     bias = torch.rand(2, n, generator=g, dtype=torch.float64).log() if with_bias else None
     probs = (q.double() @ k.double().transpose(-2, -1) * 64**-0.5 + (0 if bias is None else bias[:, None, None, :])).softmax(-1)
-    # the op itself in every dtype it takes; fused.attention_colsum sends only float32 to it
+    # the op itself in every dtype it takes; fused.attention_colsum sends only float32 to it (bf16
+    # goes to the brgemm kernel where it applies, else to the batched path)
     out, sums = torch.ops.pagtm_kernels.attention_colsum(q * 64**-0.5, k, v, bias)
     assert out.shape == (2, n, 3, 64) and sums.dtype == torch.float32
     assert (out.transpose(1, 2).double() - probs @ v.double()).abs().max().item() < tol
@@ -130,8 +138,71 @@ def test_whole_attention_matches_float64(kernel, dtype, tol, n, with_bias):
     if dtype in fused.WHOLE_ATTENTION_DTYPES:
         torch.testing.assert_close(got[0], out.transpose(1, 2))
         assert got[0].transpose(1, 2).is_contiguous()  # the layout the output projection reads
+    elif fused.brgemm_applies(dtype):
+        assert got is not None and got[0].transpose(1, 2).is_contiguous()
+        with fused.brgemm_turned_off():
+            assert fused.attention_colsum(q, k, v, 64**-0.5, bias) is None  # the batched path
     else:
         assert got is None
+
+
+@pytest.fixture(scope="module")
+def brgemm(kernel):
+    if not fused.brgemm_applies(torch.bfloat16):
+        pytest.skip("this CPU does not pack bf16 for oneDNN's brgemm (no AMX/AVX512-BF16): PAGTM's bf16 "
+                    "attention runs batched there, as tested above")
+    return kernel
+
+
+def _strided_qkv(b, n, heads, d, seed, dtype=torch.bfloat16):
+    g = torch.Generator().manual_seed(seed)
+    qkv = torch.randn(b, n, 3, heads, d, generator=g, dtype=torch.float64).to(dtype).permute(2, 0, 3, 1, 4)
+    return qkv[0], qkv[1], qkv[2]  # [B, H, N, D] views of one [B, N, 3, H, D] tensor, as the qkv Linear gives
+
+
+# token counts around every block edge of the kernel: one key block of 32 (31, 32, 33), one query
+# block of 64 (63, 65), a value chunk of 512 (511, 513), and counts a ViT-S/14 at 322 px walks;
+# DINOv2's head size 64 at all of them, the other packed widths at a block tail and at 530
+@pytest.mark.parametrize("n,d", [(n, 64) for n in (1, 2, 31, 32, 33, 63, 65, 264, 508, 511, 513, 530, 1100)]
+                         + [(n, d) for d in (48, 16) for n in (33, 530)])
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_brgemm_attention_matches_float64(brgemm, n, d, with_bias):
+    q, k, v = _strided_qkv(2, n, 3, d, seed=n + d)
+    g = torch.Generator().manual_seed(7)
+    bias = torch.rand(2, n, generator=g, dtype=torch.float64).log() if with_bias else None
+    scale = d**-0.5
+    probs = (q.double() @ k.double().transpose(-2, -1) * scale + (0 if bias is None else bias[:, None, None, :])).softmax(-1)
+    out, sums = torch.ops.pagtm_kernels.attention_colsum_brgemm(q, k, v, bias, scale)
+    assert out.shape == (2, n, 3, d) and out.dtype == torch.bfloat16 and sums.dtype == torch.float32
+    assert (out.transpose(1, 2).double() - probs @ v.double()).abs().max().item() < 2e-2  # bf16 probabilities, output
+    want = probs.sum(dim=2)
+    # float32 logits (the batched path rounds them to bf16 and is only within 1e-2 here)
+    assert ((sums.double() - want).abs() / want).max().item() < 1e-3
+
+
+def test_brgemm_attention_is_what_bf16_pagtm_runs_and_close_to_batched(brgemm):
+    q, k, v = _strided_qkv(3, 200, 6, 64, seed=3)
+    bias = torch.rand(3, 200, generator=torch.Generator().manual_seed(4)).log()
+    out_w, ex_w = A.attention(q, k, v, bias, return_importance=True)
+    with fused.brgemm_turned_off():
+        out_b, ex_b = A.attention(q, k, v, bias, return_importance=True)
+    assert out_w.shape == out_b.shape == (3, 200, 6 * 64) and out_w.dtype == torch.bfloat16
+    assert not torch.equal(out_w, out_b)  # two kernels really ran (they round differently)
+    torch.testing.assert_close(out_w.float(), out_b.float(), rtol=0, atol=3e-2)
+    torch.testing.assert_close(ex_w.importance, ex_b.importance, rtol=1e-2, atol=1e-5)
+
+
+def test_attention_mode_names_the_kernel(brgemm):
+    assert fused.attention_mode("cpu", torch.bfloat16) == "brgemm"
+    assert fused.attention_mode("cpu", torch.float32) == "fused"
+    assert fused.attention_mode("cuda", torch.bfloat16) == "unfused"
+    assert "bf16 attention in one brgemm kernel" in fused.describe(torch.bfloat16)
+    with fused.brgemm_turned_off():
+        assert fused.attention_mode("cpu", torch.bfloat16) == "fused"
+        assert fused.describe(torch.bfloat16).endswith("bf16 attention batched (PAGTM_BRGEMM_ATTENTION=0)")
+    with fused.turned_off():
+        assert fused.attention_mode("cpu", torch.bfloat16) == "unfused"
+    assert not fused.brgemm_applies(torch.bfloat16, head_dim=80)  # not a packed width: batched
 
 
 def test_a_failed_build_warns_once_and_runs_unfused(monkeypatch):

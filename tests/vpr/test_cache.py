@@ -4,6 +4,7 @@ import os
 import shutil
 
 import numpy as np
+import torch
 import pytest
 from click.testing import CliRunner
 from PIL import Image
@@ -105,6 +106,23 @@ def test_padded_sdpa_keys_are_part_of_the_bf16_key(vits14, small_set, tmp_path, 
         _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
     _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)
     assert len(count_encodes) == 4  # only bf16 ToMe again
+
+
+def test_bf16_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
+    """bf16 PAGTM runs its attention in the brgemm kernel or batched: the two round differently,
+    cached apart; float32 PAGTM never runs the brgemm kernel: shared."""
+    from pagtm.merging import fused
+
+    cache = tmp_path / "cache"
+    for _ in range(2):
+        for dtype in ("bf16", "fp32"):
+            _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
+    assert len(count_encodes) == 2  # once each, then read back
+    ran_brgemm = fused.brgemm_applies(torch.bfloat16)  # where the CPU cannot, both runs were batched
+    monkeypatch.setenv(fused.BRGEMM_ENV, "0")
+    for dtype in ("bf16", "fp32"):
+        _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
+    assert len(count_encodes) == (3 if ran_brgemm else 2)  # only bf16 again
 
 
 def test_vlad_vocabulary_key_holds_its_batch_size(vits14, small_set, tmp_path):

@@ -36,6 +36,7 @@ class Config:
     options: dict = field(default_factory=dict)
     fused: bool = True  # False: PAGTM's explicit attention without the fused kernels (to compare)
     padded_keys: bool = True  # False: SDPA on unpadded keys in bf16/fp16 (merging.sdpa; to compare)
+    brgemm: bool = True  # False: PAGTM's bf16/fp16 attention batched, not the brgemm kernel (to compare)
 
     @property
     def label(self) -> str:
@@ -43,12 +44,13 @@ class Config:
             return "none"
         extra = "".join(f",{k}={v}" for k, v in sorted(self.options.items()))
         return (f"{self.method}@{self.r:g}{extra}" + ("" if self.fused else ",unfused")
-                + ("" if self.padded_keys else ",unpadded"))
+                + ("" if self.padded_keys else ",unpadded") + ("" if self.brgemm else ",batched"))
 
     @property
     def variant(self) -> str:
-        """What this row turns off, for tables: "", "unfused", "unpadded" or both."""
-        return " ".join(w for w, on in (("unfused", self.fused), ("unpadded", self.padded_keys)) if not on)
+        """What this row turns off, for tables: "", or any of "unfused", "unpadded", "batched"."""
+        return " ".join(w for w, on in (("unfused", self.fused), ("unpadded", self.padded_keys),
+                                        ("batched", self.brgemm)) if not on)
 
     def switches(self) -> ExitStack:
         """``with cfg.switches():`` the kernels this configuration turns off are off."""
@@ -57,6 +59,8 @@ class Config:
             stack.enter_context(fused.turned_off())
         if not self.padded_keys:
             stack.enter_context(sdpa.turned_off())
+        if not self.brgemm:
+            stack.enter_context(fused.brgemm_turned_off())
         return stack
 
     def patched(self, model: torch.nn.Module):

@@ -88,10 +88,10 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | 
 
 def _chunked_explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
     """:func:`_explicit` over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` probabilities
-    (``FUSED_CHUNK_BYTES`` where the fused kernel runs); in float32 on the CPU the fused
-    per-(image, head) attention (``fused.attention_colsum``) instead."""
+    (``FUSED_CHUNK_BYTES`` where the fused kernel runs); on the CPU in float32, and in bf16/fp16
+    where oneDNN packs them, the fused per-(image, head) attention (``fused.attention_colsum``)."""
     _, heads, N, _ = q.shape
-    whole = fused.attention_colsum(q, k, v, scale, key_bias)  # float32: the per-head kernel, no chunks
+    whole = fused.attention_colsum(q, k, v, scale, key_bias)  # the per-head kernels, no chunks
     if whole is not None:
         out, received = whole
         return out, received.sum(dim=1) * (1.0 / (heads * N))

@@ -14,6 +14,14 @@ with ``torch.utils.cpp_extension.load`` (a C++ compiler and ninja; cached under
 ``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``). Where it cannot be built, the
 explicit path runs unfused, with one warning that says why (Linux; on other platforms it is not
 built and PAGTM runs unfused). ``PAGTM_FUSED_SOFTMAX=0`` turns it off (e.g. to compare).
+
+Two kernels take the whole explicit attention instead, one (image, head) at a time: in float32,
+ATen matmuls around the same softmax (``attention_colsum``); in bf16/fp16, where the CPU packs
+that dtype for oneDNN's batch-reduce matmul (brgemm, AMX on this machine), ``attention_colsum_brgemm``:
+float32 logits per block of 64 queries, softmax and column sums, probabilities @ V, as PyTorch's
+own CPU flash attention does minus its online rescaling (a whole row of logits fits in cache),
+so no [B, H, N, N] tensor is written and the logits are not rounded to bf16.
+``PAGTM_BRGEMM_ATTENTION=0`` sends bf16/fp16 back to the batched path (e.g. to compare).
 """
 
 from __future__ import annotations
@@ -60,7 +68,8 @@ def capability() -> str:
 
 
 def load(verbose: bool = False):
-    """The compiled ops (``torch.ops.pagtm_kernels``: ``softmax_colsum_``, ``attention_colsum``),
+    """The compiled ops (``torch.ops.pagtm_kernels``: ``softmax_colsum_``, ``attention_colsum``,
+    ``attention_colsum_brgemm``, ``brgemm_packs``),
     building them on first call; raises RuntimeError naming the cause and the fix when they cannot
     be built."""
     with _lock:
@@ -110,13 +119,25 @@ def mode(device_type: str = "cpu") -> str:
     return "fused" if _op_or_none() is not None else "unfused"
 
 
-def describe() -> str:
-    """A table's note on PAGTM's softmax in this process: fused kernel, or unfused and why."""
+def describe(dtype: torch.dtype | None = None) -> str:
+    """A table's note on PAGTM's softmax in this process: fused kernel, or unfused and why; with
+    a bf16/fp16 ``dtype``, also whether its whole attention runs in the brgemm kernel."""
     if not enabled():
         return f"unfused ({ENV}=0)"
     if not _state["tried"]:
         return "not run"
-    return f"fused kernel ({capability()})" if _state["ops"] is not None else "unfused (kernel not built)"
+    if _state["ops"] is None:
+        return "unfused (kernel not built)"
+    text = f"fused kernel ({capability()})"
+    if dtype in BRGEMM_DTYPES:
+        name = {torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
+        if brgemm_applies(dtype):
+            text += f", {name} attention in one brgemm kernel"
+        elif not brgemm_enabled():
+            text += f", {name} attention batched ({BRGEMM_ENV}=0)"
+        else:
+            text += f", {name} attention batched (this CPU does not pack {name} for brgemm)"
+    return text
 
 
 def _op_or_none():
@@ -155,10 +176,46 @@ def softmax_colsum_(logits: Tensor, key_bias: Tensor | None = None) -> Tensor | 
     return _state["ops"].softmax_colsum_(logits.view(b * heads, n, m), key_bias, heads).view(b, heads, m)
 
 
-# Dtypes whose whole explicit attention runs in the per-(image, head) kernel: measured faster than
-# the batched path (bmm, this softmax, bmm) in float32 on this CPU, slower in bf16 (there the many
-# small oneDNN matmuls cost more than the batched ones). Others take :func:`softmax_colsum_`.
+# Dtypes whose whole explicit attention runs in the per-(image, head) kernel of ATen matmuls
+# (``attention_colsum``): measured faster than the batched path (bmm, this softmax, bmm) in float32
+# on this CPU, slower in bf16 (there the many small oneDNN matmuls cost more than the batched ones).
 WHOLE_ATTENTION_DTYPES = (torch.float32,)
+# Dtypes whose whole explicit attention runs in the kernel of oneDNN's batch-reduce matmuls
+# (``attention_colsum_brgemm``, AMX where present) where this CPU packs them: logits kept in float32,
+# no [B, H, N, N] tensor (``python benchmarks/attention_lengths.py``: 10-30% faster than the batched
+# path at 264-530 tokens in bf16). ``PAGTM_BRGEMM_ATTENTION=0`` sends them to the batched path.
+BRGEMM_DTYPES = (torch.bfloat16, torch.float16)
+BRGEMM_ENV = "PAGTM_BRGEMM_ATTENTION"
+
+
+def brgemm_enabled() -> bool:
+    """False when ``PAGTM_BRGEMM_ATTENTION=0`` asks for the batched path in bf16/fp16."""
+    return env_enabled(BRGEMM_ENV)
+
+
+def brgemm_turned_off():
+    """``with brgemm_turned_off():`` bf16/fp16 take the batched path (bmm, fused softmax, bmm)."""
+    return env_turned_off(BRGEMM_ENV)
+
+
+def brgemm_applies(dtype: torch.dtype, head_dim: int = 64) -> bool:
+    """Whether PAGTM's explicit attention in ``dtype`` (CPU) runs ``attention_colsum_brgemm``: the
+    kernels on and built, bf16/fp16, this CPU packs that dtype for oneDNN's brgemm, and a head size
+    of 16, 32, 48 or 64 (every DINOv2's is 64)."""
+    if dtype not in BRGEMM_DTYPES or head_dim % 16 or head_dim > 64 or not brgemm_enabled():
+        return False
+    ops = _op_or_none()
+    return ops is not None and bool(ops.brgemm_packs(dtype))
+
+
+def attention_mode(device_type: str, dtype: torch.dtype | None) -> str:
+    """Which explicit attention PAGTM's importance runs for activations of ``dtype``: "brgemm"
+    (the whole attention in one kernel), "fused" (batched matmuls around the fused softmax) or
+    "unfused". Caches of results key on it: the three round differently."""
+    m = mode(device_type)
+    if m == "fused" and dtype is not None and brgemm_applies(dtype):
+        return "brgemm"
+    return m
 
 
 def attention_colsum(q: Tensor, k: Tensor, v: Tensor, scale: float,
@@ -168,12 +225,16 @@ def attention_colsum(q: Tensor, k: Tensor, v: Tensor, scale: float,
 
     q, k, v: [B, H, N, D] (strided views of the qkv projection are fine); key_bias: [B, N] or None.
     Returns (out [B, H, N, D], a view of a [B, N, H, D] tensor, so ``out.transpose(1, 2)`` is
-    contiguous; column sums [B, H, N] float32), or None where it does not apply (not float32, see
-    :data:`WHOLE_ATTENTION_DTYPES`; or :func:`applies` says no).
+    contiguous; column sums [B, H, N] float32), or None where no such kernel applies: float32
+    (:data:`WHOLE_ATTENTION_DTYPES`) and bf16/fp16 where :func:`brgemm_applies` run one, other
+    dtypes and :func:`applies` saying no take the batched path.
     """
-    if q.dtype not in WHOLE_ATTENTION_DTYPES or q.dim() != 4 or any(t.stride(-1) != 1 for t in (q, k, v)):
+    if q.dim() != 4 or any(t.stride(-1) != 1 for t in (q, k, v)) or not applies(q):
         return None
-    if not applies(q):
+    if q.dtype in WHOLE_ATTENTION_DTYPES:
+        out, sums = _state["ops"].attention_colsum(q * scale, k, v, key_bias)  # the bias made float32 there
+    elif brgemm_applies(q.dtype, q.shape[-1]) and k.stride(2) % 2 == 0 and k.data_ptr() % 4 == 0:
+        out, sums = _state["ops"].attention_colsum_brgemm(q, k, v, key_bias, scale)
+    else:
         return None
-    out, sums = _state["ops"].attention_colsum(q * scale, k, v, key_bias)  # the bias made float32 there
     return out.transpose(1, 2), sums

@@ -240,14 +240,16 @@ class Evaluator:
             torch._dynamo.reset()
 
     def _softmax(self, cfg: MergeConfig | None) -> str | None:
-        """Which softmax the explicit attention of this configuration runs ("fused" kernel or
-        "unfused"; None where no block needs PAGTM's mean importance): part of the cache key."""
+        """Which explicit attention this configuration runs ("brgemm" kernel, "fused" softmax or
+        "unfused", see ``fused.attention_mode``; None where no block needs PAGTM's mean
+        importance): part of the cache key."""
         if cfg is None:
             return None
         method = merging.registry.method_class(cfg.method)(cfg, self.depth)
         if not any(method.attention_request(layer)["return_importance"] for layer in range(self.depth)):
             return None
-        return fused.mode(next(self.model.parameters()).device.type)
+        activations = DTYPES[self.setup.dtype] or weight_dtype(self.setup.dtype)  # autocast's, else the weights'
+        return fused.attention_mode(next(self.model.parameters()).device.type, activations)
 
     def _keys_padded(self, cfg: MergeConfig | None) -> str | None:
         """Whether merging blocks pad SDPA's keys ("padded"/"unpadded", see ``merging.sdpa``; None

@@ -13,8 +13,10 @@
 #include <ATen/cpu/vec/vec.h>
 #include <ATen/cpu/vec/functional.h>
 #include <ATen/ThreadLocalState.h>
+#include <ATen/native/CPUBlas.h>
 #include <torch/library.h>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <vector>
 
@@ -74,18 +76,23 @@ inline Vec exp_of(const Vec& x) {
   }
 }
 
-// One row x[0:M] (+ bias) -> its softmax written back in T, the float32 probabilities added to
-// acc. Three passes over a row that stays in L1: convert + max, exp + sum, scale + accumulate + store.
-// buf holds M rounded up to a multiple of W: the exponentials of a row's tail (M % W elements)
-// run as one masked vector step instead of up to W - 1 scalar std::exp calls per row (31 with
-// AVX512), which made rows whose length is off a multiple of W noticeably slower per element.
-template <typename T>
-inline void softmax_row(T* row, const float* bias, float* buf, float* acc, int64_t M) {
+// One row in[0:M] * scale (+ bias) -> its softmax written to out (in T), the float32
+// probabilities added to acc; in and out may be the same row (it is read whole before it is
+// written). Three passes over a row that stays in L1: convert + max, exp + sum, scale +
+// accumulate + store. buf holds M rounded up to a multiple of W: the exponentials of a row's tail
+// (M % W elements) run as one masked vector step instead of up to W - 1 scalar std::exp calls per
+// row (31 with AVX512), which made rows whose length is off a multiple of W noticeably slower.
+template <typename In, typename T>
+inline void softmax_row(const In* in, T* out, float scale, const float* bias, float* buf, float* acc, int64_t M) {
   const int64_t Mv = M - M % W, tail = M - Mv;
   Vec m0(-std::numeric_limits<float>::infinity()), m1 = m0;
   for (int64_t d = 0; d < Mv; d += W) {
     Vec a, b;
-    load2(row + d, a, b);
+    load2(in + d, a, b);
+    if (scale != 1.f) {
+      a = a * Vec(scale);
+      b = b * Vec(scale);
+    }
     if (bias) {
       a = a + Vec::loadu(bias + d);
       b = b + Vec::loadu(bias + d + V);
@@ -98,7 +105,7 @@ inline void softmax_row(T* row, const float* bias, float* buf, float* acc, int64
   float m = at::vec::vec_reduce_all<float>([](Vec& x, Vec& y) { return at::vec::maximum(x, y); },
                                            at::vec::maximum(m0, m1));
   for (int64_t d = Mv; d < M; ++d) {
-    buf[d] = static_cast<float>(row[d]) + (bias ? bias[d] : 0.f);
+    buf[d] = static_cast<float>(in[d]) * scale + (bias ? bias[d] : 0.f);
     m = std::max(m, buf[d]);
   }
   const Vec vm(m);
@@ -127,12 +134,12 @@ inline void softmax_row(T* row, const float* bias, float* buf, float* acc, int64
     Vec b = Vec::loadu(buf + d + V) * vinv;
     (Vec::loadu(acc + d) + a).store(acc + d);
     (Vec::loadu(acc + d + V) + b).store(acc + d + V);
-    store2(row + d, a, b);
+    store2(out + d, a, b);
   }
   for (int64_t d = Mv; d < M; ++d) {
     const float p = buf[d] * inv;
     acc[d] += p;
-    row[d] = static_cast<T>(p);
+    out[d] = static_cast<T>(p);
   }
 }
 
@@ -146,7 +153,10 @@ void softmax_colsum(T* logits, float* colsum, const float* bias, int64_t BH, int
       float* acc = colsum + bh * M;
       std::fill(acc, acc + M, 0.f);
       const float* b = bias ? bias + (bh / heads) * M : nullptr;
-      for (int64_t i = 0; i < N; ++i) softmax_row(logits + (bh * N + i) * M, b, buf.data(), acc, M);
+      for (int64_t i = 0; i < N; ++i) {
+        T* row = logits + (bh * N + i) * M;
+        softmax_row(row, row, 1.f, b, buf.data(), acc, M);
+      }
     }
   });
 }
@@ -198,11 +208,185 @@ std::vector<at::Tensor> attention_colsum(const at::Tensor& q, const at::Tensor& 
         std::fill(acc, acc + N, 0.f);
         const float* row_bias = bp ? bp + img * N : nullptr;
         T* rows = S.data_ptr<T>();
-        for (int64_t i = 0; i < N; ++i) softmax_row(rows + i * N, row_bias, buf.data(), acc, N);
+        for (int64_t i = 0; i < N; ++i) softmax_row(rows + i * N, rows + i * N, 1.f, row_bias, buf.data(), acc, N);
         at::Tensor o = out.select(0, img).select(1, h);  // [N, D], row stride H * D
         at::mm_out(o, S, v[img][h]);
       }
     });
+  });
+  return {out, colsum};
+}
+
+// Blocks of the reduced-precision kernel below. A block of kQueryBlock queries keeps its float32
+// logits (kQueryBlock x keys: 136 KB at 544 keys) and its probabilities in L2 between the two
+// matmuls. Keys go in blocks of kKeyBlock: the packed operand of oneDNN's batch-reduce matmul
+// takes a leading dimension of 16, 32, 48 or 64 only, so q k^T runs one call per key block, the
+// last one padded with zero keys (computed, never given weight).
+constexpr int64_t kQueryBlock = 64;  // 32 and 128 measured no faster
+constexpr int64_t kKeyBlock = 32;  // 64 pads more (264 keys -> 320) for fewer calls: no faster
+// Keys per call of p v (its reduction dimension), so that long sequences stay in the sizes the
+// matmul is made for; partial results accumulate in float32. A multiple of kKeyBlock.
+constexpr int64_t kValueChunk = 512;
+
+// The packed ("VNNI") layout of a 16-bit [K, N] matmul operand with leading dimension N: rows in
+// pairs, each pair stored column by column, [K / 2][N][2] (K even). Written directly, since the
+// operands here are transposes or strided views that oneDNN's own pack would first need copied:
+// k^T's pairs are 32-bit words of k's rows, so its packing is a transpose of 32-bit elements.
+template <typename T>
+void pack_transposed(const T* src, int64_t ld_src, int64_t rows, int64_t cols, int64_t n, T* dst) {
+  // dst = packed src^T: src [rows (<= n), cols] -> [cols / 2][n][2], columns past rows zero
+  static_assert(sizeof(T) == 2);
+  const uint32_t* s32 = reinterpret_cast<const uint32_t*>(src);
+  uint32_t* d32 = reinterpret_cast<uint32_t*>(dst);
+  const int64_t pairs = cols / 2, ld32 = ld_src / 2;
+  for (int64_t j = 0; j < rows; ++j) {
+    for (int64_t p = 0; p < pairs; ++p) d32[p * n + j] = s32[j * ld32 + p];
+  }
+  for (int64_t p = 0; p < pairs; ++p) std::fill(d32 + p * n + rows, d32 + (p + 1) * n, 0u);
+}
+
+template <typename T>
+void pack_rows(const T* src, int64_t ld_src, int64_t rows, int64_t padded_rows, int64_t cols, T* dst) {
+  // dst = packed src: src [rows, cols] -> [padded_rows / 2][cols][2], rows past ``rows`` zero
+  for (int64_t j = 0; j < padded_rows; j += 2) {
+    T* out = dst + j * cols;
+    if (j + 1 < rows) {
+      const T* r0 = src + j * ld_src;
+      const T* r1 = r0 + ld_src;
+      for (int64_t d = 0; d < cols; ++d) {
+        out[2 * d] = r0[d];
+        out[2 * d + 1] = r1[d];
+      }
+    } else if (j < rows) {  // the last, odd row pairs with zeros
+      const T* r0 = src + j * ld_src;
+      for (int64_t d = 0; d < cols; ++d) {
+        out[2 * d] = r0[d];
+        out[2 * d + 1] = T(0);
+      }
+    } else {
+      std::fill(out, out + 2 * cols, T(0));
+    }
+  }
+}
+
+// Whether the packing above is what oneDNN's pack writes on this CPU (checked once per process on
+// a block of distinct values; where it is not, brgemm_packs says no and PAGTM takes the batched path).
+template <typename T>
+bool own_packing_matches(at::ScalarType st) {
+  static const bool ok = [st] {
+    constexpr int64_t K = 64, N = 32;
+    std::vector<T> a(K * N), b(K * N), mine(K * N), theirs(K * N);
+    for (int64_t i = 0; i < K * N; ++i) a[i] = static_cast<T>(static_cast<float>((i * 7919) % 1000) / 1000.f);
+    std::vector<T> at(N * K);  // a^T [N, K] as the strided source of pack_transposed
+    for (int64_t r = 0; r < K; ++r) for (int64_t c = 0; c < N; ++c) at[c * K + r] = a[r * N + c];
+    pack_transposed(at.data(), K, N, K, N, mine.data());
+    at::native::cpublas::pack(K, N, N, N, st, st, a.data(), theirs.data());
+    bool same = std::memcmp(mine.data(), theirs.data(), K * N * sizeof(T)) == 0;
+    pack_rows(a.data(), N, K, K, N, mine.data());
+    at::native::cpublas::pack(K, N, N, N, st, st, a.data(), b.data());
+    return same && std::memcmp(mine.data(), b.data(), K * N * sizeof(T)) == 0;
+  }();
+  return ok;
+}
+
+// Whether attention_colsum_brgemm runs for ``dtype`` on this CPU: bf16/fp16 that oneDNN packs for
+// its brgemm (AMX, AVX512-BF16/FP16), in the layout the kernel writes itself.
+bool brgemm_packs(at::ScalarType dtype) {
+  if (dtype != at::kBFloat16 && dtype != at::kHalf) return false;
+  if (!at::native::cpublas::could_pack(dtype)) return false;
+  return dtype == at::kBFloat16 ? own_packing_matches<at::BFloat16>(dtype) : own_packing_matches<at::Half>(dtype);
+}
+
+// The whole explicit attention in bf16/fp16 with oneDNN's batch-reduce matmuls (brgemm; AMX where
+// present), one (image, head) per task: its keys and values are packed once, then per block of
+// kQueryBlock queries the float32 logits S = q k^T, the row softmax of S * scale + bias (the
+// probabilities added to the column sums, as in softmax_colsum), and O = P v accumulated in
+// float32 and written in T into [B, N, H, D]. Unlike the batched path (bmm, softmax_colsum_, bmm)
+// the logits are never rounded to T and the [B, H, N, N] probabilities never leave the cache.
+// q, k, v: [B, H, N, D] with a contiguous last dim, D one of 16, 32, 48, 64 (the packed operand
+// of p v has D columns); bias: [B, N] float32 or undefined.
+// Returns {out [B, N, H, D], column sums [B, H, N] float32}.
+std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                                const std::optional<at::Tensor>& bias, double scale) {
+  TORCH_CHECK(q.dim() == 4 && k.sizes() == q.sizes() && v.sizes() == q.sizes(), "q, k, v must be [B, H, N, D] alike");
+  TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), "q, k, v must share a dtype");
+  TORCH_CHECK(brgemm_packs(q.scalar_type()), "attention_colsum_brgemm: bf16/fp16 with packed matmuls on this CPU, got ",
+              q.scalar_type());
+  TORCH_CHECK(q.stride(3) == 1 && k.stride(3) == 1 && v.stride(3) == 1, "q, k, v need a contiguous last dim");
+  const int64_t B = q.size(0), H = q.size(1), N = q.size(2), D = q.size(3);
+  TORCH_CHECK(D % 16 == 0 && D <= 64, "attention_colsum_brgemm: head size 16, 32, 48 or 64, got ", D);
+  TORCH_CHECK(k.stride(2) % 2 == 0 && reinterpret_cast<uintptr_t>(k.data_ptr()) % 4 == 0,
+              "attention_colsum_brgemm: k's rows must start on 32-bit boundaries");
+  const int64_t Nk = (N + kKeyBlock - 1) / kKeyBlock * kKeyBlock;  // q k^T columns (whole key blocks)
+  // p v's reduction over the same padded keys: AMX takes 32 bf16 per step, and a count off that
+  // multiple (e.g. 508 or 398 keys) measured ~1.3x slower than padding with zero rows
+  const int64_t Nv = Nk;
+  // row strides of the logits and probabilities blocks: off powers of two (512 keys in float32
+  // rows of 2 KB made q k^T ~2x slower: every row's store hit the same cache sets)
+  const int64_t ldl = Nk + 16, ldp = Nk + 32;
+  const at::Tensor b = float_bias(bias);
+  if (b.defined()) {
+    TORCH_CHECK(b.dim() == 2 && b.size(0) == B && b.size(1) == N, "bias must be [B, N]");
+  }
+  const float* bp = b.defined() ? b.data_ptr<float>() : nullptr;
+  auto out = at::empty({B, N, H, D}, q.options());
+  auto colsum = at::empty({B, H, N}, q.options().dtype(at::kFloat));
+  const float fscale = static_cast<float>(scale);
+  const int64_t sq = q.stride(2), sk = k.stride(2), sv = v.stride(2);
+  dispatch_float(q.scalar_type(), "attention_colsum_brgemm: bfloat16 or float16, got ", [&](auto tag) {
+    using T = decltype(tag);
+    if constexpr (!std::is_same_v<T, float>) {
+      namespace blas = at::native::cpublas;
+      at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
+        // value-initialised (zeros): the padded keys' probabilities are never written, so they stay 0
+        std::vector<T> k_packed(D * Nk), v_packed(Nv * D), probs(kQueryBlock * ldp);
+        std::vector<float> logits(kQueryBlock * ldl), o(kQueryBlock * D), buf(row_buffer(N));
+        for (int64_t bh = begin; bh < end; ++bh) {
+          const int64_t img = bh / H, h = bh % H;
+          const T* qh = q.data_ptr<T>() + img * q.stride(0) + h * q.stride(1);
+          const T* kh = k.data_ptr<T>() + img * k.stride(0) + h * k.stride(1);
+          const T* vh = v.data_ptr<T>() + img * v.stride(0) + h * v.stride(1);
+          for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {  // packed k^T, one [D, kKeyBlock] block at a time
+            const int64_t rows = std::max<int64_t>(0, std::min(kKeyBlock, N - j0));
+            pack_transposed(kh + j0 * sk, sk, rows, D, kKeyBlock, k_packed.data() + j0 * D);
+          }
+          for (int64_t c0 = 0; c0 < Nv; c0 += kValueChunk) {  // packed v, one chunk of keys at a time
+            const int64_t kc = std::min(kValueChunk, Nv - c0);
+            pack_rows(vh + c0 * sv, sv, std::max<int64_t>(0, std::min(kc, N - c0)), kc, D, v_packed.data() + c0 * D);
+          }
+          float* acc = colsum.data_ptr<float>() + bh * N;
+          std::fill(acc, acc + N, 0.f);
+          const float* row_bias = bp ? bp + img * N : nullptr;
+          for (int64_t i0 = 0; i0 < N; i0 += kQueryBlock) {
+            const int64_t m = std::min(kQueryBlock, N - i0);
+            for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {
+              blas::brgemm(m, kKeyBlock, D, sq, kKeyBlock, ldl, false, qh + i0 * sq, k_packed.data() + j0 * D,
+                           logits.data() + j0);
+            }
+            for (int64_t r = 0; r < m; ++r) {
+              T* pr = probs.data() + r * ldp;
+              softmax_row(logits.data() + r * ldl, pr, fscale, row_bias, buf.data(), acc, N);  // pr[N:Nv] stay 0
+            }
+            for (int64_t c0 = 0; c0 < Nv; c0 += kValueChunk) {
+              const int64_t kc = std::min(kValueChunk, Nv - c0);
+              blas::brgemm(m, D, kc, ldp, D, D, c0 > 0, probs.data() + c0, v_packed.data() + c0 * D, o.data());
+            }
+            for (int64_t r = 0; r < m; ++r) {  // -> out[img, i0 + r, h, :]
+              T* dst = out.data_ptr<T>() + ((img * N + i0 + r) * H + h) * D;
+              const float* orow = o.data() + r * D;
+              int64_t d = 0;
+              for (; d + W <= D; d += W) {
+                Vec x0, x1;
+                load2(orow + d, x0, x1);
+                store2(dst + d, x0, x1);
+              }
+              for (; d < D; ++d) dst[d] = static_cast<T>(orow[d]);
+            }
+          }
+        }
+        blas::brgemm_release();
+      });
+    }
   });
   return {out, colsum};
 }
@@ -213,4 +397,7 @@ TORCH_LIBRARY(pagtm_kernels, m) {
   m.impl("softmax_colsum_", c10::DispatchKey::CPU, &softmax_colsum_);
   m.def("attention_colsum(Tensor q, Tensor k, Tensor v, Tensor? bias) -> Tensor[]");
   m.impl("attention_colsum", c10::DispatchKey::CPU, &attention_colsum);
+  m.def("attention_colsum_brgemm(Tensor q, Tensor k, Tensor v, Tensor? bias, float scale) -> Tensor[]");
+  m.impl("attention_colsum_brgemm", c10::DispatchKey::CPU, &attention_colsum_brgemm);
+  m.def("brgemm_packs(ScalarType dtype) -> bool", [](at::ScalarType dtype) { return brgemm_packs(dtype); });
 }
