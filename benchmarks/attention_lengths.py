@@ -7,9 +7,10 @@ For each token count N (the 322x322 ViT-S schedule at r = 0.5 visits 530, 508, 4
 each, the nearest multiple of 16), one attention of a [batch, heads, N, head_dim] q/k/v in bf16
 and float32: SDPA on the keys as they are, SDPA with the keys padded to a multiple of 16 and
 masked (what merging blocks run), each without and with a key bias (ToMe's proportional
-attention), and PAGTM's explicit attention with importance (fused kernel where built). q/k/v are
-strided views of one qkv tensor, as in a ViT. Median ms over interleaved repeats, and ns per N^2
-so counts compare; CPU only.
+attention), and PAGTM's explicit attention with importance as it runs (the brgemm kernel in bf16
+where the CPU packs bf16, the fused per-head kernel in float32) and, in bf16, batched (bmm, fused
+softmax, bmm: what ran before 0.8.0). q/k/v are strided views of one qkv tensor, as in a ViT.
+Median ms over interleaved repeats, and ns per N^2 so counts compare; CPU only.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pagtm.bench.report import environment
 from pagtm.merging import attention as A
 from pagtm.merging import fused, sdpa
 
-COUNTS = [264, 272, 288, 304, 310, 320, 332, 336, 354, 368, 376, 384, 398, 400, 420, 432, 442, 448, 464, 486, 496,
+COUNTS = [100, 128, 130, 160, 192, 200, 232, 256, 264, 272, 288, 304, 310, 320, 332, 336, 354, 368, 376, 384, 398, 400, 420, 432, 442, 448, 464, 486, 496,
           508, 512, 530, 544]
 
 
@@ -49,7 +50,12 @@ def variants(q, k, v, bias):
     out = {"sdpa": unpadded(None), "sdpa, bias": unpadded(bias)}
     if q.dtype in sdpa.REDUCED:
         out.update({"padded": padded(None), "padded, bias": padded(bias)})
-    out["explicit + importance"] = lambda: A._chunked_explicit(q, k, v, scale, None)
+    out["explicit + importance"] = lambda: A._chunked_explicit(q, k, v, scale, None)  # what PAGTM runs
+    if fused.brgemm_applies(q.dtype, q.shape[-1]):  # there the brgemm kernel: the batched path next to it
+        def batched():
+            with fused.brgemm_turned_off():
+                return A._chunked_explicit(q, k, v, scale, None)
+        out["batched + importance"] = batched
     return out
 
 

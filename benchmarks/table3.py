@@ -89,7 +89,8 @@ def main() -> None:
                  f"PAGTM softmax: {fused.describe(amp if args.device == 'cpu' else None)}"
                  + (" (rows 'unfused': without it)" if args.unfused else "")
                  + (" (rows 'batched': bf16 attention without it)" if args.batched else "")
-                 + (f", SDPA keys padded to a multiple of {sdpa.KEY_MULTIPLE} (rows 'unpadded': not)"
+                 + (f", SDPA keys padded to a multiple of {sdpa.KEY_MULTIPLE}"
+                    + (" (rows 'unpadded': not)" if args.unpadded else "")
                     if amp is not None and sdpa.applies(args.device, amp) else ""))
         table = markdown_table(rows)
         if args.runs > 1:

@@ -886,6 +886,13 @@ def kernel_cmd():
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
     click.echo(f"fused softmax kernel: ready for {st['capability']} ({st['build_s']:.1f} s to build or load; "
                f"builds are cached under {root}, later processes only load them)")
+    import torch
+
+    for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
+        if fused.brgemm_applies(dtype):
+            click.echo(f"{name}: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: batched)")
+        elif fused.brgemm_enabled():
+            click.echo(f"{name}: this CPU does not pack {name} for oneDNN's brgemm; PAGTM's attention runs batched")
 
 
 @main.group("cache")

@@ -42,8 +42,11 @@ def test_bf16_importance_is_float32_and_close():
     assert abs(extras.importance.sum(dim=1).double().mean().item() - 1.0) < 1e-2  # a distribution over keys
 
 
-def test_importance_op_for_compile_passes_opcheck():
-    q, k, v = _qkv(B=2, H=2, N=9, D=4, dtype=torch.float32)
+# float32: the per-head kernel; bf16 with head size 4: the batched path; 16: the brgemm kernel
+# where the CPU packs bf16 (all three return the same [B, N, H, D] layout the fake op declares)
+@pytest.mark.parametrize("dtype,head_dim", [(torch.float32, 4), (torch.bfloat16, 4), (torch.bfloat16, 16)])
+def test_importance_op_for_compile_passes_opcheck(dtype, head_dim):
+    q, k, v = _qkv(B=2, H=2, N=9, D=head_dim, dtype=dtype)
     bias = torch.rand(2, 9)  # [B, N]: one bias per key
     for key_bias in (None, bias):
         torch.library.opcheck(torch.ops.pagtm.attention_importance.default, (q, k, v, 0.5, key_bias))

@@ -103,16 +103,20 @@ def _chunked_explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: T
 @torch.library.custom_op("pagtm::attention_importance", mutates_args=())
 def _attention_importance_op(q: Tensor, k: Tensor, v: Tensor, scale: float,
                              key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
-    """:func:`_chunked_explicit` as one op for torch.compile (called by compiled graphs as is)."""
+    """:func:`_chunked_explicit` as one op for torch.compile (called by compiled graphs as is).
+    The output [B, H, N, D] is laid out as [B, N, H, D] whatever path ran: what the per-head
+    kernels write, and what the output projection reads after ``transpose(1, 2)`` without a copy."""
     out, importance = _chunked_explicit(q, k, v, scale, key_bias)
-    return out.contiguous(), importance.contiguous()
+    if not out.transpose(1, 2).is_contiguous():  # the batched path's [B, H, N, D]
+        out = out.transpose(1, 2).contiguous().transpose(1, 2)
+    return out, importance.contiguous()
 
 
 @_attention_importance_op.register_fake
 def _(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
     B, heads, N, _ = q.shape
     importance_dtype = torch.promote_types(q.dtype, torch.float32)
-    return q.new_empty(B, heads, N, v.shape[-1]), q.new_empty(B, N, dtype=importance_dtype)
+    return q.new_empty(B, N, heads, v.shape[-1]).transpose(1, 2), q.new_empty(B, N, dtype=importance_dtype)
 
 
 def attention(
