@@ -256,6 +256,11 @@ def test_kernel_command_builds_or_says_why(monkeypatch):
     if res.exit_code == 0:
         assert f"fused softmax kernel: ready for {fused.capability()}" in res.output
         assert fused.status()["available"]
+        import torch
+
+        bf16 = ("bf16: PAGTM's attention runs in one brgemm kernel" if fused.brgemm_applies(torch.bfloat16)
+                else "bf16: this CPU does not pack bf16 for oneDNN's brgemm")
+        assert bf16 in res.output  # which attention bf16 PAGTM runs here, said
     else:  # no compiler here: the reason and the fix, not a traceback
         assert "could not be built" in res.output and "ninja" in res.output
     monkeypatch.setattr(fused, "_build", lambda verbose: (_ for _ in ()).throw(OSError("c++: not found")))

@@ -177,6 +177,25 @@ at::Tensor softmax_colsum_(at::Tensor logits, const std::optional<at::Tensor>& b
   return colsum;
 }
 
+// What both whole-attention kernels below share: q, k, v: [B, H, N, D] checked alike; the bias
+// as float32 [B, N] (undefined when absent); out [B, N, H, D] and column sums [B, H, N] float32.
+struct WholeAttention {
+  at::Tensor bias, out, colsum;
+  const float* bias_ptr() const { return bias.defined() ? bias.data_ptr<float>() : nullptr; }
+};
+
+WholeAttention whole_attention(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                               const std::optional<at::Tensor>& bias) {
+  TORCH_CHECK(q.dim() == 4 && k.sizes() == q.sizes() && v.sizes() == q.sizes(), "q, k, v must be [B, H, N, D] alike");
+  TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), "q, k, v must share a dtype");
+  const int64_t B = q.size(0), H = q.size(1), N = q.size(2), D = q.size(3);
+  at::Tensor b = float_bias(bias);
+  if (b.defined()) {
+    TORCH_CHECK(b.dim() == 2 && b.size(0) == B && b.size(1) == N, "bias must be [B, N]");
+  }
+  return {b, at::empty({B, N, H, D}, q.options()), at::empty({B, H, N}, q.options().dtype(at::kFloat))};
+}
+
 // The whole explicit attention, one (image, head) per task: its [N, N] logits (1.1 MB in float32)
 // stay in L2 from the q k^T matmul through the softmax to the probabilities @ v, which is written
 // straight into the [B, N, H, D] layout the output projection reads. Faster than the batched
@@ -185,16 +204,11 @@ at::Tensor softmax_colsum_(at::Tensor logits, const std::optional<at::Tensor>& b
 // bias: [B, N] float32 or undefined. Returns {out [B, N, H, D], column sums [B, H, N] float32}.
 std::vector<at::Tensor> attention_colsum(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                                          const std::optional<at::Tensor>& bias) {
-  TORCH_CHECK(q.dim() == 4 && k.sizes() == q.sizes() && v.sizes() == q.sizes(), "q, k, v must be [B, H, N, D] alike");
-  TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), "q, k, v must share a dtype");
-  const int64_t B = q.size(0), H = q.size(1), N = q.size(2), D = q.size(3);
-  const at::Tensor b = float_bias(bias);
-  if (b.defined()) {
-    TORCH_CHECK(b.dim() == 2 && b.size(0) == B && b.size(1) == N, "bias must be [B, N]");
-  }
-  const float* bp = b.defined() ? b.data_ptr<float>() : nullptr;
-  auto out = at::empty({B, N, H, D}, q.options());
-  auto colsum = at::empty({B, H, N}, q.options().dtype(at::kFloat));
+  const WholeAttention w = whole_attention(q, k, v, bias);
+  const int64_t B = q.size(0), H = q.size(1), N = q.size(2);
+  const float* bp = w.bias_ptr();
+  const at::Tensor& out = w.out;
+  const at::Tensor& colsum = w.colsum;
   dispatch_float(q.scalar_type(), "attention_colsum: float32, bfloat16 or float16, got ", [&](auto tag) {
     using T = decltype(tag);
     const at::ThreadLocalState tls;  // inference mode and dispatch state for the matmuls of the worker threads
@@ -308,8 +322,7 @@ bool brgemm_packs(at::ScalarType dtype) {
 // Returns {out [B, N, H, D], column sums [B, H, N] float32}.
 std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                                                 const std::optional<at::Tensor>& bias, double scale) {
-  TORCH_CHECK(q.dim() == 4 && k.sizes() == q.sizes() && v.sizes() == q.sizes(), "q, k, v must be [B, H, N, D] alike");
-  TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), "q, k, v must share a dtype");
+  const WholeAttention w = whole_attention(q, k, v, bias);
   TORCH_CHECK(brgemm_packs(q.scalar_type()), "attention_colsum_brgemm: bf16/fp16 with packed matmuls on this CPU, got ",
               q.scalar_type());
   TORCH_CHECK(q.stride(3) == 1 && k.stride(3) == 1 && v.stride(3) == 1, "q, k, v need a contiguous last dim");
@@ -324,13 +337,9 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
   // row strides of the logits and probabilities blocks: off powers of two (512 keys in float32
   // rows of 2 KB made q k^T ~2x slower: every row's store hit the same cache sets)
   const int64_t ldl = Nk + 16, ldp = Nk + 32;
-  const at::Tensor b = float_bias(bias);
-  if (b.defined()) {
-    TORCH_CHECK(b.dim() == 2 && b.size(0) == B && b.size(1) == N, "bias must be [B, N]");
-  }
-  const float* bp = b.defined() ? b.data_ptr<float>() : nullptr;
-  auto out = at::empty({B, N, H, D}, q.options());
-  auto colsum = at::empty({B, H, N}, q.options().dtype(at::kFloat));
+  const float* bp = w.bias_ptr();
+  const at::Tensor& out = w.out;
+  const at::Tensor& colsum = w.colsum;
   const float fscale = static_cast<float>(scale);
   const int64_t sq = q.stride(2), sk = k.stride(2), sv = v.stride(2);
   dispatch_float(q.scalar_type(), "attention_colsum_brgemm: bfloat16 or float16, got ", [&](auto tag) {
