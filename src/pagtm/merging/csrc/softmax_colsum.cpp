@@ -232,7 +232,7 @@ std::vector<at::Tensor> attention_colsum(const at::Tensor& q, const at::Tensor& 
 }
 
 // Blocks of the reduced-precision kernel below. A block of kQueryBlock queries keeps its float32
-// logits (kQueryBlock x keys: 136 KB at 544 keys) and its probabilities in L2 between the two
+// logits (kQueryBlock x keys: 143 KB at 544 keys) and its probabilities in L2 between the two
 // matmuls. Keys go in blocks of kKeyBlock: the packed operand of oneDNN's batch-reduce matmul
 // takes a leading dimension of 16, 32, 48 or 64 only, so q k^T runs one call per key block, the
 // last one padded with zero keys (computed, never given weight).
@@ -289,16 +289,15 @@ template <typename T>
 bool own_packing_matches(at::ScalarType st) {
   static const bool ok = [st] {
     constexpr int64_t K = 64, N = 32;
-    std::vector<T> a(K * N), b(K * N), mine(K * N), theirs(K * N);
+    std::vector<T> a(K * N), a_t(N * K), mine(K * N), theirs(K * N);
     for (int64_t i = 0; i < K * N; ++i) a[i] = static_cast<T>(static_cast<float>((i * 7919) % 1000) / 1000.f);
-    std::vector<T> at(N * K);  // a^T [N, K] as the strided source of pack_transposed
-    for (int64_t r = 0; r < K; ++r) for (int64_t c = 0; c < N; ++c) at[c * K + r] = a[r * N + c];
-    pack_transposed(at.data(), K, N, K, N, mine.data());
+    for (int64_t r = 0; r < K; ++r)
+      for (int64_t c = 0; c < N; ++c) a_t[c * K + r] = a[r * N + c];  // a^T: pack_transposed's source
     at::native::cpublas::pack(K, N, N, N, st, st, a.data(), theirs.data());
-    bool same = std::memcmp(mine.data(), theirs.data(), K * N * sizeof(T)) == 0;
+    pack_transposed(a_t.data(), K, N, K, N, mine.data());
+    const bool transposed_ok = std::memcmp(mine.data(), theirs.data(), K * N * sizeof(T)) == 0;
     pack_rows(a.data(), N, K, K, N, mine.data());
-    at::native::cpublas::pack(K, N, N, N, st, st, a.data(), b.data());
-    return same && std::memcmp(mine.data(), b.data(), K * N * sizeof(T)) == 0;
+    return transposed_ok && std::memcmp(mine.data(), theirs.data(), K * N * sizeof(T)) == 0;
   }();
   return ok;
 }
