@@ -250,12 +250,12 @@ template <typename T>
 void pack_transposed(const T* src, int64_t ld_src, int64_t rows, int64_t cols, int64_t n, T* dst) {
   // dst = packed src^T: src [rows (<= n), cols] -> [cols / 2][n][2], columns past rows zero
   static_assert(sizeof(T) == 2);
-  const uint32_t* s32 = reinterpret_cast<const uint32_t*>(src);
-  uint32_t* d32 = reinterpret_cast<uint32_t*>(dst);
   const int64_t pairs = cols / 2, ld32 = ld_src / 2;
-  for (int64_t j = 0; j < rows; ++j) {
-    for (int64_t p = 0; p < pairs; ++p) d32[p * n + j] = s32[j * ld32 + p];
+  if (rows > 0) {  // 32-bit words moved as floats (loads and stores only: the bits are kept)
+    at::vec::transpose_mxn<float>(reinterpret_cast<const float*>(src), ld32, reinterpret_cast<float*>(dst), n,
+                                  static_cast<int>(rows), static_cast<int>(pairs));
   }
+  uint32_t* d32 = reinterpret_cast<uint32_t*>(dst);
   for (int64_t p = 0; p < pairs; ++p) std::fill(d32 + p * n + rows, d32 + (p + 1) * n, 0u);
 }
 
@@ -267,7 +267,15 @@ void pack_rows(const T* src, int64_t ld_src, int64_t rows, int64_t padded_rows, 
     if (j + 1 < rows) {
       const T* r0 = src + j * ld_src;
       const T* r1 = r0 + ld_src;
-      for (int64_t d = 0; d < cols; ++d) {
+      int64_t d = 0;
+#if defined(CPU_CAPABILITY_AVX512)
+      for (; d + 16 <= cols; d += 16) {  // 16 pairs: each 32-bit word is r0[d] | r1[d] << 16
+        const __m512i lo = _mm512_cvtepu16_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(r0 + d)));
+        const __m512i hi = _mm512_cvtepu16_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(r1 + d)));
+        _mm512_storeu_si512(out + 2 * d, _mm512_or_si512(lo, _mm512_slli_epi32(hi, 16)));
+      }
+#endif
+      for (; d < cols; ++d) {
         out[2 * d] = r0[d];
         out[2 * d + 1] = r1[d];
       }
