@@ -182,9 +182,9 @@ def softmax_colsum_(logits: Tensor, key_bias: Tensor | None = None) -> Tensor | 
 WHOLE_ATTENTION_DTYPES = (torch.float32,)
 # Dtypes whose whole explicit attention runs in the kernel of oneDNN's batch-reduce matmuls
 # (``attention_colsum_brgemm``, AMX where present) where this CPU packs them: logits kept in float32,
-# no [B, H, N, N] tensor, no copies of q, k, v (``python benchmarks/attention_lengths.py``: 5-15%
-# faster than the batched path in bf16 at counts off a multiple of 16, about equal at the multiples;
-# a PAGTM forward gains more). ``PAGTM_BRGEMM_ATTENTION=0`` sends them to the batched path.
+# no [B, H, N, N] tensor, no copies of q, k, v (``python benchmarks/attention_lengths.py``: faster
+# than the batched path in bf16 at every count, mostly by 10-30%; off multiples of 16 about as fast
+# as SDPA with padded keys). ``PAGTM_BRGEMM_ATTENTION=0`` sends them to the batched path.
 BRGEMM_DTYPES = (torch.bfloat16, torch.float16)
 BRGEMM_ENV = "PAGTM_BRGEMM_ATTENTION"
 
