@@ -86,7 +86,7 @@ def main() -> None:
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
                  f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: {malloc}, "
-                 f"PAGTM softmax: {fused.describe(amp if args.device == 'cpu' else None)}"
+                 f"PAGTM softmax: {fused.describe(amp, args.device)}"
                  + (" (rows 'unfused': without it)" if args.unfused else "")
                  + (" (rows 'batched': bf16 attention without it)" if args.batched else "")
                  + (f", SDPA keys padded to a multiple of {sdpa.KEY_MULTIPLE}"

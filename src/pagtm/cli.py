@@ -544,7 +544,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
              f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' and runtime == 'torch' else ''}, "
              f"{runtime}{' compiled' if compiled else ''} "
              f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}, "
-             f"PAGTM softmax: {fused.describe(torch_dtype if runtime == 'torch' and device == 'cpu' else None)}")
+             f"PAGTM softmax: {fused.describe(torch_dtype if runtime == 'torch' else None, device)}")
     keys = sdpa.describe(device, torch_dtype) if runtime == "torch" else None
     if keys:
         title += f", SDPA keys: {keys}"

@@ -197,6 +197,7 @@ def test_attention_mode_names_the_kernel(brgemm):
     assert fused.attention_mode("cpu", torch.float32) == "fused"
     assert fused.attention_mode("cuda", torch.bfloat16) == "unfused"
     assert "bf16 attention in one brgemm kernel" in fused.describe(torch.bfloat16)
+    assert fused.describe(torch.bfloat16, "cuda") == f"fused kernel ({fused.capability()})"  # not on GPUs
     with fused.brgemm_turned_off():
         assert fused.attention_mode("cpu", torch.bfloat16) == "fused"
         assert fused.describe(torch.bfloat16).endswith("bf16 attention batched (PAGTM_BRGEMM_ATTENTION=0)")

@@ -119,9 +119,9 @@ def mode(device_type: str = "cpu") -> str:
     return "fused" if _op_or_none() is not None else "unfused"
 
 
-def describe(dtype: torch.dtype | None = None) -> str:
+def describe(dtype: torch.dtype | None = None, device: str = "cpu") -> str:
     """A table's note on PAGTM's softmax in this process: fused kernel, or unfused and why; with
-    a bf16/fp16 ``dtype``, also whether its whole attention runs in the brgemm kernel."""
+    a bf16/fp16 ``dtype`` on the CPU, also whether its whole attention runs in the brgemm kernel."""
     if not enabled():
         return f"unfused ({ENV}=0)"
     if not _state["tried"]:
@@ -129,7 +129,7 @@ def describe(dtype: torch.dtype | None = None) -> str:
     if _state["ops"] is None:
         return "unfused (kernel not built)"
     text = f"fused kernel ({capability()})"
-    if dtype in BRGEMM_DTYPES:
+    if dtype in BRGEMM_DTYPES and torch.device(device).type == "cpu":
         name = {torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
         if brgemm_applies(dtype):
             text += f", {name} attention in one brgemm kernel"

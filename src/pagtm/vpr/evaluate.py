@@ -239,6 +239,10 @@ class Evaluator:
             del model.forward_features
             torch._dynamo.reset()
 
+    def _activation_dtype(self) -> torch.dtype:
+        """The dtype the backbone's activations have in this setup: autocast's, else the weights'."""
+        return DTYPES[self.setup.dtype] or weight_dtype(self.setup.dtype)
+
     def _softmax(self, cfg: MergeConfig | None) -> str | None:
         """Which explicit attention this configuration runs ("brgemm" kernel, "fused" softmax or
         "unfused", see ``fused.attention_mode``; None where no block needs PAGTM's mean
@@ -248,16 +252,14 @@ class Evaluator:
         method = merging.registry.method_class(cfg.method)(cfg, self.depth)
         if not any(method.attention_request(layer)["return_importance"] for layer in range(self.depth)):
             return None
-        activations = DTYPES[self.setup.dtype] or weight_dtype(self.setup.dtype)  # autocast's, else the weights'
-        return fused.attention_mode(next(self.model.parameters()).device.type, activations)
+        return fused.attention_mode(next(self.model.parameters()).device.type, self._activation_dtype())
 
     def _keys_padded(self, cfg: MergeConfig | None) -> str | None:
         """Whether merging blocks pad SDPA's keys ("padded"/"unpadded", see ``merging.sdpa``; None
         for the unreduced model and where it never applies, e.g. float32): part of the cache key."""
         if cfg is None:
             return None
-        activations = DTYPES[self.setup.dtype] or weight_dtype(self.setup.dtype)  # autocast's, else the weights'
-        return sdpa.mode(next(self.model.parameters()).device, activations)
+        return sdpa.mode(next(self.model.parameters()).device, self._activation_dtype())
 
     def _baseline_top1(self, base: dict[str, np.ndarray], n_db: int) -> dict[str, np.ndarray]:
         """Top-1 database match of every query for the unreduced model, searched once per evaluator."""

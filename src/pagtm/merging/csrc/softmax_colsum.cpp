@@ -337,10 +337,10 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
   TORCH_CHECK(D % 16 == 0 && D <= 64, "attention_colsum_brgemm: head size 16, 32, 48 or 64, got ", D);
   TORCH_CHECK(k.stride(2) % 2 == 0 && reinterpret_cast<uintptr_t>(k.data_ptr()) % 4 == 0,
               "attention_colsum_brgemm: k's rows must start on 32-bit boundaries");
-  const int64_t Nk = (N + kKeyBlock - 1) / kKeyBlock * kKeyBlock;  // q k^T columns (whole key blocks)
-  // p v's reduction over the same padded keys: AMX takes 32 bf16 per step, and a count off that
-  // multiple (e.g. 508 or 398 keys) measured ~1.3x slower than padding with zero rows
-  const int64_t Nv = Nk;
+  // q k^T's columns in whole key blocks; p v reduces over the same padded keys: AMX takes 32 bf16
+  // per step, and a count off that multiple (e.g. 508 or 398 keys) measured ~1.3x slower than
+  // padding with zero rows. Every key block and value chunk starts below N (both multiples of 32).
+  const int64_t Nk = (N + kKeyBlock - 1) / kKeyBlock * kKeyBlock;
   // row strides of the logits and probabilities blocks: off powers of two (512 keys in float32
   // rows of 2 KB made q k^T ~2x slower: every row's store hit the same cache sets)
   const int64_t ldl = Nk + 16, ldp = Nk + 32;
@@ -355,7 +355,7 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
       namespace blas = at::native::cpublas;
       at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
         // value-initialised (zeros): the padded keys' probabilities are never written, so they stay 0
-        std::vector<T> k_packed(D * Nk), v_packed(Nv * D), probs(kQueryBlock * ldp);
+        std::vector<T> k_packed(D * Nk), v_packed(Nk * D), probs(kQueryBlock * ldp);
         std::vector<float> logits(kQueryBlock * ldl), o(kQueryBlock * D), buf(row_buffer(N));
         for (int64_t bh = begin; bh < end; ++bh) {
           const int64_t img = bh / H, h = bh % H;
@@ -363,12 +363,11 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
           const T* kh = k.data_ptr<T>() + img * k.stride(0) + h * k.stride(1);
           const T* vh = v.data_ptr<T>() + img * v.stride(0) + h * v.stride(1);
           for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {  // packed k^T, one [D, kKeyBlock] block at a time
-            const int64_t rows = std::max<int64_t>(0, std::min(kKeyBlock, N - j0));
-            pack_transposed(kh + j0 * sk, sk, rows, D, kKeyBlock, k_packed.data() + j0 * D);
+            pack_transposed(kh + j0 * sk, sk, std::min(kKeyBlock, N - j0), D, kKeyBlock, k_packed.data() + j0 * D);
           }
-          for (int64_t c0 = 0; c0 < Nv; c0 += kValueChunk) {  // packed v, one chunk of keys at a time
-            const int64_t kc = std::min(kValueChunk, Nv - c0);
-            pack_rows(vh + c0 * sv, sv, std::max<int64_t>(0, std::min(kc, N - c0)), kc, D, v_packed.data() + c0 * D);
+          for (int64_t c0 = 0; c0 < Nk; c0 += kValueChunk) {  // packed v, one chunk of keys at a time
+            const int64_t kc = std::min(kValueChunk, Nk - c0);
+            pack_rows(vh + c0 * sv, sv, std::min(kc, N - c0), kc, D, v_packed.data() + c0 * D);
           }
           float* acc = colsum.data_ptr<float>() + bh * N;
           std::fill(acc, acc + N, 0.f);
@@ -381,10 +380,10 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
             }
             for (int64_t r = 0; r < m; ++r) {
               T* pr = probs.data() + r * ldp;
-              softmax_row(logits.data() + r * ldl, pr, fscale, row_bias, buf.data(), acc, N);  // pr[N:Nv] stay 0
+              softmax_row(logits.data() + r * ldl, pr, fscale, row_bias, buf.data(), acc, N);  // pr[N:Nk] stay 0
             }
-            for (int64_t c0 = 0; c0 < Nv; c0 += kValueChunk) {
-              const int64_t kc = std::min(kValueChunk, Nv - c0);
+            for (int64_t c0 = 0; c0 < Nk; c0 += kValueChunk) {
+              const int64_t kc = std::min(kValueChunk, Nk - c0);
               blas::brgemm(m, D, kc, ldp, D, D, c0 > 0, probs.data() + c0, v_packed.data() + c0 * D, o.data());
             }
             for (int64_t r = 0; r < m; ++r) {  // -> out[img, i0 + r, h, :]
