@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from pagtm.bench.report import environment
+from pagtm.bench.report import environment, machine_label
 from pagtm.merging import attention as A
 from pagtm.merging import fused, sdpa
 
@@ -94,7 +94,7 @@ def main():
                     fn()
                     times[key].append(time.perf_counter() - start)
         labels = list(dict.fromkeys(label for _, label in calls))
-        lines = [f"### {name}, batch {B}, {H} heads x {D}, {results['env']['threads']} threads "
+        lines = [f"### {name}, batch {B}, {H} heads x {D}, {machine_label(results['env'])}, {results['env']['threads']} threads "
                  f"(median of {args.repeats} interleaved repeats; ms, and ns per N^2 in brackets)", "",
                  "| N | N mod 16 | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
         for n in counts:

@@ -3,7 +3,8 @@
     python benchmarks/deploy.py --model dinov2_vits14 --batch-size 8 --repeats 8 --out runs/deploy
 
 Rows: eager fp32 (the reference), bf16 autocast, bf16 weights (model.to(bfloat16)),
-torch.compile (--compile), ONNX Runtime fp32 and OpenVINO fp32/bf16, each unreduced and with
+torch.compile (--compile: of bf16 autocast and bf16 weights; ``compile-fp32`` in --runtimes: of
+float32, for CPUs without native bf16), ONNX Runtime fp32 and OpenVINO fp32/bf16, each unreduced and with
 every method at --r. Speed-ups are paired per repeat against eager fp32 unreduced and against
 the same runtime unreduced. First-call latency (cold) is reported next to the warm median;
 "Build s" is the compile (torch.compile) before that first call.
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import sys
 import statistics
 import tempfile
 import warnings
@@ -22,10 +24,15 @@ from pathlib import Path
 import torch
 
 import pagtm
-from pagtm.bench.report import environment
+from pagtm.bench.machine import emulation_warning
+from pagtm.bench.report import environment, machine_label
 from pagtm.bench.runtimes import export_onnx, exported_runner, torch_runner
 from pagtm.bench.allocator import choose_allocator
 from pagtm.bench.throughput import keep_kernels_cached, time_callables
+
+
+TORCH_RUNTIMES = ("eager", "bf16", "bf16-weights", "compile-fp32", "compile-bf16", "compile-bf16-weights")
+EXPORTED_RUNTIMES = ("onnxruntime", "openvino", "openvino-bf16")
 
 
 def main() -> None:
@@ -52,6 +59,11 @@ def main() -> None:
     x = torch.randn(args.batch_size, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
     methods = ["none"] + [m for m in args.methods.split(",") if m]
     runtimes = [r for r in args.runtimes.split(",") if r] + (["compile-bf16", "compile-bf16-weights"] if args.compile else [])
+    unknown = [r for r in runtimes if r not in TORCH_RUNTIMES + EXPORTED_RUNTIMES]
+    if unknown:
+        raise SystemExit(f"--runtimes: unknown {', '.join(unknown)}; choose from {', '.join(TORCH_RUNTIMES + EXPORTED_RUNTIMES)}")
+    if any("bf16" in r for r in runtimes) and (warning := emulation_warning("cpu", torch.bfloat16)):
+        print(f"warning: {warning}", file=sys.stderr)
     tmp = Path(tempfile.mkdtemp(prefix="pagtm-deploy-"))
     runners = {}
     for rt in runtimes:
@@ -60,13 +72,13 @@ def main() -> None:
             if m != "none":
                 pagtm.apply(model, m, r=args.r)
             label = f"{rt}/{m}"
-            if rt in ("eager", "bf16", "bf16-weights", "compile-bf16", "compile-bf16-weights"):
+            if rt in TORCH_RUNTIMES:
                 inp = x
                 if rt in ("bf16-weights", "compile-bf16-weights"):
                     model, inp = model.to(torch.bfloat16), x.to(torch.bfloat16)
                 amp = torch.bfloat16 if rt in ("bf16", "compile-bf16") else None
                 runners[label] = torch_runner(model, inp, amp, compiled=rt.startswith("compile"),
-                                              freezing=rt == "compile-bf16-weights")
+                                              freezing=rt in ("compile-bf16-weights", "compile-fp32"))
             else:
                 path = tmp / f"{m}.onnx"  # one export per method, shared by the exported runtimes
                 if not path.exists():
@@ -93,7 +105,7 @@ def main() -> None:
         })
     env = environment()
     head = (f"{args.model}, {args.size}x{args.size}, batch {args.batch_size}, r = {args.r:g}, {args.repeats} repeats, "
-            f"torch {env['torch']}, {env['threads']} threads, malloc: {malloc}")
+            f"torch {env['torch']}, {machine_label(env)}, {env['threads']} threads, malloc: {malloc}")
     lines = [head, "", "| Runtime | Method | Latency ms (median) | First call ms | Imgs/s | vs eager fp32 unreduced "
              "| vs same runtime unreduced | Build s | Page faults / forward |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

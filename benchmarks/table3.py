@@ -14,7 +14,7 @@ import torch
 
 import pagtm
 from pagtm.bench import Config, bench, markdown_table
-from pagtm.bench.report import environment
+from pagtm.bench.report import environment, machine_label
 from pagtm.bench.allocator import choose_allocator
 from pagtm.bench.throughput import keep_kernels_cached
 from pagtm.merging import fused, sdpa
@@ -39,8 +39,9 @@ def main() -> None:
                     help="also time these methods (comma-separated) with SDPA on unpadded keys in bf16/fp16 "
                          "(pagtm.merging.sdpa), in the same run")
     ap.add_argument("--batched", action="store_true",
-                    help="also time PAGTM with its bf16/fp16 attention batched (bmm, fused softmax, bmm) instead "
-                         "of the brgemm kernel (pagtm.merging.fused), in the same run")
+                    help="also time PAGTM without the brgemm attention kernel (PAGTM_BRGEMM_ATTENTION=0: "
+                         "bf16/fp16 batched, bmm, fused softmax, bmm; float32 ATen matmuls per (image, head)), "
+                         "in the same run")
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
@@ -85,10 +86,10 @@ def main() -> None:
                 row["vs_tome_paired_runs"] = [run[i].get("vs_tome_paired") for run in every]
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
-                 f"({env['cuda'] or env['processor']}, {env['threads']} threads), malloc: {malloc}, "
-                 f"PAGTM softmax: {fused.describe(amp, args.device)}"
+                 f"({machine_label(env)}, {env['threads']} threads), malloc: {malloc}, "
+                 f"PAGTM softmax: {fused.describe(amp or torch.float32, args.device)}"
                  + (" (rows 'unfused': without it)" if args.unfused else "")
-                 + (" (rows 'batched': bf16 attention without it)" if args.batched else "")
+                 + (f" (rows 'batched': {fused.BRGEMM_ENV}=0)" if args.batched else "")
                  + (f", SDPA keys padded to a multiple of {sdpa.KEY_MULTIPLE}"
                     + (" (rows 'unpadded': not)" if args.unpadded else "")
                     if amp is not None and sdpa.applies(args.device, amp) else ""))

@@ -284,6 +284,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     from .vpr.encode import weight_dtype
 
     model = model.to(weight_dtype(dtype))
+    _warn_emulated("cpu", dtype)
     setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
                   cache_dir=None if no_cache else cache_dir(), dtype=dtype, compile=compiled)
@@ -292,6 +293,18 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
                + (", and the reverse direction (pooled)" if both_directions else ""), err=True)
     ev = Evaluator(model, dataset, setup)
     return [ev, Evaluator(model, dataset.reversed(), setup)] if both_directions else [ev]
+
+
+def _warn_emulated(device, dtype: str) -> None:
+    """Say so when the asked precision is emulated on this CPU (slower than fp32, not faster)."""
+    import torch
+
+    from .bench.machine import emulation_warning
+
+    torch_dtype = {"bf16": torch.bfloat16, "bf16-weights": torch.bfloat16, "fp16": torch.float16}.get(dtype)
+    warning = emulation_warning(device, torch_dtype)
+    if warning:
+        click.echo(f"warning: {warning}", err=True)
 
 
 def _run_all(evs, fn):
@@ -480,7 +493,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
 
     from . import models
     from .bench import Config, bench, markdown_table
-    from .bench.report import environment
+    from .bench.report import environment, machine_label
 
     _check_model(model_name)
     try:
@@ -511,6 +524,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
         _need(runtime, "onnx" if runtime == "onnxruntime" else "openvino")
     _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
+    _warn_emulated(dev, dtype)
     if threads:
         torch.set_num_threads(threads)
     model = models.load(model_name) if model_name == "dinov2_vits14" else models.create_model(model_name)
@@ -543,7 +557,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device}, "
              f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' and runtime == 'torch' else ''}, "
              f"{runtime}{' compiled' if compiled else ''} "
-             f"({env['cuda'] or env['processor']}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}, "
+             f"({machine_label(env)}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}, "
              f"PAGTM softmax: {fused.describe(torch_dtype if runtime == 'torch' else None, device)}")
     keys = sdpa.describe(device, torch_dtype) if runtime == "torch" else None
     if keys:
@@ -784,6 +798,7 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
     if not Path(db_dir).is_dir():
         raise click.BadParameter(f"{db_dir} is not a folder of images", param_hint="DB_DIR")
     _check_writable(Path(out), "index folder --out")
+    _warn_emulated("cpu", dtype)
     settings = _index_settings(model_name, weights, image_size, method, r, opts, agg, dtype, batch_size, size_weighted)
     knobs = vi.IndexKnobs(kind=kind, nlist=nlist, pq_m=pq_m, pq_bits=pq_bits, hnsw_m=hnsw_m)
     store = vi.IndexStore.create_or_resume(out, settings)
@@ -873,8 +888,16 @@ def kernel_cmd():
     image, instead of at the first PAGTM forward) and say how it stands."""
     from torch.utils.cpp_extension import get_default_build_root
 
+    import torch
+
+    from .bench.machine import cpu_info, emulation_warning
     from .merging import fused
 
+    click.echo(f"CPU: {cpu_info().summary()}")
+    for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
+        warning = emulation_warning("cpu", dtype)
+        if warning:
+            click.echo(f"{name}: {warning}")
     if not fused.enabled():
         click.echo(f"{fused.ENV}=0: PAGTM runs its softmax unfused; nothing to build")
         return
@@ -886,8 +909,6 @@ def kernel_cmd():
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
     click.echo(f"fused softmax kernel: ready for {st['capability']} ({st['build_s']:.1f} s to build or load; "
                f"builds are cached under {root}, later processes only load them)")
-    import torch
-
     for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
         if fused.brgemm_applies(dtype):
             click.echo(f"{name}: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: batched)")

@@ -135,22 +135,29 @@ def test_whole_attention_matches_float64(kernel, dtype, tol, n, with_bias):
     # bf16: the logits themselves are rounded to bf16 by the first matmul (as on the batched path)
     assert ((sums.double() - want).abs() / want).max().item() < (1e-2 if dtype != torch.float32 else 2e-5)
     got = fused.attention_colsum(q, k, v, 64**-0.5, bias)
+    if fused.brgemm_applies(dtype):  # the brgemm kernel (tested below); this one with it turned off
+        assert got is not None and got[0].transpose(1, 2).is_contiguous()
+        with fused.brgemm_turned_off():
+            got = fused.attention_colsum(q, k, v, 64**-0.5, bias)
     if dtype in fused.WHOLE_ATTENTION_DTYPES:
         torch.testing.assert_close(got[0], out.transpose(1, 2))
         assert got[0].transpose(1, 2).is_contiguous()  # the layout the output projection reads
-    elif fused.brgemm_applies(dtype):
-        assert got is not None and got[0].transpose(1, 2).is_contiguous()
-        with fused.brgemm_turned_off():
-            assert fused.attention_colsum(q, k, v, 64**-0.5, bias) is None  # the batched path
     else:
-        assert got is None
+        assert got is None  # bf16 without the brgemm kernel: the batched path
+
+
+def _need_brgemm(dtype):
+    if dtype == torch.float32 and not fused.brgemm_applies(dtype):
+        pytest.skip("oneDNN's float32 brgemm does not run on this CPU: PAGTM's float32 attention runs "
+                    "ATen matmuls per (image, head) there, as tested above")
+    if not fused.brgemm_applies(dtype):
+        pytest.skip("this CPU does not pack bf16 for oneDNN's brgemm (no AMX/AVX512-BF16): PAGTM's bf16 "
+                    "attention runs batched there, as tested above")
 
 
 @pytest.fixture(scope="module")
 def brgemm(kernel):
-    if not fused.brgemm_applies(torch.bfloat16):
-        pytest.skip("this CPU does not pack bf16 for oneDNN's brgemm (no AMX/AVX512-BF16): PAGTM's bf16 "
-                    "attention runs batched there, as tested above")
+    _need_brgemm(torch.bfloat16)
     return kernel
 
 
@@ -162,22 +169,46 @@ def _strided_qkv(b, n, heads, d, seed, dtype=torch.bfloat16):
 
 # token counts around every block edge of the kernel: one key block of 32 (31, 32, 33), one query
 # block of 64 (63, 65), a value chunk of 512 (511, 513), and counts a ViT-S/14 at 322 px walks;
-# DINOv2's head size 64 at all of them, the other packed widths at a block tail and at 530
-@pytest.mark.parametrize("n,d", [(n, 64) for n in (1, 2, 31, 32, 33, 63, 65, 264, 508, 511, 513, 530, 1100)]
-                         + [(n, d) for d in (48, 16) for n in (33, 530)])
+# DINOv2's head size 64 at all of them, the other packed widths at a block tail and at 530; in
+# float32 (nothing packed) also head sizes no 16-bit packing takes
+@pytest.mark.parametrize("dtype,n,d", [(dt, n, 64) for dt in (torch.bfloat16, torch.float32)
+                                       for n in (1, 2, 31, 32, 33, 63, 65, 264, 508, 511, 513, 530, 1100)]
+                         + [(dt, n, d) for dt in (torch.bfloat16, torch.float32) for d in (48, 16) for n in (33, 530)]
+                         + [(torch.float32, n, d) for d in (80, 40) for n in (33, 530)])
 @pytest.mark.parametrize("with_bias", [False, True])
-def test_brgemm_attention_matches_float64(brgemm, n, d, with_bias):
-    q, k, v = _strided_qkv(2, n, 3, d, seed=n + d)
+def test_brgemm_attention_matches_float64(kernel, dtype, n, d, with_bias):
+    _need_brgemm(dtype)
+    q, k, v = _strided_qkv(2, n, 3, d, seed=n + d, dtype=dtype)
     g = torch.Generator().manual_seed(7)
     bias = torch.rand(2, n, generator=g, dtype=torch.float64).log() if with_bias else None
     scale = d**-0.5
     probs = (q.double() @ k.double().transpose(-2, -1) * scale + (0 if bias is None else bias[:, None, None, :])).softmax(-1)
     out, sums = torch.ops.pagtm_kernels.attention_colsum_brgemm(q, k, v, bias, scale)
-    assert out.shape == (2, n, 3, d) and out.dtype == torch.bfloat16 and sums.dtype == torch.float32
-    assert (out.transpose(1, 2).double() - probs @ v.double()).abs().max().item() < 2e-2  # bf16 probabilities, output
+    assert out.shape == (2, n, 3, d) and out.dtype == dtype and sums.dtype == torch.float32
+    # bf16: the probabilities and the output are rounded to bf16
+    tol = 2e-5 if dtype == torch.float32 else 2e-2
+    assert (out.transpose(1, 2).double() - probs @ v.double()).abs().max().item() < tol
     want = probs.sum(dim=2)
-    # float32 logits (the batched path rounds them to bf16 and is only within 1e-2 here)
-    assert ((sums.double() - want).abs() / want).max().item() < 1e-3
+    # float32 logits in both (the bf16 batched path rounds them to bf16 and is only within 1e-2 here)
+    assert ((sums.double() - want).abs() / want).max().item() < (2e-5 if dtype == torch.float32 else 1e-3)
+
+
+def test_float32_brgemm_attention_is_what_float32_pagtm_runs(kernel):
+    _need_brgemm(torch.float32)
+    q, k, v = _strided_qkv(3, 200, 6, 64, seed=5, dtype=torch.float32)
+    bias = torch.rand(3, 200, generator=torch.Generator().manual_seed(6)).log()
+    out_w, ex_w = A.attention(q, k, v, bias, return_importance=True)
+    with fused.brgemm_turned_off():  # ATen matmuls per (image, head)
+        out_p, ex_p = A.attention(q, k, v, bias, return_importance=True)
+    assert out_w.shape == out_p.shape == (3, 200, 6 * 64)
+    torch.testing.assert_close(out_w, out_p, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ex_w.importance, ex_p.importance, rtol=1e-5, atol=1e-7)
+    assert fused.attention_mode("cpu", torch.float32) == "brgemm"
+    assert "fp32 attention in one brgemm kernel" in fused.describe(torch.float32)
+    with fused.brgemm_turned_off():
+        assert fused.attention_mode("cpu", torch.float32) == "fused"
+        assert fused.describe(torch.float32).endswith("fp32 attention per (image, head) (PAGTM_BRGEMM_ATTENTION=0)")
+    assert fused.brgemm_applies(torch.float32, head_dim=80)  # float32 is not packed: any head size
 
 
 def test_brgemm_attention_is_what_bf16_pagtm_runs_and_close_to_batched(brgemm):
@@ -194,7 +225,6 @@ def test_brgemm_attention_is_what_bf16_pagtm_runs_and_close_to_batched(brgemm):
 
 def test_attention_mode_names_the_kernel(brgemm):
     assert fused.attention_mode("cpu", torch.bfloat16) == "brgemm"
-    assert fused.attention_mode("cpu", torch.float32) == "fused"
     assert fused.attention_mode("cuda", torch.bfloat16) == "unfused"
     assert "bf16 attention in one brgemm kernel" in fused.describe(torch.bfloat16)
     assert fused.describe(torch.bfloat16, "cuda") == f"fused kernel ({fused.capability()})"  # not on GPUs

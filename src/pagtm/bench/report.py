@@ -10,6 +10,7 @@ import torch
 from .. import merging
 from ..merging.hosts import find_host
 from .flops import count_flops, salad_head_gmacs
+from .machine import cpu_info
 from .throughput import Config, peak_memory, time_configs
 
 
@@ -140,6 +141,14 @@ def markdown_table(rows: list[dict]) -> str:
 def environment() -> dict:
     from .. import __version__
 
+    cpu = cpu_info()
     return {"pagtm": __version__, "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.machine(),
             "processor": platform.processor() or platform.platform(),
+            "cpu": cpu.summary(), "cpu_flags": {"isa": cpu.isa, "amx_bf16": cpu.amx_bf16, "amx_fp16": cpu.amx_fp16,
+                                                "avx512_bf16": cpu.avx512_bf16},
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+
+
+def machine_label(env: dict) -> str:
+    """Where a table ran, for its title: the GPU, or the CPU with what it runs natively."""
+    return env.get("cuda") or env.get("cpu") or env["processor"]

@@ -36,7 +36,7 @@ class Config:
     options: dict = field(default_factory=dict)
     fused: bool = True  # False: PAGTM's explicit attention without the fused kernels (to compare)
     padded_keys: bool = True  # False: SDPA on unpadded keys in bf16/fp16 (merging.sdpa; to compare)
-    brgemm: bool = True  # False: PAGTM's bf16/fp16 attention batched, not the brgemm kernel (to compare)
+    brgemm: bool = True  # False: PAGTM's attention without the brgemm kernel (PAGTM_BRGEMM_ATTENTION=0, to compare)
 
     @property
     def label(self) -> str:

@@ -15,13 +15,14 @@ with ``torch.utils.cpp_extension.load`` (a C++ compiler and ninja; cached under
 explicit path runs unfused, with one warning that says why (Linux; on other platforms it is not
 built and PAGTM runs unfused). ``PAGTM_FUSED_SOFTMAX=0`` turns it off (e.g. to compare).
 
-Two kernels take the whole explicit attention instead, one (image, head) at a time: in float32,
-ATen matmuls around the same softmax (``attention_colsum``); in bf16/fp16, where the CPU packs
-that dtype for oneDNN's batch-reduce matmul (brgemm, AMX on this machine), ``attention_colsum_brgemm``:
-float32 logits per block of 64 queries, softmax and column sums, probabilities @ V, as PyTorch's
-own CPU flash attention does minus its online rescaling (a whole row of logits fits in cache),
-so no [B, H, N, N] tensor is written and the logits are not rounded to bf16.
-``PAGTM_BRGEMM_ATTENTION=0`` sends bf16/fp16 back to the batched path (e.g. to compare).
+Where oneDNN's batch-reduce matmul (brgemm) runs, ``attention_colsum_brgemm`` takes the whole
+explicit attention instead, one (image, head) at a time: float32 logits per block of 64 queries,
+softmax and column sums, probabilities @ V, as PyTorch's own CPU flash attention does minus its
+online rescaling (a whole row of logits fits in cache), so no [B, H, N, N] tensor is written and
+in bf16 the logits are not rounded. It runs in float32 wherever oneDNN's float32 brgemm does
+(AVX512 and AVX2 CPUs), and in bf16/fp16 where the CPU packs that dtype for it (AMX,
+AVX512-BF16). ``PAGTM_BRGEMM_ATTENTION=0`` sends float32 to ``attention_colsum`` (ATen matmuls
+around the same softmax per (image, head), before 0.9.0) and bf16/fp16 to the batched path.
 """
 
 from __future__ import annotations
@@ -121,7 +122,8 @@ def mode(device_type: str = "cpu") -> str:
 
 def describe(dtype: torch.dtype | None = None, device: str = "cpu") -> str:
     """A table's note on PAGTM's softmax in this process: fused kernel, or unfused and why; with
-    a bf16/fp16 ``dtype`` on the CPU, also whether its whole attention runs in the brgemm kernel."""
+    a ``dtype`` on the CPU (float32, bf16, fp16), also whether its whole attention runs in the
+    brgemm kernel."""
     if not enabled():
         return f"unfused ({ENV}=0)"
     if not _state["tried"]:
@@ -130,13 +132,16 @@ def describe(dtype: torch.dtype | None = None, device: str = "cpu") -> str:
         return "unfused (kernel not built)"
     text = f"fused kernel ({capability()})"
     if dtype in BRGEMM_DTYPES and torch.device(device).type == "cpu":
-        name = {torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
+        name = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
+        # without the brgemm kernel float32 runs ATen matmuls per (image, head), 16-bit ones batched
+        other = "per (image, head)" if dtype in WHOLE_ATTENTION_DTYPES else "batched"
         if brgemm_applies(dtype):
             text += f", {name} attention in one brgemm kernel"
         elif not brgemm_enabled():
-            text += f", {name} attention batched ({BRGEMM_ENV}=0)"
+            text += f", {name} attention {other} ({BRGEMM_ENV}=0)"
         else:
-            text += f", {name} attention batched (this CPU does not pack {name} for brgemm)"
+            why = "run oneDNN's float32 brgemm" if dtype == torch.float32 else f"pack {name} for brgemm"
+            text += f", {name} attention {other} (this CPU does not {why})"
     return text
 
 
@@ -177,15 +182,17 @@ def softmax_colsum_(logits: Tensor, key_bias: Tensor | None = None) -> Tensor | 
 
 
 # Dtypes whose whole explicit attention runs in the per-(image, head) kernel of ATen matmuls
-# (``attention_colsum``): measured faster than the batched path (bmm, this softmax, bmm) in float32
-# on this CPU, slower in bf16 (there the many small oneDNN matmuls cost more than the batched ones).
+# (``attention_colsum``) where the brgemm kernel does not: measured faster than the batched path
+# (bmm, this softmax, bmm) in float32 on an AMX CPU, slower in bf16 (there the many small oneDNN
+# matmuls cost more than the batched ones).
 WHOLE_ATTENTION_DTYPES = (torch.float32,)
 # Dtypes whose whole explicit attention runs in the kernel of oneDNN's batch-reduce matmuls
-# (``attention_colsum_brgemm``, AMX where present) where this CPU packs them: logits kept in float32,
-# no [B, H, N, N] tensor, no copies of q, k, v (``python benchmarks/attention_lengths.py``: faster
-# than the batched path in bf16 at every count, mostly by 10-30%; off multiples of 16 about as fast
-# as SDPA with padded keys). ``PAGTM_BRGEMM_ATTENTION=0`` sends them to the batched path.
-BRGEMM_DTYPES = (torch.bfloat16, torch.float16)
+# (``attention_colsum_brgemm``, AMX where present) where this CPU runs them: logits kept in float32,
+# no [B, H, N, N] tensor, no copies of q, k, v (``python benchmarks/attention_lengths.py``: in bf16
+# faster than the batched path at every count, mostly by 10-30%, and off multiples of 16 about as
+# fast as SDPA with padded keys, on an AMX CPU; in float32 6-20% faster than ``attention_colsum``
+# and than SDPA on an AVX512 CPU without AMX). ``PAGTM_BRGEMM_ATTENTION=0`` turns it off.
+BRGEMM_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 BRGEMM_ENV = "PAGTM_BRGEMM_ATTENTION"
 
 
@@ -201,9 +208,11 @@ def brgemm_turned_off():
 
 def brgemm_applies(dtype: torch.dtype, head_dim: int = 64) -> bool:
     """Whether PAGTM's explicit attention in ``dtype`` (CPU) runs ``attention_colsum_brgemm``: the
-    kernels on and built, bf16/fp16, this CPU packs that dtype for oneDNN's brgemm, and a head size
-    of 16, 32, 48 or 64 (every DINOv2's is 64)."""
-    if dtype not in BRGEMM_DTYPES or head_dim % 16 or head_dim > 64 or not brgemm_enabled():
+    kernels on and built, and this CPU runs oneDNN's brgemm for ``dtype``: float32 at any head size,
+    bf16/fp16 packed, at a head size of 16, 32, 48 or 64 (every DINOv2's is 64)."""
+    if dtype not in BRGEMM_DTYPES or not brgemm_enabled():
+        return False
+    if dtype != torch.float32 and (head_dim % 16 or head_dim > 64):
         return False
     ops = _op_or_none()
     return ops is not None and bool(ops.brgemm_packs(dtype))
@@ -232,10 +241,12 @@ def attention_colsum(q: Tensor, k: Tensor, v: Tensor, scale: float,
     """
     if q.dim() != 4 or any(t.stride(-1) != 1 for t in (q, k, v)) or not applies(q):
         return None
-    if q.dtype in WHOLE_ATTENTION_DTYPES:
-        out, sums = _state["ops"].attention_colsum(q * scale, k, v, key_bias)  # the bias made float32 there
-    elif brgemm_applies(q.dtype, q.shape[-1]) and k.stride(2) % 2 == 0 and k.data_ptr() % 4 == 0:
+    # 16-bit operands are packed as 32-bit pairs: k's rows must start on 32-bit boundaries
+    aligned = q.dtype == torch.float32 or (k.stride(2) % 2 == 0 and k.data_ptr() % 4 == 0)
+    if brgemm_applies(q.dtype, q.shape[-1]) and aligned:
         out, sums = _state["ops"].attention_colsum_brgemm(q, k, v, key_bias, scale)
+    elif q.dtype in WHOLE_ATTENTION_DTYPES:
+        out, sums = _state["ops"].attention_colsum(q * scale, k, v, key_bias)  # the bias made float32 there
     else:
         return None
     return out.transpose(1, 2), sums

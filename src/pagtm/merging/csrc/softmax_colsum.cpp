@@ -310,16 +310,97 @@ bool own_packing_matches(at::ScalarType st) {
   return ok;
 }
 
-// Whether attention_colsum_brgemm runs for ``dtype`` on this CPU: bf16/fp16 that oneDNN packs for
-// its brgemm (AMX, AVX512-BF16/FP16), in the layout the kernel writes itself.
+
+// Whether oneDNN's float32 brgemm runs on this CPU and computes a small product exactly (checked
+// once per process; PyTorch raises where its oneDNN build or the CPU lacks the kernel).
+bool brgemm_fp32_works() {
+  static const bool ok = [] {
+    constexpr int64_t M = 3, N = 32, K = 8;
+    std::vector<float> a(M * K), b(K * N), c(M * N), want(M * N, 0.f);
+    for (int64_t i = 0; i < M * K; ++i) a[i] = static_cast<float>(i % 5) - 2.f;
+    for (int64_t i = 0; i < K * N; ++i) b[i] = static_cast<float>(i % 7) - 3.f;
+    for (int64_t i = 0; i < M; ++i)
+      for (int64_t kk = 0; kk < K; ++kk)
+        for (int64_t j = 0; j < N; ++j) want[i * N + j] += a[i * K + kk] * b[kk * N + j];
+    try {
+      at::native::cpublas::brgemm(M, N, K, K, N, N, false, a.data(), b.data(), c.data(), false);
+      at::native::cpublas::brgemm_release(false);
+    } catch (const std::exception&) {
+      return false;
+    }
+    return c == want;  // small integers: exact
+  }();
+  return ok;
+}
+
+// attention_colsum_brgemm in float32: the same blocks with oneDNN's float32 batch-reduce matmul.
+// Float32 operands are not packed: per (image, head) k^T is transposed once into [D, kKeyBlock]
+// blocks and v is read in place (its row stride is the matmul's leading dimension); per block of
+// kQueryBlock queries the logits are softmaxed in place and multiplied with v while still in L2,
+// straight into out. No key padding for p v (that was for AMX's 32-element steps).
+std::vector<at::Tensor> brgemm_attention_fp32(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                              const WholeAttention& w, double scale) {
+  const int64_t B = q.size(0), H = q.size(1), N = q.size(2), D = q.size(3);
+  const int64_t Nk = (N + kKeyBlock - 1) / kKeyBlock * kKeyBlock;
+  const int64_t ldl = Nk + 16;  // off a power of two (see attention_colsum_brgemm)
+  const float* bp = w.bias_ptr();
+  const at::Tensor& out = w.out;
+  const at::Tensor& colsum = w.colsum;
+  const float fscale = static_cast<float>(scale);
+  const int64_t sq = q.stride(2), sk = k.stride(2), sv = v.stride(2);
+  namespace blas = at::native::cpublas;
+  at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> k_t(D * Nk), logits(kQueryBlock * ldl), buf(row_buffer(N));
+    for (int64_t bh = begin; bh < end; ++bh) {
+      const int64_t img = bh / H, h = bh % H;
+      const float* qh = q.data_ptr<float>() + img * q.stride(0) + h * q.stride(1);
+      const float* kh = k.data_ptr<float>() + img * k.stride(0) + h * k.stride(1);
+      const float* vh = v.data_ptr<float>() + img * v.stride(0) + h * v.stride(1);
+      for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {  // k^T, one [D, kKeyBlock] block at a time
+        const int64_t rows = std::min(kKeyBlock, N - j0);
+        float* dst = k_t.data() + j0 * D;
+        at::vec::transpose_mxn<float>(kh + j0 * sk, sk, dst, kKeyBlock, static_cast<int>(rows), static_cast<int>(D));
+        if (rows < kKeyBlock) {
+          for (int64_t d = 0; d < D; ++d) std::fill(dst + d * kKeyBlock + rows, dst + (d + 1) * kKeyBlock, 0.f);
+        }
+      }
+      float* acc = colsum.data_ptr<float>() + bh * N;
+      std::fill(acc, acc + N, 0.f);
+      const float* row_bias = bp ? bp + img * N : nullptr;
+      for (int64_t i0 = 0; i0 < N; i0 += kQueryBlock) {
+        const int64_t m = std::min(kQueryBlock, N - i0);
+        for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {
+          blas::brgemm(m, kKeyBlock, D, sq, kKeyBlock, ldl, false, qh + i0 * sq, k_t.data() + j0 * D,
+                       logits.data() + j0, false);
+        }
+        for (int64_t r = 0; r < m; ++r) {
+          float* row = logits.data() + r * ldl;
+          softmax_row(row, row, fscale, row_bias, buf.data(), acc, N);
+        }
+        float* o = out.data_ptr<float>() + ((img * N + i0) * H + h) * D;  // rows of out[img, i0:, h, :]
+        for (int64_t c0 = 0; c0 < N; c0 += kValueChunk) {
+          const int64_t kc = std::min(kValueChunk, N - c0);
+          blas::brgemm(m, D, kc, ldl, sv, H * D, c0 > 0, logits.data() + c0, vh + c0 * sv, o, false);
+        }
+      }
+    }
+    blas::brgemm_release(false);
+  });
+  return {out, colsum};
+}
+
+// Whether attention_colsum_brgemm runs for ``dtype`` on this CPU: float32 where oneDNN's float32
+// brgemm runs; bf16/fp16 that oneDNN packs for its brgemm (AMX, AVX512-BF16/FP16), in the layout
+// the kernel writes itself.
 bool brgemm_packs(at::ScalarType dtype) {
+  if (dtype == at::kFloat) return brgemm_fp32_works();
   if (dtype != at::kBFloat16 && dtype != at::kHalf) return false;
   if (!at::native::cpublas::could_pack(dtype)) return false;
   return dtype == at::kBFloat16 ? own_packing_matches<at::BFloat16>(dtype) : own_packing_matches<at::Half>(dtype);
 }
 
-// The whole explicit attention in bf16/fp16 with oneDNN's batch-reduce matmuls (brgemm; AMX where
-// present), one (image, head) per task: its keys and values are packed once, then per block of
+// The whole explicit attention with oneDNN's batch-reduce matmuls (brgemm; AMX where present), one
+// (image, head) per task; float32 goes to brgemm_attention_fp32 above, and in bf16/fp16 its keys and values are packed once, then per block of
 // kQueryBlock queries the float32 logits S = q k^T, the row softmax of S * scale + bias (the
 // probabilities added to the column sums, as in softmax_colsum), and O = P v accumulated in
 // float32 and written in T into [B, N, H, D]. Unlike the batched path (bmm, softmax_colsum_, bmm)
@@ -330,9 +411,10 @@ bool brgemm_packs(at::ScalarType dtype) {
 std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                                                 const std::optional<at::Tensor>& bias, double scale) {
   const WholeAttention w = whole_attention(q, k, v, bias);
-  TORCH_CHECK(brgemm_packs(q.scalar_type()), "attention_colsum_brgemm: bf16/fp16 with packed matmuls on this CPU, got ",
-              q.scalar_type());
+  TORCH_CHECK(brgemm_packs(q.scalar_type()), "attention_colsum_brgemm: float32, or bf16/fp16 with packed matmuls, "
+              "where this CPU runs oneDNN's brgemm; got ", q.scalar_type());
   TORCH_CHECK(q.stride(3) == 1 && k.stride(3) == 1 && v.stride(3) == 1, "q, k, v need a contiguous last dim");
+  if (q.scalar_type() == at::kFloat) return brgemm_attention_fp32(q, k, v, w, scale);
   const int64_t B = q.size(0), H = q.size(1), N = q.size(2), D = q.size(3);
   TORCH_CHECK(D % 16 == 0 && D <= 64, "attention_colsum_brgemm: head size 16, 32, 48 or 64, got ", D);
   TORCH_CHECK(k.stride(2) % 2 == 0 && reinterpret_cast<uintptr_t>(k.data_ptr()) % 4 == 0,
@@ -405,6 +487,7 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
   });
   return {out, colsum};
 }
+
 }  // namespace
 
 TORCH_LIBRARY(pagtm_kernels, m) {
