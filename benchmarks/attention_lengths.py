@@ -7,9 +7,11 @@ For each token count N (the 322x322 ViT-S schedule at r = 0.5 visits 530, 508, 4
 each, the nearest multiple of 16), one attention of a [batch, heads, N, head_dim] q/k/v in bf16
 and float32: SDPA on the keys as they are, SDPA with the keys padded to a multiple of 16 and
 masked (what merging blocks run), each without and with a key bias (ToMe's proportional
-attention), and PAGTM's explicit attention with importance as it runs (the brgemm kernel in bf16
-where the CPU packs bf16, the fused per-head kernel in float32) and, in bf16, batched (bmm, fused
-softmax, bmm: what ran before 0.8.0). q/k/v are strided views of one qkv tensor, as in a ViT.
+attention), and PAGTM's explicit attention with importance as it runs (the brgemm kernel where
+oneDNN's brgemm runs: float32, and bf16 where the CPU packs bf16) and, next to it, what runs
+without that kernel (PAGTM_BRGEMM_ATTENTION=0): in bf16 batched (bmm, fused softmax, bmm: before
+0.8.0), in float32 ATen matmuls per (image, head) around the fused softmax (before 0.9.0).
+q/k/v are strided views of one qkv tensor, as in a ViT.
 Median ms over interleaved repeats, and ns per N^2 so counts compare; CPU only.
 """
 
@@ -51,11 +53,13 @@ def variants(q, k, v, bias):
     if q.dtype in sdpa.REDUCED:
         out.update({"padded": padded(None), "padded, bias": padded(bias)})
     out["explicit + importance"] = lambda: A._chunked_explicit(q, k, v, scale, None)  # what PAGTM runs
-    if fused.brgemm_applies(q.dtype, q.shape[-1]):  # there the brgemm kernel: the batched path next to it
-        def batched():
+    if fused.brgemm_applies(q.dtype, q.shape[-1]):  # there the brgemm kernel: the path without it next to it
+        def without_brgemm():
             with fused.brgemm_turned_off():
                 return A._chunked_explicit(q, k, v, scale, None)
-        out["batched + importance"] = batched
+        # float32 without it: ATen matmuls per (image, head); bf16/fp16: batched (bmm, fused softmax, bmm)
+        label = "per-head mm + importance" if q.dtype in fused.WHOLE_ATTENTION_DTYPES else "batched + importance"
+        out[label] = without_brgemm
     return out
 
 
