@@ -295,7 +295,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     return [ev, Evaluator(model, dataset.reversed(), setup)] if both_directions else [ev]
 
 
-def _warn_emulated(device, dtype: str) -> None:
+def _warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
     """Say so when the asked precision is emulated on this CPU (slower than fp32, not faster)."""
     import torch
 
@@ -303,6 +303,9 @@ def _warn_emulated(device, dtype: str) -> None:
 
     torch_dtype = {"bf16": torch.bfloat16, "bf16-weights": torch.bfloat16, "fp16": torch.float16}.get(dtype)
     warning = emulation_warning(device, torch_dtype)
+    if warning and runtime == "openvino":
+        warning += ("; OpenVINO's emulated bf16 is far slower still (ViT-S/14, batch 8: about 60x its fp32 "
+                    "on an AVX512 Xeon without AMX, docs/deployment.md)")
     if warning:
         click.echo(f"warning: {warning}", err=True)
 
@@ -524,7 +527,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
         _need(runtime, "onnx" if runtime == "onnxruntime" else "openvino")
     _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
-    _warn_emulated(dev, dtype)
+    _warn_emulated(dev, dtype, runtime)
     if threads:
         torch.set_num_threads(threads)
     model = models.load(model_name) if model_name == "dinov2_vits14" else models.create_model(model_name)

@@ -49,13 +49,16 @@ def test_cli_warns_when_bf16_is_emulated(monkeypatch, tmp_path):
     from pagtm.cli import main
 
     monkeypatch.setattr(machine, "cpu_info", lambda: SKYLAKE)
-    args = ["bench", "--methods", "tome", "--rs", "0.5", "--image-size", "56", "--batch-size", "1",
+    args = ["bench", "--methods", "tome", "--r", "0.5", "--size", "56", "--batch-size", "1",
             "--no-time", "--out", str(tmp_path / "b")]
     res = CliRunner().invoke(main, args + ["--dtype", "bf16"])
     assert res.exit_code == 0, res.output
     assert "warning: this CPU (Xeon Skylake) has neither AMX nor AVX512-BF16" in res.output
     res = CliRunner().invoke(main, args)  # fp32: nothing to warn about
     assert res.exit_code == 0 and "warning: this CPU" not in res.output
+    res = CliRunner().invoke(main, args + ["--dtype", "bf16", "--runtime", "openvino"])  # FLOPs only: no export
+    assert res.exit_code == 0, res.output
+    assert "neither AMX nor AVX512-BF16" in res.output and "OpenVINO's emulated bf16 is far slower" in res.output
     monkeypatch.setattr(machine, "cpu_info", lambda: SAPPHIRE)
     res = CliRunner().invoke(main, args + ["--dtype", "bf16"])
     assert res.exit_code == 0 and "warning: this CPU" not in res.output
