@@ -108,9 +108,10 @@ def test_padded_sdpa_keys_are_part_of_the_bf16_key(vits14, small_set, tmp_path, 
     assert len(count_encodes) == 4  # only bf16 ToMe again
 
 
-def test_bf16_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
-    """bf16 PAGTM runs its attention in the brgemm kernel or batched: the two round differently,
-    cached apart; float32 PAGTM never runs the brgemm kernel: shared."""
+def test_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
+    """PAGTM runs its attention in the brgemm kernel or without it (bf16 batched, float32 ATen
+    matmuls per head): the two round differently, cached apart, in each dtype where the CPU runs
+    the kernel; where it cannot, both runs took the same path and share their entry."""
     from pagtm.merging import fused
 
     cache = tmp_path / "cache"
@@ -118,11 +119,11 @@ def test_bf16_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_p
         for dtype in ("bf16", "fp32"):
             _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2  # once each, then read back
-    ran_brgemm = fused.brgemm_applies(torch.bfloat16)  # where the CPU cannot, both runs were batched
+    ran_brgemm = [fused.brgemm_applies(dt) for dt in (torch.bfloat16, torch.float32)]
     monkeypatch.setenv(fused.BRGEMM_ENV, "0")
     for dtype in ("bf16", "fp32"):
         _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
-    assert len(count_encodes) == (3 if ran_brgemm else 2)  # only bf16 again
+    assert len(count_encodes) == 2 + sum(ran_brgemm)  # encoded again only where the kernel had run
 
 
 def test_vlad_vocabulary_key_holds_its_batch_size(vits14, small_set, tmp_path):

@@ -242,6 +242,17 @@ constexpr int64_t kKeyBlock = 32;  // 64 pads more (264 keys -> 320) for fewer c
 // matmul is made for; partial results accumulate in float32. A multiple of kKeyBlock.
 constexpr int64_t kValueChunk = 512;
 
+// logits[:m, :Nk] = q[:m] k^T, one brgemm call per block of kKeyBlock keys; kt holds k^T as
+// [D, kKeyBlock] blocks (16-bit: in packed pairs, float32: plain rows).
+template <typename T>
+inline void block_logits(const T* q, int64_t ld_q, int64_t m, int64_t D, int64_t Nk, const T* kt, float* logits,
+                         int64_t ldl) {
+  for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {
+    at::native::cpublas::brgemm(m, kKeyBlock, D, ld_q, kKeyBlock, ldl, false, q, kt + j0 * D, logits + j0,
+                                !std::is_same_v<T, float>);
+  }
+}
+
 // The packed ("VNNI") layout of a 16-bit [K, N] matmul operand with leading dimension N: rows in
 // pairs, each pair stored column by column, [K / 2][N][2] (K even). Written directly, since the
 // operands here are transposes or strided views that oneDNN's own pack would first need copied:
@@ -369,10 +380,7 @@ std::vector<at::Tensor> brgemm_attention_fp32(const at::Tensor& q, const at::Ten
       const float* row_bias = bp ? bp + img * N : nullptr;
       for (int64_t i0 = 0; i0 < N; i0 += kQueryBlock) {
         const int64_t m = std::min(kQueryBlock, N - i0);
-        for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {
-          blas::brgemm(m, kKeyBlock, D, sq, kKeyBlock, ldl, false, qh + i0 * sq, k_t.data() + j0 * D,
-                       logits.data() + j0, false);
-        }
+        block_logits(qh + i0 * sq, sq, m, D, Nk, k_t.data(), logits.data(), ldl);
         for (int64_t r = 0; r < m; ++r) {
           float* row = logits.data() + r * ldl;
           softmax_row(row, row, fscale, row_bias, buf.data(), acc, N);
@@ -456,10 +464,7 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
           const float* row_bias = bp ? bp + img * N : nullptr;
           for (int64_t i0 = 0; i0 < N; i0 += kQueryBlock) {
             const int64_t m = std::min(kQueryBlock, N - i0);
-            for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {
-              blas::brgemm(m, kKeyBlock, D, sq, kKeyBlock, ldl, false, qh + i0 * sq, k_packed.data() + j0 * D,
-                           logits.data() + j0);
-            }
+            block_logits(qh + i0 * sq, sq, m, D, Nk, k_packed.data(), logits.data(), ldl);
             for (int64_t r = 0; r < m; ++r) {
               T* pr = probs.data() + r * ldp;
               softmax_row(logits.data() + r * ldl, pr, fscale, row_bias, buf.data(), acc, N);  // pr[N:Nk] stay 0
