@@ -297,12 +297,11 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
 
 def _warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
     """Say so when the asked precision is emulated on this CPU (slower than fp32, not faster)."""
-    import torch
-
     from .bench.machine import emulation_warning
+    from .vpr.encode import DTYPES, weight_dtype
 
-    torch_dtype = {"bf16": torch.bfloat16, "bf16-weights": torch.bfloat16, "fp16": torch.float16}.get(dtype)
-    warning = emulation_warning(device, torch_dtype)
+    # the activations' dtype, as the evaluator derives it: autocast's, else the weights'
+    warning = emulation_warning(device, DTYPES.get(dtype) or weight_dtype(dtype))
     if warning and runtime == "openvino":
         warning += ("; OpenVINO's emulated bf16 is far slower still (ViT-S/14, batch 8: about 60x its fp32 "
                     "on an AVX512 Xeon without AMX, docs/deployment.md)")
