@@ -303,7 +303,7 @@ def _warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
     # the activations' dtype, as the evaluator derives it: autocast's, else the weights'
     warning = emulation_warning(device, DTYPES.get(dtype) or weight_dtype(dtype))
     if warning and runtime == "openvino":
-        warning += ("; OpenVINO's emulated bf16 is far slower still (ViT-S/14, batch 8: about 60x its fp32 "
+        warning += ("; OpenVINO's emulated bf16 is far slower still (ViT-S/14, batch 8: about 46x its fp32 "
                     "on an AVX512 Xeon without AMX, docs/deployment.md)")
     if warning:
         click.echo(f"warning: {warning}", err=True)
