@@ -11,14 +11,15 @@ import pytest
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc and getrusage: Linux")
 
-# Three forwards of a random-weight ViT-S/14 at batch 24 after two warm-ups: its MLP activations
-# (38 MB) are above glibc's largest mmap threshold, so the default allocator maps and faults them
-# in afresh every forward (~500k faults here); with freed memory kept, the heap is reused.
+# Three forwards of a random-weight 5-block ViT-S/14 at batch 24 after two warm-ups: its MLP
+# activations (38 MB) are above glibc's largest mmap threshold, so the default allocator maps and
+# faults them in afresh every forward (~380k faults here; 690k with all 12 blocks, at twice the
+# test's time); with freed memory kept, the heap is reused (~9k).
 _SCRIPT = textwrap.dedent("""
     import json, sys, torch, pagtm
     from pagtm.bench.allocator import KernelTime, keep_freed_memory
     kept = keep_freed_memory() if sys.argv[1] == "keep" else None
-    model = pagtm.models.create_model("dinov2_vits14").eval()
+    model = pagtm.models.create_model("dinov2_vits14", depth=5).eval()
     x = torch.randn(24, 3, 224, 224)
     with torch.inference_mode():
         for _ in range(2):

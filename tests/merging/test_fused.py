@@ -298,15 +298,30 @@ print("ok")
 """
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("cap", ["AVX2", "DEFAULT"])
-def test_builds_and_is_right_for_other_cpu_capabilities(kernel, cap, tmp_path):
-    """The AVX2 and the portable (no vector flags) builds compile and give the same numbers, so a
-    user on another x86 CPU gets a working kernel (run here, where AVX512 covers both)."""
+_OTHER_CAPS = ("AVX2", "DEFAULT")
+
+
+@pytest.fixture(scope="module")
+def other_capability_builds(kernel, tmp_path_factory):
+    """Both builds at once: each compile is one single-threaded g++, so two cores halve the wait."""
     import os
     import subprocess
     import sys
 
-    env = dict(os.environ, TORCH_EXTENSIONS_DIR=str(tmp_path))  # never the user's cache
-    res = subprocess.run([sys.executable, "-c", _OTHER_CAPABILITY, cap], capture_output=True, text=True, env=env)
-    assert res.returncode == 0 and res.stdout.strip().endswith("ok"), res.stderr[-2000:]
+    procs = {}
+    for cap in _OTHER_CAPS:
+        env = dict(os.environ, TORCH_EXTENSIONS_DIR=str(tmp_path_factory.mktemp(cap)))  # never the user's cache
+        procs[cap] = subprocess.Popen([sys.executable, "-c", _OTHER_CAPABILITY, cap], env=env, text=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    yield procs
+    for proc in procs.values():
+        proc.kill()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cap", _OTHER_CAPS)
+def test_builds_and_is_right_for_other_cpu_capabilities(other_capability_builds, cap):
+    """The AVX2 and the portable (no vector flags) builds compile and give the same numbers, so a
+    user on another x86 CPU gets a working kernel (run here, where AVX512 covers both)."""
+    out, err = other_capability_builds[cap].communicate()
+    assert other_capability_builds[cap].returncode == 0 and out.strip().endswith("ok"), err[-2000:]
