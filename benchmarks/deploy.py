@@ -33,6 +33,17 @@ from pagtm.bench.throughput import keep_kernels_cached, time_callables
 
 TORCH_RUNTIMES = ("eager", "bf16", "bf16-weights", "compile-fp32", "compile-bf16", "compile-bf16-weights")
 EXPORTED_RUNTIMES = ("onnxruntime", "openvino", "openvino-bf16")
+DEFAULT_RUNTIMES = "eager,bf16,bf16-weights,onnxruntime,openvino,openvino-bf16"
+
+
+def default_runtimes(bf16_emulated: bool) -> tuple[list[str], list[str]]:
+    """The default runtimes, and those left out: on a CPU without AMX/AVX512-BF16 every bf16
+    runtime is several times slower than float32 (OpenVINO's about 46x: one forward of ViT-S/14
+    at batch 8 took 131 s), so a default run would spend most of its hour there."""
+    names = DEFAULT_RUNTIMES.split(",")
+    if not bf16_emulated:
+        return names, []
+    return [n for n in names if "bf16" not in n], [n for n in names if "bf16" in n]
 
 
 def main() -> None:
@@ -43,7 +54,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=8)
     ap.add_argument("--r", type=float, default=0.5)
     ap.add_argument("--methods", default=",".join(pagtm.merging.METHODS))
-    ap.add_argument("--runtimes", default="eager,bf16,bf16-weights,onnxruntime,openvino,openvino-bf16")
+    ap.add_argument("--runtimes", default=None,
+                    help=f"comma-separated, from {', '.join(TORCH_RUNTIMES + EXPORTED_RUNTIMES)} (default: "
+                    f"{DEFAULT_RUNTIMES}; on a CPU that emulates bf16, its bf16 runtimes are left out unless named)")
     ap.add_argument("--compile", action="store_true", help="also torch.compile (bf16 autocast, and bf16 weights "
                     "with inductor freezing); slow to build")
     ap.add_argument("--keep-freed-memory", action="store_true",
@@ -58,11 +71,19 @@ def main() -> None:
     base = (pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model))
     x = torch.randn(args.batch_size, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
     methods = ["none"] + [m for m in args.methods.split(",") if m]
-    runtimes = [r for r in args.runtimes.split(",") if r] + (["compile-bf16", "compile-bf16-weights"] if args.compile else [])
+    warning = emulation_warning("cpu", torch.bfloat16)
+    if args.runtimes is None:
+        runtimes, left_out = default_runtimes(warning is not None)
+        if left_out:
+            print(f"note: {', '.join(left_out)} left out of the default runtimes: {warning}. Name them in "
+                  "--runtimes to time them anyway.", file=sys.stderr)
+    else:
+        runtimes = [r for r in args.runtimes.split(",") if r]
+    runtimes += ["compile-bf16", "compile-bf16-weights"] if args.compile else []
     unknown = [r for r in runtimes if r not in TORCH_RUNTIMES + EXPORTED_RUNTIMES]
     if unknown:
         raise SystemExit(f"--runtimes: unknown {', '.join(unknown)}; choose from {', '.join(TORCH_RUNTIMES + EXPORTED_RUNTIMES)}")
-    if any("bf16" in r for r in runtimes) and (warning := emulation_warning("cpu", torch.bfloat16)):
+    if any("bf16" in r for r in runtimes) and warning:
         print(f"warning: {warning}", file=sys.stderr)
     tmp = Path(tempfile.mkdtemp(prefix="pagtm-deploy-"))
     runners = {}

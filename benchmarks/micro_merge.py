@@ -1,6 +1,7 @@
 """Cost of each piece of one merging block (ViT-S block 4, batch 8, 530 tokens), per precision:
 attention with and without PAGTM's importance (with the fused softmax kernel, and without it),
-the MLP, and every step of the merge.
+the MLP, and every step of the merge (PAGTM's selection as Eq. 5 written out, as PAGTM.select's
+torch ops, and as its fused kernel).
 Minimum over repeats, in ms (this CPU is noisy; minima are the most stable).
 
     python benchmarks/micro_merge.py --out runs/micro_merge.md
@@ -60,6 +61,12 @@ def unfused(fn):
         return fn()
 
 
+def torch_select(fn):
+    """fn() with PAGTM's pair selection in torch ops (PAGTM_FUSED_SELECT=0)."""
+    with fused.select_turned_off():
+        return fn()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="runs/micro_merge.md")
@@ -72,8 +79,9 @@ def main() -> None:
                                          "attention + mean importance, unfused",
                                          "SDPA + lse + column sums (not adopted)", "attention + CLS row",
                                          "MLP", "cosine", "grid + S_pos", "S_att", "select pairs", "PAGTM Eq. 5 + select",
-                                         "PAGTM fused select", "bookkeeping", "weighted mean"]) + " |")
-    lines.append("|---" * 15 + "|")
+                                         "PAGTM fast select, torch ops", "PAGTM fast select, kernel", "bookkeeping",
+                                         "weighted mean"]) + " |")
+    lines.append("|---" * 16 + "|")
     for mode in ("fp32", "bf16 autocast", "bf16 weights"):
         blk = copy.deepcopy(model.blocks[3])
         xx = x
@@ -103,6 +111,7 @@ def main() -> None:
                 best_ms(lambda: attention_penalty(imp, src, dst, 1e-6)),
                 best_ms(lambda: M.select_pairs(scores, 22)),
                 best_ms(lambda: M.select_pairs(pagtm_method.scores(5, keys, imp, state, src, dst), 22)),
+                best_ms(lambda: torch_select(lambda: pagtm_method.select(5, keys, imp, state, src, dst, 22))),
                 best_ms(lambda: pagtm_method.select(5, keys, imp, state, src, dst, 22)),
                 best_ms(lambda: M.make_merge(src.gather(1, sp), dst.gather(1, dp), n, prefix=1)),
                 best_ms(lambda: M.weighted_mean(merge, xr, state.size)),

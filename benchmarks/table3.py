@@ -42,6 +42,9 @@ def main() -> None:
                     help="also time PAGTM without the brgemm attention kernel (PAGTM_BRGEMM_ATTENTION=0: "
                          "bf16/fp16 batched, bmm, fused softmax, bmm; float32 ATen matmuls per (image, head)), "
                          "in the same run")
+    ap.add_argument("--torch-select", action="store_true",
+                    help="also time PAGTM with its pair selection in torch ops instead of the fused kernel "
+                         "(PAGTM_FUSED_SELECT=0), in the same run")
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
@@ -75,6 +78,8 @@ def main() -> None:
             configs += [Config(m, float(r), padded_keys=False) for m in args.unpadded.split(",") if m]
             if args.batched:
                 configs.append(Config("pagtm", float(r), brgemm=False))
+            if args.torch_select:
+                configs.append(Config("pagtm", float(r), fused_select=False))
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
         amp = torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None
         rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=amp)
@@ -90,6 +95,7 @@ def main() -> None:
                  f"PAGTM softmax: {fused.describe(amp or torch.float32, args.device)}"
                  + (" (rows 'unfused': without it)" if args.unfused else "")
                  + (f" (rows 'batched': {fused.BRGEMM_ENV}=0)" if args.batched else "")
+                 + (f" (rows 'torch-select': {fused.SELECT_ENV}=0)" if args.torch_select else "")
                  + (f", SDPA keys padded to a multiple of {sdpa.KEY_MULTIPLE}"
                     + (" (rows 'unpadded': not)" if args.unpadded else "")
                     if amp is not None and sdpa.applies(args.device, amp) else ""))

@@ -118,3 +118,124 @@ def test_select_pairs_equals_the_full_max(kind, with_bias):
     flat = scores[:, :1].expand(4, 40, 37)
     src, dst = select_pairs(flat, 9)
     assert torch.equal(dst, flat.max(dim=-1).indices.gather(1, src))
+
+
+@pytest.fixture(scope="module")
+def kernel():
+    from pagtm.merging import fused
+
+    try:
+        return fused.load()
+    except RuntimeError as exc:  # no compiler here: said, not passed
+        pytest.skip(f"fused kernels not built on this machine: {exc}")
+
+
+def _grid_distance64(pos_src, pos_dst, width):
+    rs, cs = (pos_src // width).double(), (pos_src % width).double()
+    rd, cd = (pos_dst // width).double(), (pos_dst % width).double()
+    return ((rs[:, :, None] - rd[:, None]) ** 2 + (cs[:, :, None] - cd[:, None]) ** 2).sqrt()
+
+
+@pytest.mark.parametrize("shape", [(3, 50, 47), (2, 7, 5), (1, 33, 16), (2, 1, 64)])
+@pytest.mark.parametrize("terms", ["all", "no cos", "no pos", "no bias"])
+def test_pair_best_is_eq5s_row_maximum(kernel, shape, terms):
+    """The kernel against Eq. 5's per-source maximum in float64, vector tails included."""
+    B, ns, nd = shape
+    width = 11  # 121 cells: distinct positions for every token
+    g = torch.Generator().manual_seed(ns * nd)
+    perm = torch.stack([torch.randperm(width * width, generator=g)[: ns + nd] for _ in range(B)])
+    ps, pd = perm[:, :ns], perm[:, ns:]
+    cos = None if terms == "no cos" else torch.randn(B, ns, nd, generator=g)
+    bias = None if terms == "no bias" else torch.randn(B, nd, generator=g)
+    lp = 0.0 if terms == "no pos" else 0.2
+    best, arg = kernel.pair_best(cos, ps, pd, width, bias, 0.6, lp, 1e-6)
+    s = torch.zeros(B, ns, nd, dtype=torch.float64)
+    if lp:
+        d = _grid_distance64(ps, pd, width)
+        lo, hi = d.amin(dim=(1, 2), keepdim=True), d.amax(dim=(1, 2), keepdim=True)
+        s = s - lp * d / (hi - lo + 1e-6)
+    if cos is not None:
+        s = s + 0.6 * cos.double()
+    if bias is not None:
+        s = s + bias.double()[:, None]
+    assert best.dtype == torch.float32 and arg.dtype == torch.int64 and best.shape == arg.shape == (B, ns)
+    assert (best.double() - s.amax(dim=-1)).abs().max() < 1e-5
+    top2 = s.topk(min(2, nd), dim=-1).values
+    clear = (top2[..., 0] - top2[..., -1] > 1e-5) | (nd == 1)  # rows whose best is not a near tie
+    assert torch.equal(arg[clear], s.argmax(dim=-1)[clear])
+
+
+def test_pair_best_ties_go_to_the_first_destination_as_max(kernel):
+    g = torch.Generator().manual_seed(3)
+    cos = torch.randint(-2, 3, (4, 40, 37), generator=g).float()  # integers: ties in every row
+    ps, pd = torch.arange(40).expand(4, 40), torch.arange(40, 77).expand(4, 37)
+    best, arg = kernel.pair_best(cos, ps, pd, 11, None, 1.0, 0.0, 1e-6)
+    want = cos.max(dim=-1)
+    assert torch.equal(best, want.values) and torch.equal(arg, want.indices)
+    _, arg = kernel.pair_best(None, ps, pd, 11, None, 1.0, 0.0, 1e-6)  # every score 0
+    assert torch.equal(arg, torch.zeros(4, 40, dtype=torch.long))
+
+
+def test_pair_best_names_bad_shapes(kernel):
+    ps, pd = torch.zeros(2, 5, dtype=torch.long), torch.zeros(2, 4, dtype=torch.long)
+    with pytest.raises(RuntimeError, match=r"cos must be float32 \[B, ns, nd\] = \[2, 5, 4\]"):
+        kernel.pair_best(torch.zeros(2, 4, 5), ps, pd, 3, None, 1.0, 0.0, 1e-6)
+    with pytest.raises(RuntimeError, match=r"dst_bias must be float32 \[B, nd\]"):
+        kernel.pair_best(None, ps, pd, 3, torch.zeros(2, 5), 1.0, 0.0, 1e-6)
+    with pytest.raises(RuntimeError, match="width must be positive"):
+        kernel.pair_best(None, ps, pd, 0, None, 1.0, 0.2, 1e-6)
+
+
+def _counting_pair_best(monkeypatch):
+    from pagtm.merging import fused
+
+    calls = []
+    real = fused.pair_best
+
+    def spy(*args):
+        got = real(*args)
+        calls.append(got is not None)
+        return got
+
+    monkeypatch.setattr(fused, "pair_best", spy)
+    return calls
+
+
+@pytest.mark.parametrize("options", VARIANTS)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fused_select_picks_the_torch_ops_pairs(kernel, options, seed, monkeypatch):
+    """The kernel's pairs against PAGTM_FUSED_SELECT=0's (float32, random tokens). Without S_feat
+    both compute the same float32 operations in the same order: identical, ties included (integer
+    distances tie everywhere); with it the cosine's matmul differs (bmm + kernel against baddbmm)
+    by rounding only."""
+    from pagtm.merging import fused
+
+    calls = _counting_pair_best(monkeypatch)
+    method = PAGTM(MergeConfig(method="pagtm", r=0.5, **options), 12)
+    keys, importance, state, src, dst = _inputs(seed, torch.float32, B=3)
+    for layer in (0, 5):
+        got = _pairs(*method.select(layer, keys, importance, state, src, dst, 40))
+        with fused.select_turned_off():
+            want = _pairs(*method.select(layer, keys, importance, state, src, dst, 40))
+        if options.get("use_feat", True):
+            assert torch.isin(got, want).float().mean().item() >= 0.98, f"layer {layer}"
+        else:
+            assert torch.equal(got, want), f"layer {layer}"
+    assert calls == [True, False, True, False]  # the kernel ran, then the torch ops did
+
+
+def test_fused_select_agrees_on_real_tokens(kernel, real_case, monkeypatch):
+    from pagtm.merging import fused
+
+    calls = _counting_pair_best(monkeypatch)
+    x, extras, state = real_case
+    P = state.num_prefix
+    keys, importance = extras.keys[:, P:], extras.importance[:, P:]
+    n = keys.shape[1]
+    method = PAGTM(MergeConfig(method="pagtm", r=0.5), 12)
+    src, dst = matching.split_candidates(n, keys.shape[0], "cpu")
+    got = _pairs(*method.select(5, keys, importance, state, src, dst, n // 4))
+    with fused.select_turned_off():
+        want = _pairs(*method.select(5, keys, importance, state, src, dst, n // 4))
+    assert calls[0] is True
+    assert torch.isin(got, want).float().mean().item() >= 0.99

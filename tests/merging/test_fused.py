@@ -265,6 +265,9 @@ def test_tables_say_which_softmax_ran(kernel, monkeypatch):
         assert fused.describe() == "unfused (PAGTM_FUSED_SOFTMAX=0)"
         assert not fused.applies(torch.zeros(1, 1, 2, 2))
     assert fused.applies(torch.zeros(1, 1, 2, 2))  # restored
+    with fused.select_turned_off():
+        assert fused.describe().endswith(", pair selection in torch ops (PAGTM_FUSED_SELECT=0)")
+    assert "pair selection" not in fused.describe()
 
 
 def test_not_built_off_linux_and_says_nothing(monkeypatch):

@@ -126,6 +126,22 @@ def test_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, 
     assert len(count_encodes) == 2 + sum(ran_brgemm)  # encoded again only where the kernel had run
 
 
+def test_pagtm_pair_selection_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
+    """PAGTM's pairs from the fused kernel or from torch ops (PAGTM_FUSED_SELECT=0) round
+    differently: cached apart; ToMe, which never runs it, shares its entry."""
+    from pagtm.merging import fused
+
+    cache = tmp_path / "cache"
+    for method in ("pagtm", "tome"):
+        _evaluator(vits14, small_set, cache, dtype="fp32").descriptors(method, 0.5, tokens_per_layer=1)
+    assert len(count_encodes) == 2
+    ran = fused.select_mode("cpu") == "fused"
+    monkeypatch.setenv(fused.SELECT_ENV, "0")
+    for method in ("pagtm", "tome"):
+        _evaluator(vits14, small_set, cache, dtype="fp32").descriptors(method, 0.5, tokens_per_layer=1)
+    assert len(count_encodes) == 2 + ran  # PAGTM again where the kernel had run
+
+
 def test_vlad_vocabulary_key_holds_its_batch_size(vits14, small_set, tmp_path):
     cache = tmp_path / "cache"
     ev4 = _evaluator(vits14, small_set, cache, batch_size=4, aggs=("vlad",))

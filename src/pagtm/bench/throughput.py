@@ -37,6 +37,7 @@ class Config:
     fused: bool = True  # False: PAGTM's explicit attention without the fused kernels (to compare)
     padded_keys: bool = True  # False: SDPA on unpadded keys in bf16/fp16 (merging.sdpa; to compare)
     brgemm: bool = True  # False: PAGTM's attention without the brgemm kernel (PAGTM_BRGEMM_ATTENTION=0, to compare)
+    fused_select: bool = True  # False: PAGTM's pair selection in torch ops (PAGTM_FUSED_SELECT=0, to compare)
 
     @property
     def label(self) -> str:
@@ -44,13 +45,15 @@ class Config:
             return "none"
         extra = "".join(f",{k}={v}" for k, v in sorted(self.options.items()))
         return (f"{self.method}@{self.r:g}{extra}" + ("" if self.fused else ",unfused")
-                + ("" if self.padded_keys else ",unpadded") + ("" if self.brgemm else ",batched"))
+                + ("" if self.padded_keys else ",unpadded") + ("" if self.brgemm else ",batched")
+                + ("" if self.fused_select else ",torch-select"))
 
     @property
     def variant(self) -> str:
-        """What this row turns off, for tables: "", or any of "unfused", "unpadded", "batched"."""
+        """What this row turns off, for tables: "", or any of "unfused", "unpadded", "batched",
+        "torch-select"."""
         return " ".join(w for w, on in (("unfused", self.fused), ("unpadded", self.padded_keys),
-                                        ("batched", self.brgemm)) if not on)
+                                        ("batched", self.brgemm), ("torch-select", self.fused_select)) if not on)
 
     def switches(self) -> ExitStack:
         """``with cfg.switches():`` the kernels this configuration turns off are off."""
@@ -61,6 +64,8 @@ class Config:
             stack.enter_context(sdpa.turned_off())
         if not self.brgemm:
             stack.enter_context(fused.brgemm_turned_off())
+        if not self.fused_select:
+            stack.enter_context(fused.select_turned_off())
         return stack
 
     def patched(self, model: torch.nn.Module):

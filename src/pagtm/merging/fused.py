@@ -9,7 +9,8 @@ column sum. The maths is the softmax's; the exponential is ATen's ``exp_u20`` fo
 logits (as PyTorch's own CPU flash attention uses) and its 3rd-degree ``fexp_u20`` for bf16 and
 fp16 logits, whose probabilities are rounded to 8 (11) significant bits anyway.
 
-The C++ source (``csrc/softmax_colsum.cpp``) is compiled once per machine and CPU capability
+The C++ sources (``csrc/softmax_colsum.cpp``, and ``csrc/pair_best.cpp``: PAGTM's pair selection,
+:func:`pair_best`) are compiled into one extension once per machine and CPU capability
 with ``torch.utils.cpp_extension.load`` (a C++ compiler and ninja; cached under
 ``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``). Where it cannot be built, the
 explicit path runs unfused, with one warning that says why (Linux; on other platforms it is not
@@ -38,7 +39,7 @@ from torch import Tensor
 
 from .switches import env_enabled, env_turned_off
 
-SOURCE = Path(__file__).with_name("csrc") / "softmax_colsum.cpp"
+SOURCES = [Path(__file__).with_name("csrc") / name for name in ("softmax_colsum.cpp", "pair_best.cpp")]
 ENV = "PAGTM_FUSED_SOFTMAX"
 
 # Compiler flags per CPU capability torch reports: ATen's vector types for that instruction set
@@ -101,7 +102,7 @@ def _build(verbose: bool, cap: str | None = None):
     flags = ["-O3", "-fvisibility=hidden", "-fopenmp"] + _CAPABILITY_FLAGS.get(cap, [])
     # -fopenmp: ATen's parallel_for is OpenMP code inlined from its headers; linking libgomp
     # resolves to the libgomp.so.1 torch has already loaded (one OpenMP runtime, torch's threads).
-    load_extension(name=f"pagtm_softmax_colsum_{cap.lower()}", sources=[str(SOURCE)], extra_cflags=flags,
+    load_extension(name=f"pagtm_softmax_colsum_{cap.lower()}", sources=[str(p) for p in SOURCES], extra_cflags=flags,
                    extra_ldflags=["-fopenmp"], is_python_module=False, verbose=verbose)
     return torch.ops.pagtm_kernels
 
@@ -123,7 +124,14 @@ def mode(device_type: str = "cpu") -> str:
 def describe(dtype: torch.dtype | None = None, device: str = "cpu") -> str:
     """A table's note on PAGTM's softmax in this process: fused kernel, or unfused and why; with
     a ``dtype`` on the CPU (float32, bf16, fp16), also whether its whole attention runs in the
-    brgemm kernel."""
+    brgemm kernel; and when its pair selection is turned off, that."""
+    text = _describe_attention(dtype, device)
+    if text != "not run" and torch.device(device).type == "cpu" and not select_enabled():
+        text += f", pair selection in torch ops ({SELECT_ENV}=0)"
+    return text
+
+
+def _describe_attention(dtype: torch.dtype | None, device: str) -> str:
     if not enabled():
         return f"unfused ({ENV}=0)"
     if not _state["tried"]:
@@ -145,8 +153,9 @@ def describe(dtype: torch.dtype | None = None, device: str = "cpu") -> str:
     return text
 
 
-def _op_or_none():
-    if not enabled():
+def _op_or_none(gated: bool = True):
+    """The built ops, or None; ``gated``: None as well where ``PAGTM_FUSED_SOFTMAX=0``."""
+    if gated and not enabled():
         return None
     if _state["tried"]:
         return _state["ops"]
@@ -250,3 +259,46 @@ def attention_colsum(q: Tensor, k: Tensor, v: Tensor, scale: float,
     else:
         return None
     return out.transpose(1, 2), sums
+
+
+SELECT_ENV = "PAGTM_FUSED_SELECT"
+
+
+def select_enabled() -> bool:
+    """False when ``PAGTM_FUSED_SELECT=0`` asks for PAGTM's pair selection in torch ops."""
+    return env_enabled(SELECT_ENV)
+
+
+def select_turned_off():
+    """``with select_turned_off():`` PAGTM selects its pairs with torch ops (``PAGTM_FUSED_SELECT=0``)."""
+    return env_turned_off(SELECT_ENV)
+
+
+def select_mode(device_type: str = "cpu") -> str:
+    """"fused" or "torch": how eager float32 (and bf16/fp16, whose pair scores are float32) PAGTM
+    selects its pairs on that device in this process (compiled graphs and exports: "torch").
+    Caches of results key on it: the two round differently."""
+    if device_type != "cpu" or not select_enabled():
+        return "torch"
+    return "fused" if _op_or_none(gated=False) is not None else "torch"
+
+
+def pair_best(cos: Tensor | None, src_pos: Tensor, dst_pos: Tensor, width: int, dst_bias: Tensor | None,
+              alpha: float, lambda_pos: float, eps: float) -> tuple[Tensor, Tensor] | None:
+    """Every source's best destination under PAGTM's Eq. 5, in one pass (``csrc/pair_best.cpp``).
+
+    s_ij = alpha cos_ij + a d_ij + dst_bias_j with d_ij the grid distance of the two tokens'
+    patches and a = -lambda_pos / (d_max - d_min + eps) per image (lambda_pos = 0: no such term).
+    cos: [B, ns, nd] float32 or None; src_pos [B, ns], dst_pos [B, nd]: patch index (row * width
+    + col) of each token; dst_bias: [B, nd] float32 or None. Returns (best score [B, ns] float32,
+    best destination [B, ns] int64, the first where several tie, as ``max``), or None where the
+    kernel does not run (turned off, not built, not on the CPU). Not for compiled or exported
+    graphs (no fake kernel): the caller checks.
+    """
+    if src_pos.device.type != "cpu" or not select_enabled() or (cos is not None and cos.dtype != torch.float32):
+        return None
+    ops = _op_or_none(gated=False)
+    if ops is None:
+        return None
+    best, arg = ops.pair_best(cos, src_pos, dst_pos, width, dst_bias, alpha, lambda_pos, eps)
+    return best, arg

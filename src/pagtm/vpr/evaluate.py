@@ -191,7 +191,7 @@ class Evaluator:
             name: dict(kind="desc", model=self.setup.model_id, size=self.setup.image_size, method=method,
                        cfg=cfg_dict, agg=name, size_weighted=self.setup.size_weighted,
                        batch_size=self.setup.batch_size, dtype=self.setup.dtype, softmax=softmax,
-                       keys_padded=self._keys_padded(cfg),
+                       keys_padded=self._keys_padded(cfg), pair_select=self._pair_select(cfg),
                        compiled=self.setup.compile,
                        vocab=vocab_id if name in aggs.NEEDS_VOCABULARY else None,
                        files=self.fingerprint)
@@ -253,6 +253,15 @@ class Evaluator:
         if not any(method.attention_request(layer)["return_importance"] for layer in range(self.depth)):
             return None
         return fused.attention_mode(next(self.model.parameters()).device.type, self._activation_dtype())
+
+    def _pair_select(self, cfg: MergeConfig | None) -> str | None:
+        """How PAGTM selects its pairs ("fused" kernel or "torch" ops, see ``fused.select_mode``;
+        compiled graphs always "torch"; None for other methods): part of the cache key."""
+        if cfg is None or cfg.method != "pagtm":
+            return None
+        if self.setup.compile:
+            return "torch"
+        return fused.select_mode(next(self.model.parameters()).device.type)
 
     def _keys_padded(self, cfg: MergeConfig | None) -> str | None:
         """Whether merging blocks pad SDPA's keys ("padded"/"unpadded", see ``merging.sdpa``; None

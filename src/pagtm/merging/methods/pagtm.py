@@ -6,6 +6,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .. import fused
+from ..attention import _exporting
 from ..base import ReductionMethod, cosine_scores
 from ..matching import batched_take as batched_rows, select_pairs
 from ..config import Option
@@ -135,12 +137,17 @@ class PAGTM(ReductionMethod):
         best score only. What is left is one fused multiply-add over the pairs plus the cosine's
         batched matmul, all in float32 (bf16 similarities tie often; float32 costs nothing at
         this size). Picks equal :meth:`scores`' up to float rounding (tests/merging/test_fast_scores.py).
+
+        Eager float32 scores on the CPU (bf16/fp16 activations included) take everything after the
+        cosine's matmul in one pass of the fused kernel (:func:`fused.pair_best`: distances on the
+        fly, each row read once); ``PAGTM_FUSED_SELECT=0``, compiled graphs and exports take the
+        torch ops below.
         """
         cfg = self.cfg
         dtype = torch.promote_types(keys.dtype, torch.float32)  # float32 for bf16/fp16 activations
         with torch.autocast(keys.device.type, enabled=False):  # float32 pair scores under autocast too
             B, ns, nd = keys.shape[0], src.shape[1], dst.shape[1]
-            bias = None  # [B, ns, nd] or broadcastable: every term but the cosine
+            dst_bias = None  # [B, nd]: the attention penalty's destination term
             src_bias = None  # [B, ns]
             if cfg.use_att_penalty and self._attention_active(layer):
                 imp = importance.to(dtype)
@@ -148,17 +155,31 @@ class PAGTM(ReductionMethod):
                 ref = imp if cfg.importance_range == "all" else torch.cat([i_src, i_dst], dim=1)
                 lo, hi = ref.amin(dim=1), ref.amax(dim=1)  # (aminmax is ~10x slower on CPU)
                 b = (0.5 * cfg.lambda_att) / (hi - lo + cfg.eps)  # [B]
-                bias = (-b[:, None] * i_dst).unsqueeze(1)  # [B, 1, nd]
+                dst_bias = -b[:, None] * i_dst
                 src_bias = -b[:, None] * i_src
+            ks = kd = None
+            if cfg.use_feat:
+                k = keys.to(dtype)
+                k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                ks, kd = batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
+            if dtype == torch.float32 and not _exporting():
+                # the rest in one pass of the fused kernel (csrc/pair_best.cpp) where it runs
+                got = fused.pair_best(torch.bmm(ks, kd) if ks is not None else None, state.pos.gather(1, src),
+                                      state.pos.gather(1, dst), state.grid[1], dst_bias, cfg.lambda_feat,
+                                      cfg.lambda_pos if cfg.use_pos else 0.0, cfg.eps)
+                if got is not None:
+                    best, best_dst = got
+                    if src_bias is not None:
+                        best = best + src_bias
+                    src_pick = best.argsort(dim=-1, descending=True)[:, :m]
+                    return src_pick, best_dst.gather(1, src_pick)
+            bias = None if dst_bias is None else dst_bias.unsqueeze(1)  # [B, ns, nd] or broadcastable
             if cfg.use_pos:  # in place where possible: fresh [B, ns, nd] buffers cost page faults on CPU
                 d = pair_distance(state.pos, state.grid[1], src, dst).to(dtype).reshape(B, ns * nd)
                 lo, hi = d.amin(dim=1), d.amax(dim=1)
                 d = d.view(B, ns, nd).mul_((-cfg.lambda_pos / (hi - lo + cfg.eps)).view(B, 1, 1))
                 bias = d if bias is None else d.add_(bias)
-            if cfg.use_feat:
-                k = keys.to(dtype)
-                k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-                ks, kd = batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
+            if ks is not None:
                 if bias is None:
                     scores = torch.bmm(ks, kd).mul_(cfg.lambda_feat)
                 elif bias.shape[1] == ns:

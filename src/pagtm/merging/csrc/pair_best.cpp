@@ -1,0 +1,197 @@
+// PAGTM's pair selection after the cosine matmul, in one pass over the [B, ns, nd] pairs: for
+// every source, the best destination under Eq. 5 with the positional term computed on the fly,
+//
+//     s_ij = alpha * cos_ij + (a_b * d_ij + bias_j),   a_b = -lambda_pos / (d_max - d_min + eps),
+//
+// d_ij the grid distance of the two tokens' patches and d_min/d_max over the image's pairs
+// (Eq. 3 up to a per-image constant, which changes no choice; see PAGTM.select). The torch path
+// writes the distances, their scaled copy and the biased scores as [B, ns, nd] float32 tensors
+// and reads them back for the row maxima and again for the chosen rows' argmax; here the
+// distances never leave registers and each row is read once.
+//
+// Built with softmax_colsum.cpp into one extension (pagtm/merging/fused.py).
+#define CPU_CAPABILITY pagtm_fused
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <ATen/cpu/vec/vec.h>
+#include <torch/library.h>
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+namespace {
+using Vec = at::vec::Vectorized<float>;
+constexpr int64_t V = Vec::size();
+
+// Squared grid distances of source (rs, cs) to the destinations (rd, cd)[0:n], into out[0:n].
+// Cell coordinates are small integers: every value is an exact float32 integer.
+inline void squared_distances(float rs, float cs, const float* rd, const float* cd, int64_t n, float* out) {
+  const Vec vr(rs), vc(cs);
+  int64_t j = 0;
+  for (; j + V <= n; j += V) {
+    const Vec dr = vr - Vec::loadu(rd + j), dc = vc - Vec::loadu(cd + j);
+    (dr * dr + dc * dc).store(out + j);
+  }
+  for (; j < n; ++j) {
+    const float dr = rs - rd[j], dc = cs - cd[j];
+    out[j] = dr * dr + dc * dc;
+  }
+}
+
+// The smallest and largest squared distance from source (rs, cs) to the destinations, into lo, hi.
+inline void squared_distance_range(float rs, float cs, const float* rd, const float* cd, int64_t n, float& lo,
+                                   float& hi) {
+  const Vec vr(rs), vc(cs);
+  Vec vlo(lo), vhi(hi);
+  int64_t j = 0;
+  for (; j + V <= n; j += V) {
+    const Vec dr = vr - Vec::loadu(rd + j), dc = vc - Vec::loadu(cd + j);
+    const Vec d2 = dr * dr + dc * dc;
+    vlo = at::vec::minimum(vlo, d2);
+    vhi = at::vec::maximum(vhi, d2);
+  }
+  float l[V], h[V];
+  vlo.store(l);
+  vhi.store(h);
+  lo = *std::min_element(l, l + V);
+  hi = *std::max_element(h, h + V);
+  for (; j < n; ++j) {
+    const float dr = rs - rd[j], dc = cs - cd[j];
+    lo = std::min(lo, dr * dr + dc * dc), hi = std::max(hi, dr * dr + dc * dc);
+  }
+}
+
+// The largest of x[0:n] (n > 0) and the first index holding it (NaN: index 0, as no x equals it).
+inline std::pair<float, int64_t> first_max(const float* x, int64_t n) {
+  float mx = x[0];
+  int64_t j = 0;
+  if (n >= V) {
+    Vec vm = Vec::loadu(x);
+    for (j = V; j + V <= n; j += V) vm = at::vec::maximum(vm, Vec::loadu(x + j));
+    float h[V];
+    vm.store(h);
+    mx = *std::max_element(h, h + V);
+  }
+  for (; j < n; ++j) mx = std::max(mx, x[j]);
+  const Vec vmx(mx);
+  for (j = 0; j + V <= n; j += V) {
+    // lanes equal to the maximum are all-ones bit patterns: not zero
+    const int eq = ~(Vec::loadu(x + j) == vmx).zero_mask() & ((1 << V) - 1);
+    if (eq) return {mx, j + __builtin_ctz(eq)};
+  }
+  for (; j < n; ++j) {
+    if (x[j] == mx) return {mx, j};
+  }
+  return {mx, 0};
+}
+
+// (best [B, ns] float32, best destination [B, ns] int64; the first one where several tie, as
+// torch.max). cos: [B, ns, nd] float32 or undefined (no S_feat); src_pos [B, ns] and dst_pos
+// [B, nd]: patch indices (row * width + col); dst_bias: [B, nd] float32 or undefined;
+// lambda_pos = 0: no positional term.
+std::vector<at::Tensor> pair_best(const std::optional<at::Tensor>& cos_opt, const at::Tensor& src_pos,
+                                  const at::Tensor& dst_pos, int64_t width,
+                                  const std::optional<at::Tensor>& bias_opt, double alpha, double lambda_pos,
+                                  double eps) {
+  TORCH_CHECK(src_pos.dim() == 2 && dst_pos.dim() == 2 && src_pos.size(0) == dst_pos.size(0),
+              "pair_best: src_pos [B, ns] and dst_pos [B, nd], got ", src_pos.sizes(), " and ", dst_pos.sizes());
+  TORCH_CHECK(width > 0, "pair_best: width must be positive, got ", width);
+  const int64_t B = src_pos.size(0), ns = src_pos.size(1), nd = dst_pos.size(1);
+  TORCH_CHECK(nd > 0, "pair_best: no destination to choose from");
+  const at::Tensor cos = cos_opt.has_value() && cos_opt->defined() ? cos_opt->contiguous() : at::Tensor();
+  const at::Tensor bias = bias_opt.has_value() && bias_opt->defined() ? bias_opt->contiguous() : at::Tensor();
+  if (cos.defined()) {
+    TORCH_CHECK(cos.scalar_type() == at::kFloat && cos.dim() == 3 && cos.size(0) == B && cos.size(1) == ns &&
+                cos.size(2) == nd, "pair_best: cos must be float32 [B, ns, nd] = [", B, ", ", ns, ", ", nd,
+                "], got ", cos.scalar_type(), " ", cos.sizes());
+  }
+  if (bias.defined()) {
+    TORCH_CHECK(bias.scalar_type() == at::kFloat && bias.dim() == 2 && bias.size(0) == B && bias.size(1) == nd,
+                "pair_best: dst_bias must be float32 [B, nd] = [", B, ", ", nd, "], got ", bias.scalar_type(),
+                " ", bias.sizes());
+  }
+  const bool use_pos = lambda_pos != 0.0;
+  const at::Tensor sp = src_pos.to(at::kLong).contiguous(), dp = dst_pos.to(at::kLong).contiguous();
+  // cell coordinates as float32: the sources' [B, ns] and the destinations' [B, nd], rows then
+  // columns (32-bit division: several times cheaper than 64-bit's, and patch indices are small)
+  std::vector<float> rs, cs, rd, cd, coef(B, 0.f);
+  if (use_pos) {
+    auto cells = [width](const at::Tensor& pos, std::vector<float>& r, std::vector<float>& c) {
+      const int64_t n = pos.numel();
+      const int64_t* p = pos.data_ptr<int64_t>();
+      const int32_t w = static_cast<int32_t>(width);
+      r.resize(n), c.resize(n);
+      for (int64_t i = 0; i < n; ++i) {
+        const int32_t q = static_cast<int32_t>(p[i]) / w;
+        r[i] = float(q), c[i] = float(static_cast<int32_t>(p[i]) - q * w);
+      }
+    };
+    cells(sp, rs, cs);
+    cells(dp, rd, cd);
+  }
+  if (use_pos && ns > 0) {
+    // a_b per image, from the exact extreme squared distances; rounded as the torch path does
+    // it: (1 / (hi - lo + eps)) * -lambda_pos in float32 (Python's scalar / tensor is reciprocal * scalar)
+    at::parallel_for(0, B, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        float lo = std::numeric_limits<float>::infinity(), hi = 0.f;
+        for (int64_t i = 0; i < ns; ++i) {
+          squared_distance_range(rs[b * ns + i], cs[b * ns + i], rd.data() + b * nd, cd.data() + b * nd, nd, lo, hi);
+        }
+        const float span = (std::sqrt(hi) - std::sqrt(lo)) + static_cast<float>(eps);
+        coef[b] = (1.f / span) * static_cast<float>(-lambda_pos);
+      }
+    });
+  }
+  at::Tensor best = at::empty({B, ns}, sp.options().dtype(at::kFloat));
+  at::Tensor arg = at::empty({B, ns}, sp.options());
+  const float fa = static_cast<float>(alpha);
+  const float* cp = cos.defined() ? cos.data_ptr<float>() : nullptr;
+  const float* bp = bias.defined() ? bias.data_ptr<float>() : nullptr;
+  float* bestp = best.data_ptr<float>();
+  int64_t* argp = arg.data_ptr<int64_t>();
+  at::parallel_for(0, B * ns, 16, [&](int64_t begin, int64_t end) {
+    std::vector<float> row(nd);
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t b = r / ns;
+      const float* rb = bp ? bp + b * nd : nullptr;
+      const float* rc = cp ? cp + r * nd : nullptr;
+      float* s = row.data();
+      // t = a d_ij (+ bias_j), then s = t + alpha cos_ij: the torch path's order of operations
+      if (use_pos) {
+        squared_distances(rs[r], cs[r], rd.data() + b * nd, cd.data() + b * nd, nd, s);
+        const Vec va(coef[b]);
+        int64_t j = 0;
+        for (; j + V <= nd; j += V) (Vec::loadu(s + j).sqrt() * va).store(s + j);
+        for (; j < nd; ++j) s[j] = std::sqrt(s[j]) * coef[b];
+        if (rb) {
+          for (j = 0; j + V <= nd; j += V) (Vec::loadu(s + j) + Vec::loadu(rb + j)).store(s + j);
+          for (; j < nd; ++j) s[j] = s[j] + rb[j];
+        }
+      } else if (rb) {
+        std::copy(rb, rb + nd, s);
+      } else {
+        std::fill(s, s + nd, 0.f);
+      }
+      if (rc) {
+        const Vec vf(fa);
+        int64_t j = 0;
+        for (; j + V <= nd; j += V) (Vec::loadu(s + j) + vf * Vec::loadu(rc + j)).store(s + j);
+        for (; j < nd; ++j) s[j] = s[j] + fa * rc[j];
+      }
+      const auto [mx, at_j] = first_max(s, nd);
+      bestp[r] = mx;
+      argp[r] = at_j;
+    }
+  });
+  return {best, arg};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(pagtm_kernels, m) {
+  m.def("pair_best(Tensor? cos, Tensor src_pos, Tensor dst_pos, int width, Tensor? dst_bias, float alpha, "
+        "float lambda_pos, float eps) -> Tensor[]");
+  m.impl("pair_best", c10::DispatchKey::CPU, &pair_best);
+}
