@@ -27,6 +27,20 @@ def vits14():
 
 
 @pytest.fixture(scope="session")
+def vits14_4blocks(vits14):
+    """Blocks 1-4 of the embedded ViT-S/14, real weights: for the ONNX exports, whose time grows
+    with the graph (about 100 s for 12 merging blocks on a 2-core CPU without AMX) while every
+    block runs the same code (PAGTM's attention and protection from block 3 on, ToFu's pruning in
+    1-2 and MLERP in 3-4)."""
+    import pagtm
+
+    model = pagtm.models.DinoVisionTransformer(vits14.cfg.with_(depth=4)).eval()
+    sd = {k: v for k, v in vits14.state_dict().items() if not k.startswith("blocks.") or int(k.split(".")[1]) < 4}
+    model.load_state_dict(sd, strict=True)
+    return model
+
+
+@pytest.fixture(scope="session")
 def vits14_dinov2_interp():
     import pagtm
 

@@ -261,12 +261,17 @@ def test_kernel_command_builds_or_says_why(monkeypatch):
         bf16 = ("bf16: PAGTM's attention runs in one brgemm kernel" if fused.brgemm_applies(torch.bfloat16)
                 else "bf16: this CPU does not pack bf16 for oneDNN's brgemm")
         assert bf16 in res.output  # which attention bf16 PAGTM runs here, said
+        assert "PAGTM's pair selection: one pass of the fused kernel" in res.output
     else:  # no compiler here: the reason and the fix, not a traceback
         assert "could not be built" in res.output and "ninja" in res.output
     monkeypatch.setattr(fused, "_build", lambda verbose: (_ for _ in ()).throw(OSError("c++: not found")))
     monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
     res = CliRunner().invoke(main, ["kernel"])
     assert res.exit_code == 1 and "OSError: c++: not found" in res.output
-    monkeypatch.setenv(fused.ENV, "0")
+    monkeypatch.setenv(fused.ENV, "0")  # the softmax unfused: the pair selection still wants the build
+    monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
+    res = CliRunner().invoke(main, ["kernel"])
+    assert res.exit_code == 1 and "runs its softmax unfused" in res.output and "OSError: c++: not found" in res.output
+    monkeypatch.setenv(fused.SELECT_ENV, "0")
     res = CliRunner().invoke(main, ["kernel"])
     assert res.exit_code == 0 and "nothing to build" in res.output

@@ -901,8 +901,10 @@ def kernel_cmd():
         if warning:
             click.echo(f"{name}: {warning}")
     if not fused.enabled():
-        click.echo(f"{fused.ENV}=0: PAGTM runs its softmax unfused; nothing to build")
-        return
+        click.echo(f"{fused.ENV}=0: PAGTM runs its softmax unfused")
+        if not fused.select_enabled():
+            click.echo(f"{fused.SELECT_ENV}=0: PAGTM selects its pairs with torch ops; nothing to build")
+            return
     try:
         fused.load()
     except RuntimeError as exc:
@@ -916,6 +918,14 @@ def kernel_cmd():
             click.echo(f"{name}: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: batched)")
         elif fused.brgemm_enabled():
             click.echo(f"{name}: this CPU does not pack {name} for oneDNN's brgemm; PAGTM's attention runs batched")
+    if fused.brgemm_applies(torch.float32):
+        click.echo(f"fp32: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: ATen matmuls per "
+                   "(image, head))")
+    if fused.select_mode("cpu") == "fused":
+        click.echo(f"PAGTM's pair selection: one pass of the fused kernel, every precision ({fused.SELECT_ENV}=0: "
+                   "torch ops)")
+    else:
+        click.echo(f"PAGTM's pair selection: torch ops ({fused.SELECT_ENV}=0)")
 
 
 @main.group("cache")

@@ -10,40 +10,54 @@ from pagtm.cli import main
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    pytest.importorskip("onnxscript", reason="torch.onnx.export(dynamo=True) needs onnxscript")
-    path = tmp_path_factory.mktemp("onnx") / "pagtm.onnx"
-    res = CliRunner().invoke(main, ["export", str(path), "--method", "pagtm", "--r", "0.5", "--size", "112",
-                                    "--batch-size", "2"])
-    assert res.exit_code == 0, res.output
-    assert "onnxruntime vs torch: max abs difference" in res.output and "(ok, tolerance 0.0001)" in res.output
-    return path
+def reference(vits14_4blocks):
+    model = vits14_4blocks
+    x = torch.randn(2, 3, 112, 112, generator=torch.Generator().manual_seed(0))  # the input `pagtm export` checks
+    with pagtm.patched(model, "pagtm", r=0.5), torch.no_grad():
+        f = model.forward_features(x)
+        size = pagtm.last_state(model).size
+    return x, f, size
 
 
 @pytest.fixture(scope="module")
-def reference(vits14):
-    x = torch.randn(2, 3, 112, 112, generator=torch.Generator().manual_seed(0))
-    pagtm.apply(vits14, "pagtm", r=0.5)
-    try:
-        with torch.no_grad():
-            f = vits14.forward_features(x)
-        size = pagtm.last_state(vits14).size
-    finally:
-        pagtm.remove(vits14)
-    return x, f, size
+def tolerance(reference):
+    """Max abs difference allowed: ``pagtm export`` checks 1e-4 for the full model, whose outputs
+    reach about 9 here; the 4-block model's reach about 60 (its blocks feed the final norm
+    unfinished), so 1e-5 of the largest output, the same relative bound."""
+    _, f, _ = reference
+    return 1e-5 * max(f["x_norm_clstoken"].abs().max().item(), f["x_norm_patchtokens"].abs().max().item())
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, vits14_4blocks, tolerance):
+    """``pagtm export`` of PAGTM at r = 0.5, the command as users run it, with the first 4 blocks
+    of the embedded model in place of all 12 (``vits14_4blocks`` in tests/conftest.py says why)."""
+    import pagtm.cli as cli
+
+    pytest.importorskip("onnxscript", reason="torch.onnx.export(dynamo=True) needs onnxscript")
+    path = tmp_path_factory.mktemp("onnx") / "pagtm.onnx"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pagtm.models, "load", lambda name, weights=None: vits14_4blocks)
+        mp.setattr(cli, "EXPORT_TOLERANCE", tolerance)
+        res = CliRunner().invoke(main, ["export", str(path), "--method", "pagtm", "--r", "0.5", "--size", "112",
+                                        "--batch-size", "2"])
+    pagtm.remove(vits14_4blocks)  # the command patched the (shared) model in place
+    assert res.exit_code == 0, res.output
+    assert "onnxruntime vs torch: max abs difference" in res.output and f"(ok, tolerance {tolerance:g})" in res.output
+    return path
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
-def test_runtime_matches_torch_fp32(exported, reference, runtime):
+def test_runtime_matches_torch_fp32(exported, reference, tolerance, runtime):
     pytest.importorskip(runtime)
     from pagtm.bench.runtimes import session
 
     x, f, size = reference
     cls, patches, sizes = session(runtime, exported)(x.numpy())
-    assert patches.shape == (2, 64 - 12 * 2, 384)
-    assert np.abs(cls - f["x_norm_clstoken"].numpy()).max() <= 1e-4
-    assert np.abs(patches - f["x_norm_patchtokens"].numpy()).max() <= 1e-4
+    assert patches.shape == f["x_norm_patchtokens"].shape and patches.shape[1] < 64  # it merged
+    assert np.abs(cls - f["x_norm_clstoken"].numpy()).max() <= tolerance
+    assert np.abs(patches - f["x_norm_patchtokens"].numpy()).max() <= tolerance
     np.testing.assert_array_equal(sizes, size.numpy())
 
 

@@ -1,10 +1,8 @@
 """The merge step exports to ONNX (no scatter_reduce 'mean'; sums and counts instead).
 
-PAGTM's export of the whole embedded model through ``pagtm export`` is tested in
-tests/bench/test_runtimes.py. Here ToMe (size-weighted mean, proportional attention) and ToFu
-(pruning, then MLERP) export too, on the first 4 blocks of the embedded ViT-S/14: every block
-runs the same code, and torch.export's time grows with the graph (about 100 s for 12 merging
-blocks on a 2-core CPU without AMX).
+PAGTM's export through ``pagtm export`` is tested in tests/bench/test_runtimes.py. Here ToMe
+(size-weighted mean, proportional attention) and ToFu (pruning, then MLERP) export too, on the
+first 4 blocks of the embedded ViT-S/14 (``vits14_4blocks`` in tests/conftest.py says why).
 """
 
 import warnings
@@ -17,20 +15,11 @@ import pagtm
 from tests.conftest import images
 
 
-@pytest.fixture(scope="module")
-def shallow_vits14(vits14):
-    """Blocks 1-4 of the embedded ViT-S/14, real weights (ToFu prunes in 1-2, merges with MLERP in 3-4)."""
-    model = pagtm.models.DinoVisionTransformer(vits14.cfg.with_(depth=4)).eval()
-    sd = {k: v for k, v in vits14.state_dict().items() if not k.startswith("blocks.") or int(k.split(".")[1]) < 4}
-    model.load_state_dict(sd, strict=True)
-    return model
-
-
 @pytest.mark.parametrize("method", ["tome", "tofu"])
-def test_patched_vit_exports_and_runs_in_onnxruntime(shallow_vits14, method, tmp_path):
+def test_patched_vit_exports_and_runs_in_onnxruntime(vits14_4blocks, method, tmp_path):
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnxscript", reason="torch.onnx.export(dynamo=True) needs onnxscript")
-    model = shallow_vits14
+    model = vits14_4blocks
     x = images(seed=13, batch=2, size=224)
     with pagtm.patched(model, method, r=0.5):
         with warnings.catch_warnings():

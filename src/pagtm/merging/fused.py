@@ -87,7 +87,7 @@ def load(verbose: bool = False):
             raise RuntimeError(
                 f"pagtm's fused softmax kernel could not be built ({_state['error']}); it needs a C++ compiler "
                 "and ninja (pip install ninja). PAGTM runs unfused without it (same maths, slower); set "
-                f"{ENV}=0 to choose that and silence this")
+                f"{ENV}=0 and {SELECT_ENV}=0 to choose that and silence this")
         return _state["ops"]
 
 
