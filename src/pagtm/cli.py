@@ -911,12 +911,13 @@ def kernel_cmd():
         raise click.ClickException(str(exc)) from None
     st = fused.status()
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
-    click.echo(f"fused softmax kernel: ready for {st['capability']} ({st['build_s']:.1f} s to build or load; "
+    what = "fused softmax kernel" if fused.enabled() else "fused kernels, for the pair selection only,"
+    click.echo(f"{what}: ready for {st['capability']} ({st['build_s'] or 0:.1f} s to build or load; "
                f"builds are cached under {root}, later processes only load them)")
     for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
         if fused.brgemm_applies(dtype):
             click.echo(f"{name}: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: batched)")
-        elif fused.brgemm_enabled():
+        elif fused.brgemm_enabled() and fused.enabled():
             click.echo(f"{name}: this CPU does not pack {name} for oneDNN's brgemm; PAGTM's attention runs batched")
     if fused.brgemm_applies(torch.float32):
         click.echo(f"fp32: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: ATen matmuls per "

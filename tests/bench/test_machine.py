@@ -71,6 +71,7 @@ def test_kernel_command_names_the_cpu_and_what_it_emulates(monkeypatch):
     from pagtm.merging import fused
 
     monkeypatch.setenv(fused.ENV, "0")  # said before anything is built, whether it builds or not
+    monkeypatch.setenv(fused.SELECT_ENV, "0")
     monkeypatch.setattr(machine, "cpu_info", lambda: SKYLAKE)
     res = CliRunner().invoke(main, ["kernel"])
     assert res.exit_code == 0, res.output
