@@ -911,7 +911,7 @@ def kernel_cmd():
         raise click.ClickException(str(exc)) from None
     st = fused.status()
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
-    what = "fused softmax kernel" if fused.enabled() else "fused kernels, for the pair selection only,"
+    what = "fused softmax kernel" if fused.enabled() else "fused kernels (for the pair selection only)"
     click.echo(f"{what}: ready for {st['capability']} ({st['build_s'] or 0:.1f} s to build or load; "
                f"builds are cached under {root}, later processes only load them)")
     for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
