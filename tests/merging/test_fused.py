@@ -297,6 +297,15 @@ q, k, v = torch.randn(3, 2, 3, 37, 16, dtype=torch.float64).unbind(0)
 out, colsum = torch.ops.pagtm_kernels.attention_colsum(q.float() * 0.25, k.float(), v.float(), None)
 probs = (q @ k.transpose(-2, -1) * 0.25).softmax(-1)
 assert (out.transpose(1, 2).double() - probs @ v).abs().max() < 1e-5
+cos = torch.randn(2, 37, 29).round()  # integers: ties, resolved as max resolves them
+pos = torch.stack([torch.randperm(100)[:66] for _ in range(2)])
+best, arg = torch.ops.pagtm_kernels.pair_best(cos, pos[:, :37], pos[:, 37:], 10, None, 1.0, 0.0, 1e-6)
+assert torch.equal(best, cos.max(-1).values) and torch.equal(arg, cos.max(-1).indices)
+rs, cs, rd, cd = pos[:, :37, None] // 10, pos[:, :37, None] % 10, pos[:, None, 37:] // 10, pos[:, None, 37:] % 10
+d = ((rs - rd).double() ** 2 + (cs - cd).double() ** 2).sqrt()
+lo, hi = d.amin(dim=(1, 2), keepdim=True), d.amax(dim=(1, 2), keepdim=True)
+best, arg = torch.ops.pagtm_kernels.pair_best(cos, pos[:, :37], pos[:, 37:], 10, None, 0.6, 0.2, 1e-6)
+assert (best.double() - (0.6 * cos.double() - 0.2 * d / (hi - lo + 1e-6)).amax(-1)).abs().max() < 1e-5
 print("ok")
 """
 
