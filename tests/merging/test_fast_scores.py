@@ -120,16 +120,6 @@ def test_select_pairs_equals_the_full_max(kind, with_bias):
     assert torch.equal(dst, flat.max(dim=-1).indices.gather(1, src))
 
 
-@pytest.fixture(scope="module")
-def kernel():
-    from pagtm.merging import fused
-
-    try:
-        return fused.load()
-    except RuntimeError as exc:  # no compiler here: said, not passed
-        pytest.skip(f"fused kernels not built on this machine: {exc}")
-
-
 def _grid_distance64(pos_src, pos_dst, width):
     rs, cs = (pos_src // width).double(), (pos_src % width).double()
     rd, cd = (pos_dst // width).double(), (pos_dst % width).double()

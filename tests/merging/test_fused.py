@@ -8,14 +8,6 @@ import pagtm.merging.attention as A
 import pagtm.merging.fused as fused
 
 
-@pytest.fixture(scope="module")
-def kernel():
-    try:
-        return fused.load()
-    except RuntimeError as exc:  # no compiler here: said, not passed
-        pytest.skip(f"fused kernel not built on this machine: {exc}")
-
-
 def _logits(shape, dtype, seed=0, spread=4.0):
     g = torch.Generator().manual_seed(seed)
     return (torch.randn(*shape, generator=g, dtype=torch.float64) * spread).to(dtype)

@@ -283,22 +283,22 @@ def select_mode(device_type: str = "cpu") -> str:
     return "fused" if _op_or_none(gated=False) is not None else "torch"
 
 
-def pair_best(cos: Tensor | None, src_pos: Tensor, dst_pos: Tensor, width: int, dst_bias: Tensor | None,
-              alpha: float, lambda_pos: float, eps: float) -> tuple[Tensor, Tensor] | None:
+def pair_best(ks: Tensor | None, kd: Tensor | None, pos: Tensor, src: Tensor, dst: Tensor, width: int,
+              dst_bias: Tensor | None, alpha: float, lambda_pos: float, eps: float) -> tuple[Tensor, Tensor] | None:
     """Every source's best destination under PAGTM's Eq. 5, in one pass (``csrc/pair_best.cpp``).
 
-    s_ij = alpha cos_ij + a d_ij + dst_bias_j with d_ij the grid distance of the two tokens'
-    patches and a = -lambda_pos / (d_max - d_min + eps) per image (lambda_pos = 0: no such term).
-    cos: [B, ns, nd] float32 or None; src_pos [B, ns], dst_pos [B, nd]: patch index (row * width
-    + col) of each token; dst_bias: [B, nd] float32 or None. Returns (best score [B, ns] float32,
-    best destination [B, ns] int64, the first where several tie, as ``max``), or None where the
-    kernel does not run (turned off, not built, not on the CPU). Not for compiled or exported
-    graphs (no fake kernel): the caller checks.
+    s_ij = alpha cos_ij + a d_ij + dst_bias_j with cos = ks @ kd, d_ij the grid distance of the
+    two tokens' patches and a = -lambda_pos / (d_max - d_min + eps) per image (lambda_pos = 0: no
+    such term). ks: [B, ns, C] and kd: [B, C, nd] float32 unit keys, or None (no S_feat); pos:
+    [B, n] patch index (row * width + col) of every token, src [B, ns] and dst [B, nd] token
+    indices; dst_bias: [B, nd] float32 or None. Returns (best score [B, ns] float32, best
+    destination [B, ns] int64, the first where several tie, as ``max``), or None, before any
+    work, where the kernel does not run (:func:`select_mode`, or keys not float32). Not for
+    compiled or exported graphs (no fake kernel): the caller checks.
     """
-    if src_pos.device.type != "cpu" or not select_enabled() or (cos is not None and cos.dtype != torch.float32):
+    if select_mode(pos.device.type) != "fused" or (ks is not None and ks.dtype != torch.float32):
         return None
-    ops = _op_or_none(gated=False)
-    if ops is None:
-        return None
-    best, arg = ops.pair_best(cos, src_pos, dst_pos, width, dst_bias, alpha, lambda_pos, eps)
+    cos = torch.bmm(ks, kd) if ks is not None else None
+    best, arg = _state["ops"].pair_best(cos, pos.gather(1, src), pos.gather(1, dst), width, dst_bias, alpha,
+                                        lambda_pos, eps)
     return best, arg

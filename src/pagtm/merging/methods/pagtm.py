@@ -164,8 +164,7 @@ class PAGTM(ReductionMethod):
                 ks, kd = batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
             if dtype == torch.float32 and not _exporting():
                 # the rest in one pass of the fused kernel (csrc/pair_best.cpp) where it runs
-                got = fused.pair_best(torch.bmm(ks, kd) if ks is not None else None, state.pos.gather(1, src),
-                                      state.pos.gather(1, dst), state.grid[1], dst_bias, cfg.lambda_feat,
+                got = fused.pair_best(ks, kd, state.pos, src, dst, state.grid[1], dst_bias, cfg.lambda_feat,
                                       cfg.lambda_pos if cfg.use_pos else 0.0, cfg.eps)
                 if got is not None:
                     best, best_dst = got
