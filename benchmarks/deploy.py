@@ -23,12 +23,12 @@ from pathlib import Path
 
 import torch
 
+import _timing
 import pagtm
 from pagtm.bench.machine import emulation_warning
 from pagtm.bench.report import environment, machine_label
 from pagtm.bench.runtimes import export_onnx, exported_runner, torch_runner
-from pagtm.bench.allocator import choose_allocator
-from pagtm.bench.throughput import keep_kernels_cached, time_callables
+from pagtm.bench.throughput import time_callables
 
 
 TORCH_RUNTIMES = ("eager", "bf16", "bf16-weights", "compile-fp32", "compile-bf16", "compile-bf16-weights")
@@ -59,16 +59,11 @@ def main() -> None:
                     f"{DEFAULT_RUNTIMES}; on a CPU that emulates bf16, its bf16 runtimes are left out unless named)")
     ap.add_argument("--compile", action="store_true", help="also torch.compile (bf16 autocast, and bf16 weights "
                     "with inductor freezing); slow to build")
-    ap.add_argument("--keep-freed-memory", action="store_true",
-                    help="glibc malloc keeps freed memory (no page faults per forward; pagtm.bench.allocator)")
+    _timing.add_memory_flag(ap)
     ap.add_argument("--out", default="runs/deploy")
     args = ap.parse_args()
-    keep_kernels_cached()  # before the first model runs: configurations interleave
-    try:
-        malloc = choose_allocator(args.keep_freed_memory)
-    except RuntimeError as e:
-        raise SystemExit(f"--keep-freed-memory: {e}") from None
-    base = (pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model))
+    malloc = _timing.prepare(args)
+    base = _timing.load_model(args.model)
     x = torch.randn(args.batch_size, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
     methods = ["none"] + [m for m in args.methods.split(",") if m]
     warning = emulation_warning("cpu", torch.bfloat16)

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import torch
 
+import _timing
 import pagtm
-from pagtm.bench.allocator import choose_allocator
-from pagtm.bench.throughput import keep_kernels_cached, time_callables
+from pagtm.bench.throughput import time_callables
 
 
 def main() -> None:
@@ -29,15 +29,11 @@ def main() -> None:
     ap.add_argument("--methods", default="tome,pagtm")
     ap.add_argument("--rs", default="0.3,0.5")
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
-    ap.add_argument("--keep-freed-memory", action="store_true", help="glibc keeps freed memory (no page faults)")
+    _timing.add_memory_flag(ap)
     ap.add_argument("--out", default="runs/overhead")
     args = ap.parse_args()
-    keep_kernels_cached()
-    try:
-        malloc = choose_allocator(args.keep_freed_memory)
-    except RuntimeError as e:
-        raise SystemExit(f"--keep-freed-memory: {e}") from None
-    model = pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model)
+    malloc = _timing.prepare(args)
+    model = _timing.load_model(args.model)
     x = torch.randn(args.batch_size, 3, args.size, args.size)
     configs: dict[str, tuple[str, dict] | None] = {"none": None}
     for m in args.methods.split(","):

@@ -18,8 +18,8 @@ from pathlib import Path
 import torch
 from torch.profiler import ProfilerActivity, profile
 
+import _timing
 import pagtm
-from pagtm.bench.allocator import choose_allocator
 
 
 def main() -> None:
@@ -33,15 +33,12 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="profile under torch.autocast bfloat16")
     ap.add_argument("--variants", action="store_true", help="also PAGTM without some terms (where the time goes)")
     ap.add_argument("--tokens-per-layer", type=int, default=None, help="remove this many tokens per block instead of --r")
-    ap.add_argument("--keep-freed-memory", action="store_true", help="glibc keeps freed memory (no page faults)")
+    _timing.add_memory_flag(ap)
     ap.add_argument("--delta", action="store_true", help="per op: time against the unreduced model's, most added first")
     ap.add_argument("--repeats", type=int, default=3, help="profiled forwards per configuration (times averaged)")
     args = ap.parse_args()
-    try:
-        choose_allocator(args.keep_freed_memory)
-    except RuntimeError as e:
-        raise SystemExit(f"--keep-freed-memory: {e}") from None
-    model = pagtm.models.load(args.model) if args.model == "dinov2_vits14" else pagtm.models.create_model(args.model)
+    _timing.prepare(args)
+    model = _timing.load_model(args.model)
     x = torch.randn(args.batch_size, 3, args.size, args.size)
     configs = {m: (m, {}) for m in ("none", "tome", "tofu", "pagtm")}
     if args.variants:

@@ -12,11 +12,10 @@ from pathlib import Path
 
 import torch
 
+import _timing
 import pagtm
 from pagtm.bench import Config, bench, markdown_table
 from pagtm.bench.report import environment, machine_label
-from pagtm.bench.allocator import choose_allocator
-from pagtm.bench.throughput import keep_kernels_cached
 from pagtm.merging import fused, sdpa
 
 
@@ -48,15 +47,10 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
-    ap.add_argument("--keep-freed-memory", action="store_true",
-                    help="glibc malloc keeps freed memory (no page faults per forward; pagtm.bench.allocator)")
+    _timing.add_memory_flag(ap)
     ap.add_argument("--out", default="runs/table3")
     args = ap.parse_args()
-    keep_kernels_cached()  # before the first model runs: configurations interleave
-    try:
-        malloc = choose_allocator(args.keep_freed_memory)
-    except RuntimeError as e:
-        raise SystemExit(f"--keep-freed-memory: {e}") from None
+    malloc = _timing.prepare(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = environment()

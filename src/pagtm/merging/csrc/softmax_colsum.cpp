@@ -196,6 +196,27 @@ WholeAttention whole_attention(const at::Tensor& q, const at::Tensor& k, const a
   return {b, at::empty({B, N, H, D}, q.options()), at::empty({B, H, N}, q.options().dtype(at::kFloat))};
 }
 
+// One (image, head) task of q, k, v [B, H, N, D] (bh = img * H + h): where its rows start, its
+// column sums (zeroed here; the softmax adds into them) and its row of the key bias (null if none).
+template <typename T>
+struct HeadTask {
+  int64_t img, h;
+  const T *q, *k, *v;
+  float* colsum;
+  const float* bias;
+};
+
+template <typename T>
+HeadTask<T> head_task(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const WholeAttention& w,
+                      int64_t bh) {
+  const int64_t H = q.size(1), N = q.size(2), img = bh / H, h = bh % H;
+  float* acc = w.colsum.data_ptr<float>() + bh * N;
+  std::fill(acc, acc + N, 0.f);
+  const float* bp = w.bias_ptr();
+  auto at_head = [&](const at::Tensor& t) -> const T* { return t.data_ptr<T>() + img * t.stride(0) + h * t.stride(1); };
+  return {img, h, at_head(q), at_head(k), at_head(v), acc, bp ? bp + img * N : nullptr};
+}
+
 // The whole explicit attention, one (image, head) per task: its [N, N] logits (1.1 MB in float32)
 // stay in L2 from the q k^T matmul through the softmax to the probabilities @ v, which is written
 // straight into the [B, N, H, D] layout the output projection reads. Faster than the batched
@@ -206,7 +227,6 @@ std::vector<at::Tensor> attention_colsum(const at::Tensor& q, const at::Tensor& 
                                          const std::optional<at::Tensor>& bias) {
   const WholeAttention w = whole_attention(q, k, v, bias);
   const int64_t B = q.size(0), H = q.size(1), N = q.size(2);
-  const float* bp = w.bias_ptr();
   const at::Tensor& out = w.out;
   const at::Tensor& colsum = w.colsum;
   dispatch_float(q.scalar_type(), "attention_colsum: float32, bfloat16 or float16, got ", [&](auto tag) {
@@ -216,15 +236,12 @@ std::vector<at::Tensor> attention_colsum(const at::Tensor& q, const at::Tensor& 
       at::ThreadLocalStateGuard guard(tls);
       std::vector<float> buf(row_buffer(N));
       for (int64_t bh = begin; bh < end; ++bh) {
-        const int64_t img = bh / H, h = bh % H;
-        at::Tensor S = at::mm(q[img][h], k[img][h].t());  // [N, N]
-        float* acc = colsum.data_ptr<float>() + bh * N;
-        std::fill(acc, acc + N, 0.f);
-        const float* row_bias = bp ? bp + img * N : nullptr;
+        const HeadTask<T> t = head_task<T>(q, k, v, w, bh);
+        at::Tensor S = at::mm(q[t.img][t.h], k[t.img][t.h].t());  // [N, N]
         T* rows = S.data_ptr<T>();
-        for (int64_t i = 0; i < N; ++i) softmax_row(rows + i * N, rows + i * N, 1.f, row_bias, buf.data(), acc, N);
-        at::Tensor o = out.select(0, img).select(1, h);  // [N, D], row stride H * D
-        at::mm_out(o, S, v[img][h]);
+        for (int64_t i = 0; i < N; ++i) softmax_row(rows + i * N, rows + i * N, 1.f, t.bias, buf.data(), t.colsum, N);
+        at::Tensor o = out.select(0, t.img).select(1, t.h);  // [N, D], row stride H * D
+        at::mm_out(o, S, v[t.img][t.h]);
       }
     });
   });
@@ -354,7 +371,6 @@ std::vector<at::Tensor> brgemm_attention_fp32(const at::Tensor& q, const at::Ten
   const int64_t B = q.size(0), H = q.size(1), N = q.size(2), D = q.size(3);
   const int64_t Nk = (N + kKeyBlock - 1) / kKeyBlock * kKeyBlock;
   const int64_t ldl = Nk + 16;  // off a power of two (see attention_colsum_brgemm)
-  const float* bp = w.bias_ptr();
   const at::Tensor& out = w.out;
   const at::Tensor& colsum = w.colsum;
   const float fscale = static_cast<float>(scale);
@@ -363,32 +379,26 @@ std::vector<at::Tensor> brgemm_attention_fp32(const at::Tensor& q, const at::Ten
   at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
     std::vector<float> k_t(D * Nk), logits(kQueryBlock * ldl), buf(row_buffer(N));
     for (int64_t bh = begin; bh < end; ++bh) {
-      const int64_t img = bh / H, h = bh % H;
-      const float* qh = q.data_ptr<float>() + img * q.stride(0) + h * q.stride(1);
-      const float* kh = k.data_ptr<float>() + img * k.stride(0) + h * k.stride(1);
-      const float* vh = v.data_ptr<float>() + img * v.stride(0) + h * v.stride(1);
+      const HeadTask<float> t = head_task<float>(q, k, v, w, bh);
       for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {  // k^T, one [D, kKeyBlock] block at a time
         const int64_t rows = std::min(kKeyBlock, N - j0);
         float* dst = k_t.data() + j0 * D;
-        at::vec::transpose_mxn<float>(kh + j0 * sk, sk, dst, kKeyBlock, static_cast<int>(rows), static_cast<int>(D));
+        at::vec::transpose_mxn<float>(t.k + j0 * sk, sk, dst, kKeyBlock, static_cast<int>(rows), static_cast<int>(D));
         if (rows < kKeyBlock) {
           for (int64_t d = 0; d < D; ++d) std::fill(dst + d * kKeyBlock + rows, dst + (d + 1) * kKeyBlock, 0.f);
         }
       }
-      float* acc = colsum.data_ptr<float>() + bh * N;
-      std::fill(acc, acc + N, 0.f);
-      const float* row_bias = bp ? bp + img * N : nullptr;
       for (int64_t i0 = 0; i0 < N; i0 += kQueryBlock) {
         const int64_t m = std::min(kQueryBlock, N - i0);
-        block_logits(qh + i0 * sq, sq, m, D, Nk, k_t.data(), logits.data(), ldl);
+        block_logits(t.q + i0 * sq, sq, m, D, Nk, k_t.data(), logits.data(), ldl);
         for (int64_t r = 0; r < m; ++r) {
           float* row = logits.data() + r * ldl;
-          softmax_row(row, row, fscale, row_bias, buf.data(), acc, N);
+          softmax_row(row, row, fscale, t.bias, buf.data(), t.colsum, N);
         }
-        float* o = out.data_ptr<float>() + ((img * N + i0) * H + h) * D;  // rows of out[img, i0:, h, :]
+        float* o = out.data_ptr<float>() + ((t.img * N + i0) * H + t.h) * D;  // rows of out[img, i0:, h, :]
         for (int64_t c0 = 0; c0 < N; c0 += kValueChunk) {
           const int64_t kc = std::min(kValueChunk, N - c0);
-          blas::brgemm(m, D, kc, ldl, sv, H * D, c0 > 0, logits.data() + c0, vh + c0 * sv, o, false);
+          blas::brgemm(m, D, kc, ldl, sv, H * D, c0 > 0, logits.data() + c0, t.v + c0 * sv, o, false);
         }
       }
     }
@@ -434,7 +444,6 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
   // row strides of the logits and probabilities blocks: off powers of two (512 keys in float32
   // rows of 2 KB made q k^T ~2x slower: every row's store hit the same cache sets)
   const int64_t ldl = Nk + 16, ldp = Nk + 32;
-  const float* bp = w.bias_ptr();
   const at::Tensor& out = w.out;
   const at::Tensor& colsum = w.colsum;
   const float fscale = static_cast<float>(scale);
@@ -448,33 +457,27 @@ std::vector<at::Tensor> attention_colsum_brgemm(const at::Tensor& q, const at::T
         std::vector<T> k_packed(D * Nk), v_packed(Nk * D), probs(kQueryBlock * ldp);
         std::vector<float> logits(kQueryBlock * ldl), o(kQueryBlock * D), buf(row_buffer(N));
         for (int64_t bh = begin; bh < end; ++bh) {
-          const int64_t img = bh / H, h = bh % H;
-          const T* qh = q.data_ptr<T>() + img * q.stride(0) + h * q.stride(1);
-          const T* kh = k.data_ptr<T>() + img * k.stride(0) + h * k.stride(1);
-          const T* vh = v.data_ptr<T>() + img * v.stride(0) + h * v.stride(1);
+          const HeadTask<T> t = head_task<T>(q, k, v, w, bh);
           for (int64_t j0 = 0; j0 < Nk; j0 += kKeyBlock) {  // packed k^T, one [D, kKeyBlock] block at a time
-            pack_transposed(kh + j0 * sk, sk, std::min(kKeyBlock, N - j0), D, kKeyBlock, k_packed.data() + j0 * D);
+            pack_transposed(t.k + j0 * sk, sk, std::min(kKeyBlock, N - j0), D, kKeyBlock, k_packed.data() + j0 * D);
           }
           for (int64_t c0 = 0; c0 < Nk; c0 += kValueChunk) {  // packed v, one chunk of keys at a time
             const int64_t kc = std::min(kValueChunk, Nk - c0);
-            pack_rows(vh + c0 * sv, sv, std::min(kc, N - c0), kc, D, v_packed.data() + c0 * D);
+            pack_rows(t.v + c0 * sv, sv, std::min(kc, N - c0), kc, D, v_packed.data() + c0 * D);
           }
-          float* acc = colsum.data_ptr<float>() + bh * N;
-          std::fill(acc, acc + N, 0.f);
-          const float* row_bias = bp ? bp + img * N : nullptr;
           for (int64_t i0 = 0; i0 < N; i0 += kQueryBlock) {
             const int64_t m = std::min(kQueryBlock, N - i0);
-            block_logits(qh + i0 * sq, sq, m, D, Nk, k_packed.data(), logits.data(), ldl);
+            block_logits(t.q + i0 * sq, sq, m, D, Nk, k_packed.data(), logits.data(), ldl);
             for (int64_t r = 0; r < m; ++r) {
               T* pr = probs.data() + r * ldp;
-              softmax_row(logits.data() + r * ldl, pr, fscale, row_bias, buf.data(), acc, N);  // pr[N:Nk] stay 0
+              softmax_row(logits.data() + r * ldl, pr, fscale, t.bias, buf.data(), t.colsum, N);  // pr[N:Nk] stay 0
             }
             for (int64_t c0 = 0; c0 < Nk; c0 += kValueChunk) {
               const int64_t kc = std::min(kValueChunk, Nk - c0);
               blas::brgemm(m, D, kc, ldp, D, D, c0 > 0, probs.data() + c0, v_packed.data() + c0 * D, o.data());
             }
             for (int64_t r = 0; r < m; ++r) {  // -> out[img, i0 + r, h, :]
-              T* dst = out.data_ptr<T>() + ((img * N + i0 + r) * H + h) * D;
+              T* dst = out.data_ptr<T>() + ((t.img * N + i0 + r) * H + t.h) * D;
               const float* orow = o.data() + r * D;
               int64_t d = 0;
               for (; d + W <= D; d += W) {

@@ -1,0 +1,33 @@
+"""Shared by the timed benchmarks: the allocator flag, what runs before the first forward, the model."""
+
+from __future__ import annotations
+
+import argparse
+
+from torch import nn
+
+import pagtm
+from pagtm.bench.allocator import choose_allocator
+from pagtm.bench.throughput import keep_kernels_cached
+
+KEEP_FREED_MEMORY_HELP = "glibc malloc keeps freed memory (no page faults per forward; pagtm.bench.allocator)"
+
+
+def add_memory_flag(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--keep-freed-memory", action="store_true", help=KEEP_FREED_MEMORY_HELP)
+
+
+def prepare(args: argparse.Namespace) -> str:
+    """Before the first oneDNN op: keep kernels cached (configurations interleave) and pick the
+    allocator. Returns its label for the table titles; exits naming the flag where it is refused."""
+    keep_kernels_cached()
+    try:
+        return choose_allocator(args.keep_freed_memory)
+    except RuntimeError as e:
+        raise SystemExit(f"--keep-freed-memory: {e}") from None
+
+
+def load_model(name: str) -> nn.Module:
+    """The embedded ViT-S/14 with its weights; any other model with random weights (its cost
+    does not depend on them)."""
+    return pagtm.models.load(name) if name == "dinov2_vits14" else pagtm.models.create_model(name)
