@@ -259,7 +259,8 @@ def test_kernel_command_builds_or_says_why(monkeypatch):
         import torch
 
         bf16 = ("bf16: PAGTM's attention runs in one brgemm kernel" if fused.brgemm_applies(torch.bfloat16)
-                else "bf16: this CPU does not pack bf16 for oneDNN's brgemm")
+                else "PAGTM's attention runs in the fp32 brgemm kernel on fp32 copies" if fused.brgemm_upcasts(torch.bfloat16)
+                else "bf16: this CPU does not pack bf16 for oneDNN's brgemm; PAGTM's attention runs batched")
         assert bf16 in res.output  # which attention bf16 PAGTM runs here, said
         assert "PAGTM's pair selection: one pass of the fused kernel" in res.output
     else:  # no compiler here: the reason and the fix, not a traceback

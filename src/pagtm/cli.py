@@ -917,6 +917,9 @@ def kernel_cmd():
     for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
         if fused.brgemm_applies(dtype):
             click.echo(f"{name}: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: batched)")
+        elif fused.brgemm_upcasts(dtype):
+            click.echo(f"{name}: this CPU does not pack {name} for oneDNN's brgemm; PAGTM's attention runs in the "
+                       f"fp32 brgemm kernel on fp32 copies of q, k, v ({fused.BRGEMM_ENV}=0: batched)")
         elif fused.brgemm_enabled() and fused.enabled():
             click.echo(f"{name}: this CPU does not pack {name} for oneDNN's brgemm; PAGTM's attention runs batched")
     if fused.brgemm_applies(torch.float32):

@@ -42,8 +42,9 @@ def test_bf16_importance_is_float32_and_close():
     assert abs(extras.importance.sum(dim=1).double().mean().item() - 1.0) < 1e-2  # a distribution over keys
 
 
-# float32: the per-head kernel; bf16 with head size 4: the batched path; 16: the brgemm kernel
-# where the CPU packs bf16 (all three return the same [B, N, H, D] layout the fake op declares)
+# float32: the per-head kernel; bf16 with head size 4: the batched path where the CPU packs bf16,
+# 16: the brgemm kernel there; where the CPU emulates bf16, both the float32 kernel on float32
+# copies (every path returns the same [B, N, H, D] layout the fake op declares)
 @pytest.mark.parametrize("dtype,head_dim", [(torch.float32, 4), (torch.bfloat16, 4), (torch.bfloat16, 16)])
 def test_importance_op_for_compile_passes_opcheck(dtype, head_dim):
     q, k, v = _qkv(B=2, H=2, N=9, D=head_dim, dtype=dtype)

@@ -99,6 +99,12 @@ def test_fused_kernel_is_what_a_pagtm_forward_runs(kernel, vits14, monkeypatch):
                 with fused.brgemm_turned_off():
                     vits14.forward_features(x)
                 assert ("whole", False) in ran and ("softmax", True) in ran, ran  # batched, fused softmax
+            elif fused.brgemm_upcasts(torch.bfloat16):
+                assert ran and set(ran) == {("whole", True)}, ran  # bf16 emulated: the float32 kernel on copies
+                ran.clear()
+                with fused.brgemm_turned_off():
+                    vits14.forward_features(x)
+                assert ("whole", False) in ran and ("softmax", True) in ran, ran  # batched, fused softmax
             else:
                 assert ("softmax", True) in ran and ("whole", True) not in ran, ran  # bf16: the fused softmax
         monkeypatch.setenv(fused.ENV, "0")
@@ -127,8 +133,8 @@ def test_whole_attention_matches_float64(kernel, dtype, tol, n, with_bias):
     # bf16: the logits themselves are rounded to bf16 by the first matmul (as on the batched path)
     assert ((sums.double() - want).abs() / want).max().item() < (1e-2 if dtype != torch.float32 else 2e-5)
     got = fused.attention_colsum(q, k, v, 64**-0.5, bias)
-    if fused.brgemm_applies(dtype):  # the brgemm kernel (tested below); this one with it turned off
-        assert got is not None and got[0].transpose(1, 2).is_contiguous()
+    if fused.brgemm_applies(dtype) or fused.brgemm_upcasts(dtype):  # the brgemm kernel (tested below);
+        assert got is not None and got[0].transpose(1, 2).is_contiguous()  # this one with it turned off
         with fused.brgemm_turned_off():
             got = fused.attention_colsum(q, k, v, 64**-0.5, bias)
     if dtype in fused.WHOLE_ATTENTION_DTYPES:
@@ -144,7 +150,7 @@ def _need_brgemm(dtype):
                     "ATen matmuls per (image, head) there, as tested above")
     if not fused.brgemm_applies(dtype):
         pytest.skip("this CPU does not pack bf16 for oneDNN's brgemm (no AMX/AVX512-BF16): PAGTM's bf16 "
-                    "attention runs batched there, as tested above")
+                    "attention runs the float32 kernel on float32 copies there (tested below), or batched")
 
 
 @pytest.fixture(scope="module")
@@ -226,6 +232,58 @@ def test_attention_mode_names_the_kernel(brgemm):
     with fused.turned_off():
         assert fused.attention_mode("cpu", torch.bfloat16) == "unfused"
     assert not fused.brgemm_applies(torch.bfloat16, head_dim=80)  # not a packed width: batched
+
+
+@pytest.fixture(scope="module")
+def upcast(kernel):
+    if not fused.brgemm_upcasts(torch.bfloat16):
+        pytest.skip("this CPU packs bf16 for oneDNN's brgemm (or runs no float32 brgemm): its bf16 attention "
+                    "takes the packed kernel or the batched path, as tested above")
+    return kernel
+
+
+@pytest.mark.parametrize("dtype,out_tol", [(torch.bfloat16, 2e-2), (torch.float16, 3e-3)])
+@pytest.mark.parametrize("n,d", [(33, 64), (530, 64), (200, 80)])
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_emulated_16bit_attention_runs_the_float32_kernel(upcast, monkeypatch, dtype, out_tol, n, d, with_bias):
+    """Where the CPU emulates bf16/fp16, PAGTM's attention runs the float32 brgemm kernel on exact
+    float32 copies: only the output is rounded to the dtype, the importance is float32-accurate
+    (the batched path rounds logits and probabilities to the dtype)."""
+    q, k, v = _strided_qkv(2, n, 3, d, seed=n + d, dtype=dtype)
+    bias = torch.rand(2, n, generator=torch.Generator().manual_seed(8), dtype=torch.float64).log() if with_bias else None
+    scale = d**-0.5
+    probs = (q.double() @ k.double().transpose(-2, -1) * scale + (0 if bias is None else bias[:, None, None, :])).softmax(-1)
+    seen = []
+    real = torch.ops.pagtm_kernels.attention_colsum_brgemm
+
+    class Spy:  # torch.ops namespaces take no monkeypatching of their ops: wrap the namespace
+        def __getattr__(self, name):
+            if name != "attention_colsum_brgemm":
+                return getattr(torch.ops.pagtm_kernels, name)
+            return lambda *a: seen.append(a[0].dtype) or real(*a)
+
+    monkeypatch.setitem(fused._state, "ops", Spy())
+    out, extras = A.attention(q, k, v, None if bias is None else bias.float(), return_importance=True)
+    assert seen == [torch.float32]  # the float32 kernel ran, once, on float32 copies
+    assert out.dtype == dtype and out.shape == (2, n, 3 * d)
+    want = (probs @ v.double()).transpose(1, 2).reshape(2, n, 3 * d)
+    assert (out.double() - want).abs().max().item() < out_tol  # the output's own rounding
+    ref = probs.mean(dim=(1, 2))
+    assert ((extras.importance.double() - ref).abs() / ref).max().item() < 2e-5  # float32, not the dtype's
+    with fused.brgemm_turned_off():  # the batched path instead
+        out_b, extras_b = A.attention(q, k, v, None if bias is None else bias.float(), return_importance=True)
+    assert seen == [torch.float32] and not torch.equal(extras_b.importance, extras.importance)
+
+
+def test_attention_mode_names_the_float32_kernel_where_16bit_is_emulated(upcast):
+    for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
+        assert fused.attention_mode("cpu", dtype) == "brgemm-fp32"
+        assert fused.attention_mode("cuda", dtype) == "unfused"
+        assert f"{name} attention in the fp32 brgemm kernel (this CPU does not pack {name}" in fused.describe(dtype)
+        with fused.brgemm_turned_off():
+            assert fused.attention_mode("cpu", dtype) == "fused"
+            assert fused.describe(dtype).endswith(f"{name} attention batched (PAGTM_BRGEMM_ATTENTION=0)")
+    assert not fused.brgemm_upcasts(torch.float32)  # float32 runs the kernel as it is
 
 
 def test_a_failed_build_warns_once_and_runs_unfused(monkeypatch):

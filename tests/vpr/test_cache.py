@@ -109,9 +109,10 @@ def test_padded_sdpa_keys_are_part_of_the_bf16_key(vits14, small_set, tmp_path, 
 
 
 def test_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
-    """PAGTM runs its attention in the brgemm kernel or without it (bf16 batched, float32 ATen
-    matmuls per head): the two round differently, cached apart, in each dtype where the CPU runs
-    the kernel; where it cannot, both runs took the same path and share their entry."""
+    """PAGTM runs its attention in the brgemm kernel (bf16 packed, or on float32 copies where the
+    CPU emulates bf16) or without it (bf16 batched, float32 ATen matmuls per head): the two round
+    differently, cached apart, in each dtype where the CPU runs the kernel; where it cannot, both
+    runs took the same path and share their entry."""
     from pagtm.merging import fused
 
     cache = tmp_path / "cache"
@@ -119,7 +120,7 @@ def test_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, 
         for dtype in ("bf16", "fp32"):
             _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2  # once each, then read back
-    ran_brgemm = [fused.brgemm_applies(dt) for dt in (torch.bfloat16, torch.float32)]
+    ran_brgemm = [fused.attention_mode("cpu", dt).startswith("brgemm") for dt in (torch.bfloat16, torch.float32)]
     monkeypatch.setenv(fused.BRGEMM_ENV, "0")
     for dtype in ("bf16", "fp32"):
         _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)

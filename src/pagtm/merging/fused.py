@@ -22,8 +22,10 @@ softmax and column sums, probabilities @ V, as PyTorch's own CPU flash attention
 online rescaling (a whole row of logits fits in cache), so no [B, H, N, N] tensor is written and
 in bf16 the logits are not rounded. It runs in float32 wherever oneDNN's float32 brgemm does
 (AVX512 and AVX2 CPUs), and in bf16/fp16 where the CPU packs that dtype for it (AMX,
-AVX512-BF16). ``PAGTM_BRGEMM_ATTENTION=0`` sends float32 to ``attention_colsum`` (ATen matmuls
-around the same softmax per (image, head), before 0.9.0) and bf16/fp16 to the batched path.
+AVX512-BF16); on CPUs that emulate bf16/fp16 those run the float32 kernel on float32 copies of
+q, k, v (:func:`brgemm_upcasts`). ``PAGTM_BRGEMM_ATTENTION=0`` sends float32 to
+``attention_colsum`` (ATen matmuls around the same softmax per (image, head), before 0.9.0) and
+bf16/fp16 to the batched path.
 """
 
 from __future__ import annotations
@@ -145,6 +147,8 @@ def _describe_attention(dtype: torch.dtype | None, device: str) -> str:
         other = "per (image, head)" if dtype in WHOLE_ATTENTION_DTYPES else "batched"
         if brgemm_applies(dtype):
             text += f", {name} attention in one brgemm kernel"
+        elif brgemm_upcasts(dtype):
+            text += f", {name} attention in the fp32 brgemm kernel (this CPU does not pack {name} for brgemm)"
         elif not brgemm_enabled():
             text += f", {name} attention {other} ({BRGEMM_ENV}=0)"
         else:
@@ -227,13 +231,31 @@ def brgemm_applies(dtype: torch.dtype, head_dim: int = 64) -> bool:
     return ops is not None and bool(ops.brgemm_packs(dtype))
 
 
+def brgemm_upcasts(dtype: torch.dtype) -> bool:
+    """Whether PAGTM's explicit attention in bf16/fp16 (CPU) runs the float32 brgemm kernel on
+    float32 copies of q, k, v: where this CPU does not pack ``dtype`` for oneDNN's brgemm (it has
+    no AMX/AVX512-BF16/FP16 and emulates 16-bit matmuls) but runs its float32 brgemm. The copies
+    are exact (every bf16/fp16 value is a float32), only the output is rounded back to ``dtype``;
+    on an AVX2 CPU one ViT-S attention with importance took 51 ms this way against 1052 ms on the
+    batched path, about SDPA's 50 ms in bf16 there (docs/deployment.md). ``PAGTM_BRGEMM_ATTENTION=0``
+    turns it off (batched path)."""
+    if dtype not in (torch.bfloat16, torch.float16) or not brgemm_enabled():
+        return False
+    ops = _op_or_none()
+    return ops is not None and not bool(ops.brgemm_packs(dtype)) and bool(ops.brgemm_packs(torch.float32))
+
+
 def attention_mode(device_type: str, dtype: torch.dtype | None) -> str:
     """Which explicit attention PAGTM's importance runs for activations of ``dtype``: "brgemm"
-    (the whole attention in one kernel), "fused" (batched matmuls around the fused softmax) or
-    "unfused". Caches of results key on it: the three round differently."""
+    (the whole attention in one kernel), "brgemm-fp32" (16-bit activations through the float32
+    kernel, :func:`brgemm_upcasts`), "fused" (batched matmuls around the fused softmax) or
+    "unfused". Caches of results key on it: they round differently."""
     m = mode(device_type)
-    if m == "fused" and dtype is not None and brgemm_applies(dtype):
-        return "brgemm"
+    if m == "fused" and dtype is not None and device_type == "cpu":
+        if brgemm_applies(dtype):
+            return "brgemm"
+        if brgemm_upcasts(dtype):
+            return "brgemm-fp32"
     return m
 
 
@@ -246,7 +268,8 @@ def attention_colsum(q: Tensor, k: Tensor, v: Tensor, scale: float,
     Returns (out [B, H, N, D], a view of a [B, N, H, D] tensor, so ``out.transpose(1, 2)`` is
     contiguous; column sums [B, H, N] float32), or None where no such kernel applies: float32
     (:data:`WHOLE_ATTENTION_DTYPES`) and bf16/fp16 where :func:`brgemm_applies` run one, other
-    dtypes and :func:`applies` saying no take the batched path.
+    dtypes and :func:`applies` saying no take the batched path; bf16/fp16 where the CPU does
+    not pack them run the float32 brgemm kernel on float32 copies (:func:`brgemm_upcasts`).
     """
     if q.dim() != 4 or any(t.stride(-1) != 1 for t in (q, k, v)) or not applies(q):
         return None
@@ -254,6 +277,9 @@ def attention_colsum(q: Tensor, k: Tensor, v: Tensor, scale: float,
     aligned = q.dtype == torch.float32 or (k.stride(2) % 2 == 0 and k.data_ptr() % 4 == 0)
     if brgemm_applies(q.dtype, q.shape[-1]) and aligned:
         out, sums = _state["ops"].attention_colsum_brgemm(q, k, v, key_bias, scale)
+    elif brgemm_upcasts(q.dtype):  # 16-bit matmuls emulated here: the float32 kernel on exact copies
+        out, sums = _state["ops"].attention_colsum_brgemm(q.float(), k.float(), v.float(), key_bias, scale)
+        out = out.to(q.dtype)  # [B, N, H, D] kept
     elif q.dtype in WHOLE_ATTENTION_DTYPES:
         out, sums = _state["ops"].attention_colsum(q * scale, k, v, key_bias)  # the bias made float32 there
     else:
