@@ -239,10 +239,8 @@ def brgemm_upcasts(dtype: torch.dtype) -> bool:
     on an AVX2 CPU one ViT-S attention with importance took 51 ms this way against 1052 ms on the
     batched path, about SDPA's 50 ms in bf16 there (docs/deployment.md). ``PAGTM_BRGEMM_ATTENTION=0``
     turns it off (batched path)."""
-    if dtype not in (torch.bfloat16, torch.float16) or not brgemm_enabled():
-        return False
-    ops = _op_or_none()
-    return ops is not None and not bool(ops.brgemm_packs(dtype)) and bool(ops.brgemm_packs(torch.float32))
+    # brgemm_applies at DINOv2's head size 64 is "packed", whatever the head size asked for later
+    return dtype in (torch.bfloat16, torch.float16) and not brgemm_applies(dtype) and brgemm_applies(torch.float32)
 
 
 def attention_mode(device_type: str, dtype: torch.dtype | None) -> str:
