@@ -8,7 +8,8 @@ each, the nearest multiple of 16), one attention of a [batch, heads, N, head_dim
 and float32: SDPA on the keys as they are, SDPA with the keys padded to a multiple of 16 and
 masked (what merging blocks run), each without and with a key bias (ToMe's proportional
 attention), and PAGTM's explicit attention with importance as it runs (the brgemm kernel where
-oneDNN's brgemm runs: float32, and bf16 where the CPU packs bf16) and, next to it, what runs
+oneDNN's brgemm runs: float32, bf16 where the CPU packs bf16, and bf16 on float32 copies where
+the CPU emulates it) and, next to it, what runs
 without that kernel (PAGTM_BRGEMM_ATTENTION=0): in bf16 batched (bmm, fused softmax, bmm: before
 0.8.0), in float32 ATen matmuls per (image, head) around the fused softmax (before 0.9.0).
 q/k/v are strided views of one qkv tensor, as in a ViT.
@@ -53,7 +54,8 @@ def variants(q, k, v, bias):
     if q.dtype in sdpa.REDUCED:
         out.update({"padded": padded(None), "padded, bias": padded(bias)})
     out["explicit + importance"] = lambda: A._chunked_explicit(q, k, v, scale, None)  # what PAGTM runs
-    if fused.brgemm_applies(q.dtype, q.shape[-1]):  # there the brgemm kernel: the path without it next to it
+    if fused.brgemm_applies(q.dtype, q.shape[-1]) or fused.brgemm_upcasts(q.dtype):
+        # there the brgemm kernel (packed or on float32 copies): the path without it next to it
         def without_brgemm():
             with fused.brgemm_turned_off():
                 return A._chunked_explicit(q, k, v, scale, None)

@@ -236,8 +236,8 @@ def brgemm_upcasts(dtype: torch.dtype) -> bool:
     float32 copies of q, k, v: where this CPU does not pack ``dtype`` for oneDNN's brgemm (it has
     no AMX/AVX512-BF16/FP16 and emulates 16-bit matmuls) but runs its float32 brgemm. The copies
     are exact (every bf16/fp16 value is a float32), only the output is rounded back to ``dtype``;
-    on an AVX2 CPU one ViT-S attention with importance took 51 ms this way against 1052 ms on the
-    batched path, about SDPA's 50 ms in bf16 there (docs/deployment.md). ``PAGTM_BRGEMM_ATTENTION=0``
+    on an AVX2 CPU one ViT-S attention with importance at 530 tokens took 45 ms this way against
+    1410 ms on the batched path and 58 ms for SDPA in bf16 (``benchmarks/attention_lengths.py``). ``PAGTM_BRGEMM_ATTENTION=0``
     turns it off (batched path)."""
     # brgemm_applies at DINOv2's head size 64 is "packed", whatever the head size asked for later
     return dtype in (torch.bfloat16, torch.float16) and not brgemm_applies(dtype) and brgemm_applies(torch.float32)
