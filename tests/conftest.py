@@ -7,7 +7,10 @@ import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("PAGTM_DATA", REPO.parent / "shared" / "data"))
+# The benchmark images of the development set-up; pagtm itself finds data through PAGTM_DATA only,
+# so the tests set it (and every command they start inherits it).
+DATA = Path(os.environ.get("PAGTM_DATA") or REPO.parent / "shared" / "data")
+os.environ["PAGTM_DATA"] = str(DATA)
 GARDENS = DATA / "gardens_point_walking"
 
 torch.set_num_threads(max(1, os.cpu_count() or 1))

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import click
 
+from .cache import CacheError
 from .merging import METHODS as REDUCTION_METHODS  # the method registry (imports torch)
 
 DEFAULT_AGGS = "cls,gem,vlad"
@@ -196,6 +197,12 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text} (run `pagtm --debug ...` for the traceback)"
 
 
+class _BadInput(click.ClickException):
+    """A value the user set (an option, an environment variable) that cannot work: exit code 2."""
+
+    exit_code = 2
+
+
 class _Main(click.Group):
     """Turns any error into one line and exit code 1 (``--debug`` re-raises), and prints warnings
     as ``warning: ...`` lines."""
@@ -211,6 +218,10 @@ class _Main(click.Group):
                 raise
             except KeyboardInterrupt:
                 raise click.Abort() from None
+            except CacheError as exc:
+                if debug:
+                    traceback.print_exc()
+                raise _BadInput(str(exc)) from None
             except Exception as exc:
                 if debug:
                     traceback.print_exc()
@@ -260,7 +271,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     import torch
 
     from . import models
-    from .models.embedded import cache_dir
+    from .cache import cache_dir
     from .vpr import Evaluator, Setup, open_dataset
     from .vpr.download import resolve
     from .vpr.evaluate import model_id
@@ -280,7 +291,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
         torch.set_num_threads(threads)
     dataset = open_dataset(resolve(data))
     dataset = (dataset.reversed() if reverse else dataset).subset(limit)
-    model = models.load(model_name, weights)
+    model = models.load(model_name, weights, cache=not no_cache)
     from .vpr.encode import weight_dtype
 
     model = model.to(weight_dtype(dtype))
@@ -944,30 +955,36 @@ def _mb(n: int) -> str:
 @cache_group.command("info")
 def cache_info_cmd():
     """Where the cache is, what it holds and how big it is."""
-    from .models.embedded import cache_dir
-    from .vpr.cache import CACHE_FORMAT, cache_summary, package_version
+    from .cache import cache_dir, cache_summary
+    from .vpr.cache import CACHE_FORMAT, package_version
 
     s = cache_summary(cache_dir())
-    click.echo(f"location: {s['location']}{'' if s['exists'] else ' (empty: nothing cached yet)'}")
+    state = "" if s["exists"] else " (empty: nothing cached yet)"
+    if s["exists"] and not s["marked"]:
+        state = " (not marked as a pagtm cache: pagtm has stored nothing here yet)"
+    click.echo(f"location: {s['location']}{state}")
     click.echo(f"keys: image contents + settings + pagtm {package_version()} + cache format {CACHE_FORMAT}")
     for kind, k in sorted(s["kinds"].items()):
         click.echo(f"  {kind}: {k['entries']} entries, {_mb(k['bytes'])}")
     for w in s["weights"]:
         click.echo(f"  weights {w['file']}: {_mb(w['bytes'])}")
+    for d in s["datasets"]:
+        click.echo(f"  downloaded dataset {d['folder']}: {_mb(d['bytes'])}")
     if s["other_bytes"]:
-        click.echo(f"  other (downloaded datasets, ...): {_mb(s['other_bytes'])}")
-    click.echo(f"total: {_mb(s['total_bytes'])}; `pagtm cache clear` removes descriptors and converted weights")
+        click.echo(f"  files pagtm did not write (never deleted): {_mb(s['other_bytes'])}")
+    click.echo(f"total: {_mb(s['total_bytes'])}; `pagtm cache clear` removes descriptors and converted weights "
+               "(--data also the downloaded datasets)")
 
 
 @cache_group.command("clear")
 @click.option("--data", "include_data", is_flag=True, help="also delete datasets downloaded into the cache")
 def cache_clear_cmd(include_data):
-    """Delete cached descriptors and converted weights (recomputed when next needed)."""
-    from .models.embedded import cache_dir
-    from .vpr.cache import clear_cache
+    """Delete what pagtm cached (recomputed when next needed); nothing pagtm did not write."""
+    from .cache import cache_dir, clear_cache
 
-    freed = clear_cache(cache_dir(), include_data)
-    click.echo(f"cleared {cache_dir()}: freed {_mb(freed)}")
+    root = cache_dir()
+    freed = clear_cache(root, include_data)
+    click.echo(f"cleared {root}: freed {_mb(freed)}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""keep_freed_memory really stops the per-forward page faults; KernelTime counts them."""
+"""keep_freed_memory changes glibc's allocation as it says; KernelTime reports getrusage's counts."""
 
 from __future__ import annotations
 
@@ -11,61 +11,65 @@ import pytest
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc and getrusage: Linux")
 
-# Three forwards of a random-weight 5-block ViT-S/14 at batch 24 after two warm-ups: its MLP
-# activations (38 MB) are above glibc's largest mmap threshold, so the default allocator maps and
-# faults them in afresh every forward (~380k faults here; 690k with all 12 blocks, at twice the
-# test's time); with freed memory kept, the heap is reused (~9k).
-_SCRIPT = textwrap.dedent("""
-    import json, sys, torch, pagtm
-    from pagtm.bench.allocator import KernelTime, keep_freed_memory
+# What keep_freed_memory changes, observed through glibc's own bookkeeping (mallinfo2, glibc >= 2.33)
+# rather than OS counters: a 64 MB malloc is above glibc's largest mmap threshold (32 MB), so by
+# default it is an mmap'ed chunk (hblkhd grows by 64 MB); with mmap off it comes from the heap
+# (hblkhd stays). Deterministic on every CPU; how many page faults that saves is a benchmark's
+# question (benchmarks/allocator_faults.py).
+_MALLINFO = textwrap.dedent("""
+    import ctypes, json, sys
+    from pagtm.bench.allocator import keep_freed_memory
     kept = keep_freed_memory() if sys.argv[1] == "keep" else None
-    model = pagtm.models.create_model("dinov2_vits14", depth=5).eval()
-    x = torch.randn(24, 3, 224, 224)
-    with torch.inference_mode():
-        for _ in range(2):
-            model(x)
-        with KernelTime() as k:
-            for _ in range(3):
-                model(x)
-    print(json.dumps({"kept": kept, "faults": k.minor_faults}))
+    libc = ctypes.CDLL("libc.so.6")
+    class Info(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in
+                    ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+                     "fordblks", "keepcost")]
+    libc.mallinfo2.restype = Info
+    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+    libc.free.argtypes = [ctypes.c_void_p]
+    before = libc.mallinfo2().hblkhd
+    p = libc.malloc(64 << 20)
+    mapped = libc.mallinfo2().hblkhd - before
+    libc.free(p)
+    print(json.dumps({"kept": kept, "mapped": mapped}))
 """)
 
 
-def _faults(mode: str) -> dict:
+def _mapped(mode: str) -> dict:
     import json
 
-    out = subprocess.run([sys.executable, "-c", _SCRIPT, mode], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", _MALLINFO, mode], capture_output=True, text=True)
+    if out.returncode != 0 and "mallinfo2" in out.stderr:
+        pytest.skip("this C library has no mallinfo2 (glibc < 2.33, or not glibc)")
+    assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-_FRESH = textwrap.dedent("""
-    import json, torch
+def test_kernel_time_is_the_difference_of_two_usages(monkeypatch):
+    """KernelTime reports what getrusage counted between enter and exit, nothing else."""
+    from types import SimpleNamespace
+
     from pagtm.bench.allocator import KernelTime
+
+    usages = iter([SimpleNamespace(ru_minflt=100, ru_stime=1.5), SimpleNamespace(ru_minflt=350, ru_stime=2.0)])
+    monkeypatch.setattr(KernelTime, "_usage", staticmethod(lambda: next(usages)))
     with KernelTime() as k:
-        torch.empty(8 << 20).fill_(1.0)  # 32 MB: above glibc's largest mmap threshold, fresh pages
-    print(json.dumps({"faults": k.minor_faults, "system_s": k.system_s}))
-""")
+        pass
+    assert (k.minor_faults, k.system_s) == (250, 0.5)
+    monkeypatch.setattr(KernelTime, "_usage", staticmethod(lambda: None))  # no resource module: zeros
+    with KernelTime() as k:
+        pass
+    assert (k.minor_faults, k.system_s) == (0, 0.0)
 
 
 @linux_only
-def test_kernel_time_counts_faults_of_fresh_memory():
-    # In a fresh process: after other tests glibc's heap may hold 32 MB of freed, already touched
-    # memory (its trim threshold grows with the mmap threshold), which serves the block faultlessly.
-    import json
-
-    out = subprocess.run([sys.executable, "-c", _FRESH], capture_output=True, text=True, check=True)
-    got = json.loads(out.stdout.strip().splitlines()[-1])
-    assert got["faults"] >= 4000, got  # 32 MB / 4 KB = 8192 pages (fewer with huge pages)
-    assert got["system_s"] >= 0
-
-
-@linux_only
-def test_keep_freed_memory_stops_page_faults():
-    default, kept = _faults("default"), _faults("keep")
+def test_keep_freed_memory_turns_off_mmap_for_large_blocks():
+    default, kept = _mapped("default"), _mapped("keep")
     if kept["kept"] is False:
         pytest.skip("malloc here is not glibc's (mallopt refused): nothing to test")
-    assert default["faults"] >= 100_000, default  # 38 MB blocks mapped and faulted in every forward
-    assert kept["faults"] < default["faults"] / 20, (kept, default)  # (0 to 9k here: the heap settles)
+    assert default["mapped"] >= 64 << 20, default  # glibc's default: a 64 MB block is its own mapping
+    assert kept["kept"] is True and kept["mapped"] == 0, kept  # mmap off: served from the heap
 
 
 def test_bench_cli_names_the_allocator(tmp_path, monkeypatch):

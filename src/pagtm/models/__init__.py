@@ -64,6 +64,7 @@ def load(
     name: str = EMBEDDED,
     weights: str | Path | None = None,
     interpolation: str | None = None,
+    cache: bool = True,
 ) -> DinoVisionTransformer:
     """A DINOv2 ViT in eval mode with real weights.
 
@@ -74,6 +75,8 @@ def load(
     interpolation: position-embedding resize (``"dinov2"``, ``"hf"`` or ``"antialias"``);
     defaults to the one of the host the weights come from (``"hf"`` for the embedded HF export,
     ``"antialias"`` for timm and Hugging Face register models).
+    cache: read and keep the converted embedded weights in the pagtm cache (False: convert
+    them in memory, touching no file).
     """
     cfg = get_config(name)
     if weights is None:
@@ -82,7 +85,7 @@ def load(
                 f"no embedded weights for {name!r} (only {EMBEDDED!r} has them); pass weights=PATH "
                 "to a checkpoint, or weights='hub' with internet"
             )
-        sd, _ = embedded_state_dict()
+        sd, _ = embedded_state_dict(use_cache=cache)
         fmt = "hf"
     elif str(weights) == "hub":
         sd, fmt = to_pagtm_state_dict(load_hub_state_dict(name))

@@ -1,9 +1,11 @@
 """The descriptor cache: arrays on disk, keyed by everything that determines them.
 
 A key hashes the image *contents* (not names or mtimes), every setting that changes the
-numbers, the pagtm version and the cache format. A damaged entry is reported with its path,
-removed and recomputed. Entries are ``<key>.npy`` with a ``<key>.json`` beside it that says
-what the key was made of (``pagtm cache info`` reads them).
+numbers, the pagtm version and the cache format. Entries are ``<key>.npy`` with a ``<key>.json``
+beside it that says what the key was made of (``pagtm cache info`` reads it) and what the array
+is: shape, dtype and the BLAKE2b digest of its bytes. An entry that does not match its record
+(damaged, zero-filled, cut, of another shape) or has none is reported with its path, removed and
+recomputed. Writes are atomic (:func:`pagtm.cache.atomic_write`).
 """
 
 from __future__ import annotations
@@ -11,15 +13,16 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from ..cache import atomic_write, cache_summary, clear_cache, ensure_root  # noqa: F401 - re-exported
+
 # Bump when the meaning of a cached array changes without any key part changing.
-CACHE_FORMAT = 2
+CACHE_FORMAT = 3  # 3: every entry records its shape, dtype and digest
 _CHUNK = 1 << 20
 
 
@@ -104,82 +107,55 @@ class DescriptorCache:
         assert self.root is not None
         return self.root / f"{key}.npy"
 
+    def _drop(self, path: Path, why: str) -> None:
+        warnings.warn(f"damaged cache entry {path} ({why}); removed it and recomputing", CacheWarning, stacklevel=3)
+        path.unlink(missing_ok=True)
+        path.with_suffix(".json").unlink(missing_ok=True)
+
     def get(self, key: str) -> np.ndarray | None:
-        """The cached array, or None when absent; a damaged entry is reported, removed, None."""
+        """The cached array, or None when absent. An entry that cannot be read, has no record
+        of its contents, or does not match it (shape, dtype, digest) is reported, removed, None."""
         if self.root is None:
             return None
         path = self.path(key)
         if not path.is_file():
             return None
         try:
-            return np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
-            warnings.warn(f"damaged cache entry {path} ({exc}); removed it and recomputing", CacheWarning, stacklevel=2)
-            path.unlink(missing_ok=True)
-            path.with_suffix(".json").unlink(missing_ok=True)
+            record = json.loads(path.with_suffix(".json").read_text()).get("array")
+        except (OSError, ValueError) as exc:
+            self._drop(path, f"its record {path.with_suffix('.json').name} is missing or unreadable: {exc}")
             return None
+        if not isinstance(record, dict):
+            self._drop(path, "its record holds no shape, dtype and digest")
+            return None
+        try:
+            value = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:
+            self._drop(path, str(exc))
+            return None
+        got = {"shape": list(value.shape), "dtype": str(value.dtype)}
+        want = {"shape": record.get("shape"), "dtype": record.get("dtype")}
+        if got != want:
+            self._drop(path, f"holds {got['dtype']} {tuple(got['shape'])}, its record says {want['dtype']} "
+                             f"{tuple(want['shape'] or ())}")
+            return None
+        if array_digest(value) != record.get("blake2b"):
+            self._drop(path, "its bytes do not match the digest recorded when it was written")
+            return None
+        return value
 
     def put(self, key: str, value: np.ndarray, **describe) -> None:
-        """Store atomically (write a temporary file, then rename): a killed run leaves no half entry."""
+        """Store atomically: the array, then its record (key parts, shape, dtype, digest); an
+        entry whose record is missing (a run killed between the two) is recomputed, never used."""
         if self.root is None:
             return
+        ensure_root(self.root.parent if self.root.name == "descriptors" else self.root)
         self.root.mkdir(parents=True, exist_ok=True)
         path = self.path(key)
-        tmp = path.with_name(f"{key}.{os.getpid()}.tmp.npy")
-        np.save(tmp, value)
-        tmp.replace(path)
-        if describe:
-            path.with_suffix(".json").write_text(json.dumps(self.parts(**describe), default=str))
+        value = np.ascontiguousarray(value)
+        record = {"shape": list(value.shape), "dtype": str(value.dtype), "blake2b": array_digest(value)}
+        text = json.dumps({**self.parts(**describe), "array": record}, default=str)
+        atomic_write(path, lambda f: np.save(f, value, allow_pickle=False))
+        atomic_write(path.with_suffix(".json"), lambda f: f.write(text.encode()))
 
 
-def cache_summary(root: str | Path) -> dict:
-    """What the cache under ``root`` holds: entries and bytes per kind, and the weight files."""
-    root = Path(root)
-    out: dict = {"location": str(root), "exists": root.is_dir(), "kinds": {}, "weights": [], "other_bytes": 0,
-                 "total_bytes": 0}
-    if not root.is_dir():
-        return out
-    desc_dir = root / "descriptors"
-    for f in sorted(root.rglob("*")):
-        if not f.is_file():
-            continue
-        size = f.stat().st_size
-        out["total_bytes"] += size
-        if f.parent == desc_dir and f.suffix == ".npy":
-            kind = "unknown"
-            meta = f.with_suffix(".json")
-            if meta.is_file():
-                try:
-                    kind = json.loads(meta.read_text()).get("kind", "unknown")
-                except (OSError, ValueError):
-                    pass
-            k = out["kinds"].setdefault(kind, {"entries": 0, "bytes": 0})
-            k["entries"] += 1
-            k["bytes"] += size
-        elif f.parent == desc_dir:
-            out["kinds"].setdefault("descriptors-metadata", {"entries": 0, "bytes": 0})
-            out["kinds"]["descriptors-metadata"]["entries"] += 1
-            out["kinds"]["descriptors-metadata"]["bytes"] += size
-        elif f.suffix == ".safetensors" and f.parent == root:
-            out["weights"].append({"file": f.name, "bytes": size})
-        else:
-            out["other_bytes"] += size
-    return out
-
-
-def clear_cache(root: str | Path, include_data: bool = False) -> int:
-    """Delete what pagtm wrote under ``root`` (descriptors, converted weights; downloaded
-    datasets under ``data/`` only with ``include_data``). Returns the bytes freed."""
-    root = Path(root)
-    freed = 0
-    if not root.is_dir():
-        return 0
-    targets = [root / "descriptors", *root.glob("*.safetensors")] + ([root / "data"] if include_data else [])
-    for t in targets:
-        if t.is_dir():
-            freed += sum(f.stat().st_size for f in t.rglob("*") if f.is_file())
-            shutil.rmtree(t)
-        elif t.is_file():
-            freed += t.stat().st_size
-            t.unlink()
-    return freed

@@ -32,7 +32,7 @@ GITHUB_API = "https://api.github.com"
 GITHUB_RAW = "https://raw.githubusercontent.com"
 VPR_BENCH_REPO = "MubarizZaffar/VPR-Bench"
 VPR_BENCH_COMMIT = "1f78cf83661886840ba4ef9ac3d66a01db2f1458"
-MARKER = ".pagtm-dataset.json"
+from ..cache import DATASET_MARKER as MARKER, cache_dir, ensure_root
 _TIMEOUT = 30
 
 
@@ -66,14 +66,10 @@ def _env(name: str, default: str) -> str:
 
 
 def data_roots() -> list[Path]:
-    """Where local copies are looked for, in order: $PAGTM_DATA, ../shared/data, the cache."""
-    from ..models.embedded import cache_dir
-
-    roots = []
-    if os.environ.get("PAGTM_DATA"):
-        roots.append(Path(os.environ["PAGTM_DATA"]))
-    roots += [Path.cwd().parent / "shared" / "data", cache_dir() / "data"]
-    return roots
+    """Where local copies are looked for, in order: ``$PAGTM_DATA`` (a folder holding datasets,
+    or several separated by ``os.pathsep``), then the datasets downloaded into the cache."""
+    roots = [Path(p).expanduser() for p in os.environ.get("PAGTM_DATA", "").split(os.pathsep) if p.strip()]
+    return roots + [cache_dir() / "data"]
 
 
 def find_local(name: str) -> Path | None:
@@ -96,9 +92,7 @@ def resolve(spec: str, download_missing: bool = True) -> str:
         return str(local)
     if not download_missing:
         raise FileNotFoundError(f"no local copy of {spec}; run `pagtm download {spec} DIR` or set PAGTM_DATA")
-    from ..models.embedded import cache_dir
-
-    target = cache_dir() / "data" / DATASETS[spec].folder
+    target = ensure_root(cache_dir()) / "data" / DATASETS[spec].folder
     try:
         return str(download(spec, target))
     except DownloadError as exc:
