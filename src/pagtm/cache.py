@@ -20,6 +20,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+from .errors import InputError
+
 MARKER = ".pagtm-cache.json"
 DATASET_MARKER = ".pagtm-dataset.json"  # written by pagtm.vpr.download into each dataset it fetched
 ENTRY_NAME = re.compile(r"^[0-9a-f]{24}\.(npy|json)$")  # DescriptorCache.key: blake2b, 12 bytes
@@ -27,7 +29,7 @@ TMP_NAME = re.compile(r"\.\d+\.tmp(\.npy|\.json)?$|\.tmp$")
 WEIGHTS_NAME = re.compile(r"^dinov2_[a-z0-9_]+_[A-Za-z0-9.\-]+\.safetensors$")
 
 
-class CacheError(ValueError):
+class CacheError(InputError):
     """The cache folder is mis-set (empty or relative ``PAGTM_CACHE``) or is not pagtm's."""
 
 

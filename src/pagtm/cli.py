@@ -17,7 +17,7 @@ from pathlib import Path
 
 import click
 
-from .cache import CacheError
+from .errors import InputError
 from .merging import METHODS as REDUCTION_METHODS  # the method registry (imports torch)
 
 DEFAULT_AGGS = "cls,gem,vlad"
@@ -106,23 +106,52 @@ def _layers_cb(ctx, param, value):
     return layers
 
 
+_SHARED_KINDS = {"size_weighted": "bool", "prop_attn": "bool", "record": "bool"}
+
+
+def _opt_value(key: str, text: str):
+    """One ``--opt KEY=VALUE`` typed by the ``Option`` the methods declare for KEY (checked when
+    only one declaration exists); ``tokens_per_layer`` takes an int or a JSON list of ints."""
+    from .merging.config import Option
+    from .merging.registry import method_class, names
+
+    if key == "tokens_per_layer":
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = None
+        ok = (isinstance(value, int) and not isinstance(value, bool)) or (
+            isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value))
+        if not ok:
+            raise ValueError(f"option tokens_per_layer={text!r} must be an int or a list of ints, e.g. [8,8,8]")
+        return value
+    if key in _SHARED_KINDS:
+        return Option(None, _SHARED_KINDS[key], none_ok=True).parse(key, text)
+    decl = [method_class(m).options[key] for m in names() if key in method_class(m).options]
+    if not decl:
+        valid = sorted(set(_SHARED_KINDS) | {"tokens_per_layer"} | {k for m in names() for k in method_class(m).options})
+        raise ValueError(f"no method has an option {key!r}; options: {', '.join(valid)} (`pagtm methods` lists "
+                         "each method's)")
+    if len({(o.kind, o.choices, o.low, o.high, o.none_ok) for o in decl}) == 1:
+        return decl[0].parse(key, text)  # type and range checked here
+    kinds = {o.kind for o in decl}
+    loose = Option(None, kinds.pop() if len(kinds) == 1 else "str", none_ok=any(o.none_ok for o in decl))
+    return loose.parse(key, text)  # each method checks its own range
+
+
 def _opts_cb(ctx, param, pairs):
-    """``--opt lambda_pos=0.3 --opt use_protection=false`` -> dict with typed values."""
+    """``--opt lambda_pos=0.3 --opt use_protection=false`` -> dict with values of each option's kind."""
     out = {}
     for pair in pairs:
         if "=" not in pair:
             raise click.BadParameter(f"takes KEY=VALUE, got {pair!r}", param_hint="--opt")
         key, raw = pair.split("=", 1)
-        low = raw.lower()
-        if low in ("true", "false"):
-            out[key] = low == "true"
-        elif low in ("none", "null"):
-            out[key] = None
-        else:
-            try:
-                out[key] = json.loads(raw)
-            except json.JSONDecodeError:
-                out[key] = raw
+        if key in out:
+            raise click.BadParameter(f"{key} given twice; give each option once", param_hint="--opt")
+        try:
+            out[key] = _opt_value(key.strip(), raw)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--opt") from None
     return out
 
 
@@ -166,22 +195,36 @@ def _check_writable(folder: Path, what: str) -> None:
     check_writable(folder, what)
 
 
-def _check_model(model_name: str) -> None:
+def _check_model(model_name: str, image_size: int | None = None, batch_size: int = 1) -> None:
+    """A known architecture, and an input size whose forward fits this machine's memory."""
     from .models import MODEL_CONFIGS
+    from .models.config import check_input_size
 
     if model_name not in MODEL_CONFIGS:
         raise click.BadParameter(f"unknown model {model_name!r}; choose from: {', '.join(MODEL_CONFIGS)}",
                                  param_hint="--model")
+    if image_size is not None:
+        try:
+            check_input_size(MODEL_CONFIGS[model_name], image_size, batch_size)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--size") from None
 
 
 def _check_configs(methods: list[str], rs: list[float], options: dict, image_size: int, depth: int) -> None:
     """Every (method, r) is a valid config the schedule can run at this size, before any work."""
     from .merging import MergeConfig, check_feasible
 
+    from .merging.registry import method_class
+
     n = (image_size // PATCH) ** 2
     for m in methods:
         if m == "none":
             continue
+        for key, opt in method_class(m).options.items():
+            try:
+                opt.check_depth(key, options.get(key), depth)
+            except ValueError as exc:
+                raise click.BadParameter(str(exc), param_hint="--opt") from None
         for r in rs:
             check_feasible(MergeConfig.from_options(m, r, **options), n, depth)
 
@@ -218,7 +261,7 @@ class _Main(click.Group):
                 raise
             except KeyboardInterrupt:
                 raise click.Abort() from None
-            except CacheError as exc:
+            except InputError as exc:
                 if debug:
                     traceback.print_exc()
                 raise _BadInput(str(exc)) from None
@@ -250,7 +293,10 @@ def common_options(f):
         click.option("--reverse", is_flag=True, help="swap database and queries (GardensPoint: day_left -> day_right)"),
         click.option("--both-directions", is_flag=True,
                      help="run both directions and pool their queries (twice the queries for every interval and test)"),
-        click.option("--no-cache", is_flag=True, help="recompute descriptors instead of reading the cache"),
+        click.option("--allow-unmatched", is_flag=True,
+                     help="leave queries without any true match out of Recall (their number is reported) "
+                          "instead of refusing the ground truth"),
+        click.option("--no-cache", is_flag=True, help="recompute descriptors and weights; read and write no cache"),
         click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads"),
         click.option("--dtype", default="fp32", show_default=True,
                      type=click.Choice(["fp32", "bf16", "fp16", "bf16-weights"]),
@@ -266,7 +312,8 @@ def common_options(f):
 
 
 def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
-               reverse, both_directions, no_cache, threads, dtype, compiled, out, methods, rs, options):
+               reverse, both_directions, allow_unmatched, no_cache, threads, dtype, compiled, out, methods, rs,
+               options):
     """Check everything that can be checked, then build the Evaluator (hashes the images)."""
     import torch
 
@@ -276,7 +323,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     from .vpr.download import resolve
     from .vpr.evaluate import model_id
 
-    _check_model(model_name)
+    _check_model(model_name, image_size, batch_size)
     if reverse and both_directions:
         raise click.BadParameter("--reverse and --both-directions exclude each other", param_hint="--both-directions")
     if dtype == "fp16":
@@ -291,6 +338,12 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
         torch.set_num_threads(threads)
     dataset = open_dataset(resolve(data))
     dataset = (dataset.reversed() if reverse else dataset).subset(limit)
+    directions = [dataset, dataset.reversed()] if both_directions else [dataset]
+    directions = [d.require_matches(allow_unmatched) for d in directions]
+    for d in directions:
+        if d.info.get("unmatched_dropped"):
+            click.echo(f"{d.name}: {d.info['unmatched_dropped']} queries without a true match left out of Recall "
+                       "(--allow-unmatched)", err=True)
     model = models.load(model_name, weights, cache=not no_cache)
     from .vpr.encode import weight_dtype
 
@@ -299,11 +352,11 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
                   cache_dir=None if no_cache else cache_dir(), dtype=dtype, compile=compiled)
+    dataset = directions[0]
     click.echo(f"{dataset.name}: {len(dataset.queries)} queries, {len(dataset.database)} database images; "
                f"{model_name} at {image_size}x{image_size}, {dtype}{', compiled' if compiled else ''}"
                + (", and the reverse direction (pooled)" if both_directions else ""), err=True)
-    ev = Evaluator(model, dataset, setup)
-    return [ev, Evaluator(model, dataset.reversed(), setup)] if both_directions else [ev]
+    return [Evaluator(model, d, setup) for d in directions]
 
 
 def _warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
@@ -350,6 +403,7 @@ def _meta(evs, command: str, kind: str) -> dict:
     ev = evs[0]
     return {"kind": kind, "command": command, "dataset": _name(evs),
             "queries": sum(len(e.dataset.queries) for e in evs), "database": len(ev.dataset.database),
+            "unmatched_queries_dropped": sum(e.dataset.info.get("unmatched_dropped", 0) for e in evs),
             "model": ev.setup.model_id, "image_size": ev.setup.image_size,
             "aggregators": ev.setup.aggregators, "dtype": ev.setup.dtype, "directions": len(evs),
             "index": "flat (exact)" if ev.setup.index is None else
@@ -508,7 +562,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     from .bench import Config, bench, markdown_table
     from .bench.report import environment, machine_label
 
-    _check_model(model_name)
+    _check_model(model_name, image_size, batch_size)
     try:
         dev = torch.device(device)
     except RuntimeError:
@@ -643,7 +697,7 @@ def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_s
 
     if not output.endswith(".onnx"):
         raise click.BadParameter(f"{output}: name the file *.onnx", param_hint="OUTPUT")
-    _check_model(model_name)
+    _check_model(model_name, image_size, batch_size)
     _check_configs([method], [r], opts, image_size, models.get_config(model_name).depth)
     _check_writable(Path(output).resolve().parent, "output folder")
     model = models.load(model_name, weights)
@@ -717,7 +771,7 @@ def show_cmd(image, methods, r, layers, image_size, square, model_name, weights,
     from .viz import show
     from .viz.merge_map import input_size, open_image
 
-    _check_model(model_name)
+    _check_model(model_name, image_size, 1)
     depth = models.get_config(model_name).depth
     bad = [x for x in layers if not 1 <= x <= depth]
     if bad:
@@ -805,7 +859,7 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
     from . import models
     from .vpr import index as vi
 
-    _check_model(model_name)
+    _check_model(model_name, image_size, batch_size)
     if method != "none":
         _check_configs([method], [r], opts, image_size, models.get_config(model_name).depth)
     if not Path(db_dir).is_dir():

@@ -22,7 +22,9 @@ class Option:
     """One knob of a method: its published default, its type and the values it may take.
 
     kind: "bool" | "int" | "float" | "str"; choices: the allowed values of a str option;
-    low/high: bounds of a number (``low_open``: strictly above low); none_ok: None is allowed.
+    low/high: bounds of a number (``low_open``: strictly above low); none_ok: None is allowed;
+    blocks: a block number or count, at most the model's depth (checked where the depth is
+    known, :func:`pagtm.merging.check_feasible`).
     """
 
     default: Any
@@ -33,6 +35,49 @@ class Option:
     high: float | None = None
     low_open: bool = False
     none_ok: bool = False
+    blocks: bool = False
+
+    def check_depth(self, name: str, value: Any, depth: int) -> None:
+        """A ``blocks`` option above the model's depth would never take effect: refused."""
+        if self.blocks and value is not None and value > depth:
+            raise ValueError(f"option {name}={value} is beyond the model's {depth} blocks, so it would never take "
+                             f"effect; use a value <= {depth}")
+
+    def parse(self, name: str, text: str) -> Any:
+        """A command-line value -> this option's kind (checked), or a ValueError naming it."""
+        low = text.strip().lower()
+        if self.none_ok and low in ("none", "null"):
+            return None
+        try:
+            if self.kind == "bool":
+                if low not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError
+                value: Any = low in ("true", "1", "yes")
+            elif self.kind == "int":
+                value = int(text)
+            elif self.kind == "float":
+                value = float(text)
+            else:
+                value = text
+        except ValueError:
+            raise ValueError(f"option {name}={text!r} must be a {self.kind} (default {self.default!r})") from None
+        self.check(name, value)
+        return value
+
+    def describe(self) -> str:
+        """``kind, default D[, choices/bounds]``: one line of ``pagtm methods``."""
+        extra = []
+        if self.choices:
+            extra.append("one of " + ", ".join(map(str, self.choices)))
+        if self.low is not None:
+            extra.append(f"{'>' if self.low_open else '>='} {self.low:g}")
+        if self.high is not None:
+            extra.append(f"<= {self.high:g}")
+        if self.blocks:
+            extra.append("<= depth")
+        if self.none_ok:
+            extra.append("or none")
+        return f"{self.kind}, default {self.default!r}" + (f" ({', '.join(extra)})" if extra else "")
 
     def check(self, name: str, value: Any) -> None:
         if value is None and self.none_ok:

@@ -95,6 +95,10 @@ def check_feasible(cfg: MergeConfig, num_patches: int, depth: int) -> list[int]:
     says its own limit: ``max_removals``). Raises, naming the largest r that would work, instead
     of silently merging fewer tokens.
     """
+    from .registry import method_class
+
+    for name, opt in method_class(cfg.method).options.items():
+        opt.check_depth(name, cfg.options[name], depth)
     plan = removals_per_layer(cfg, num_patches, depth)
     if sum(plan) >= num_patches:
         raise ValueError(

@@ -53,3 +53,41 @@ def get_config(name: str) -> ViTConfig:
     except KeyError:
         known = ", ".join(sorted(MODEL_CONFIGS))
         raise ValueError(f"unknown model name {name!r}; choose one of: {known}") from None
+
+
+def forward_bytes(cfg: ViTConfig, size: int, batch: int) -> int:
+    """A lower bound on the activation memory of one forward at ``size`` x ``size``, batch
+    ``batch``, float32: one block's explicit attention probabilities [B, H, N, N] (PAGTM's
+    importance and the unfused paths hold them) plus its MLP hidden tokens [B, N, mlp_ratio C]."""
+    n = (size // cfg.patch_size) ** 2 + 1 + cfg.num_register_tokens
+    return 4 * batch * (cfg.num_heads * n * n + int(cfg.mlp_ratio * cfg.embed_dim) * n)
+
+
+def physical_memory() -> int | None:
+    """Bytes of RAM of this machine (None where the OS does not say)."""
+    import os
+
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_input_size(cfg: ViTConfig, size: int, batch: int, memory: int | None = None) -> None:
+    """Refuse an input size whose forward cannot fit this machine's memory, before any work.
+
+    ``memory`` defaults to the physical RAM. Any size that fits is allowed: the position
+    embedding is interpolated to every grid (quality far from the trained 518 px is the user's
+    call)."""
+    memory = physical_memory() if memory is None else memory
+    need = forward_bytes(cfg, size, batch)
+    if memory and need > memory:
+        side = size // cfg.patch_size
+        fits = [s for s in range(cfg.patch_size, size, cfg.patch_size) if forward_bytes(cfg, s, batch) <= memory]
+        hint = f"; at batch {batch}, --size {fits[-1]} is the largest that fits" if fits else ""
+        from ..errors import InputError
+
+        raise InputError(f"--size {size} gives {side}x{side} = {side * side} patch tokens per image; one block's "
+                         f"attention alone needs {need / 2**30:.1f} GiB at batch {batch}, more than this machine's "
+                         f"{memory / 2**30:.1f} GiB of memory{hint} (DINOv2 was trained at 518 px; VPR models "
+                         "run 224-518)")

@@ -43,12 +43,14 @@ def preprocess(
     patch_size: int = 14,
     on_mismatch: str = "resize",
 ) -> torch.Tensor:
-    """One image -> normalised tensor [3, H, W] with H, W multiples of the patch size."""
-    if not isinstance(image, Image.Image):
-        image = Image.open(image)
+    """One image (a path or a Pillow image of any mode, converted by :mod:`pagtm.models.images`)
+    -> normalised tensor [3, H, W] with H, W multiples of the patch size."""
+    from .images import open_rgb, to_rgb
+
+    image = to_rgb(image) if isinstance(image, Image.Image) else open_rgb(image)
     hw = (size, size) if isinstance(size, int) else tuple(size)
     h, w = fit_to_patch(hw, patch_size, on_mismatch)
-    image = image.convert("RGB").resize((w, h), Image.BICUBIC)
+    image = image.resize((w, h), Image.BICUBIC)
     arr = np.asarray(image, dtype=np.float32) / 255.0
     arr = (arr - IMAGENET_MEAN) / IMAGENET_STD
     return torch.from_numpy(arr.astype(np.float32)).permute(2, 0, 1).contiguous()

@@ -58,12 +58,10 @@ def run_merge(model, image: torch.Tensor, method: str, r: float, **options):
 
 
 def open_image(path: str | Path) -> Image.Image:
-    """The RGB image at ``path``, or a ValueError naming the file when it cannot be decoded."""
-    try:
-        with Image.open(path) as img:
-            return img.convert("RGB")
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"cannot read image {path}: {exc}; pass a JPEG/PNG image file") from None
+    """The RGB image at ``path`` (:mod:`pagtm.models.images`' rule), or an ImageError naming the file."""
+    from ..models.images import open_rgb
+
+    return open_rgb(path)
 
 
 def input_size(wh: tuple[int, int], size: int, square: bool = False, patch: int = 14) -> tuple[int, int]:

@@ -33,6 +33,32 @@ class VPRDataset:
         if len(self.positives) != len(self.queries):
             raise ValueError(f"{self.name}: {len(self.positives)} positive lists for {len(self.queries)} queries")
 
+    def unmatched(self) -> list[int]:
+        """Queries without any positive in the database (Recall would count them as misses)."""
+        return [q for q, pos in enumerate(self.positives) if len(pos) == 0]
+
+    def require_matches(self, allow_unmatched: bool = False) -> "VPRDataset":
+        """This dataset when every query has a positive. Otherwise an error naming them, or with
+        ``allow_unmatched`` the dataset without them (``info["unmatched_dropped"]`` counts them),
+        so that Recall is over the queries that can be matched."""
+        bad = self.unmatched()
+        if not bad:
+            return self
+        if not allow_unmatched:
+            shown = ", ".join(f"{q} ({self.queries[q].name})" for q in bad[:5]) + (", ..." if len(bad) > 5 else "")
+            raise ValueError(
+                f"{self.name}: {len(bad)} of {len(self.queries)} queries have no true match in the database "
+                f"(queries {shown}), so Recall would count them as misses; fix the ground truth, or pass "
+                "--allow-unmatched (Python: require_matches(allow_unmatched=True)) to leave them out of Recall "
+                "(their number is reported)")
+        keep = [q for q in range(len(self.queries)) if len(self.positives[q])]
+        if not keep:
+            raise ValueError(f"{self.name}: none of the {len(self.queries)} queries has a true match in the database; "
+                             "check the ground truth")
+        info = {**self.info, "unmatched_dropped": self.info.get("unmatched_dropped", 0) + len(bad)}
+        return VPRDataset(self.name, list(self.database), [self.queries[q] for q in keep],
+                          [self.positives[q] for q in keep], info)
+
     def reversed(self) -> "VPRDataset":
         """The other direction: queries become the database and vice versa (positives transposed),
         e.g. GardensPoint day_left -> day_right next to day_right -> day_left."""
@@ -126,22 +152,65 @@ def utm_layout(root: str | Path, split: str = "test", radius: float = 25.0) -> V
     return VPRDataset(f"{Path(root).name}:{split}", db, qs, utm_positives(db_utm, q_utm, radius), {"radius_m": radius})
 
 
+def _gt_index(value, gt: Path, what: str) -> int:
+    """One integer index of a ground-truth row, or an error naming the file."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer, float, np.floating)):
+        raise ValueError(f"{gt}: {what} {value!r} is not an integer index")
+    if float(value) != int(value):
+        raise ValueError(f"{gt}: {what} {value!r} is not an integer index")
+    return int(value)
+
+
+def read_ground_truth(gt: str | Path, n_queries: int, n_database: int) -> list[np.ndarray]:
+    """Positives per query from a VPR-Bench style ``.npy``: rows ``[query_index, [database
+    indices]]`` (an object array), or an integer array [M, 2] of (query, database) pairs.
+    Checked with the file named: readable, shaped so, integer indices in range, no query twice.
+    Queries it does not list get no positive (see :meth:`VPRDataset.require_matches`)."""
+    gt = Path(gt)
+    if not gt.is_file():
+        raise FileNotFoundError(f"ground-truth file {gt} does not exist")
+    expected = "expected a .npy of rows [query_index, [database indices]] (VPR-Bench's ground_truth_new.npy)"
+    try:
+        rows = np.load(gt, allow_pickle=True)  # VPR-Bench stores ragged rows as a pickled object array
+    except Exception as exc:  # numpy: ValueError, UnpicklingError, OSError, EOFError...
+        raise ValueError(f"cannot read ground-truth file {gt} ({type(exc).__name__}: {exc}); {expected}") from None
+    if not isinstance(rows, np.ndarray) or rows.ndim != 2 or rows.shape[1] != 2:
+        shape = getattr(rows, "shape", type(rows).__name__)
+        raise ValueError(f"ground-truth file {gt} holds an array of shape {shape}; {expected}")
+    if rows.shape[0] == 0:
+        raise ValueError(f"ground-truth file {gt} lists no query; {expected}")
+    if rows.dtype != object and rows.dtype.kind not in "iuf":
+        raise ValueError(f"ground-truth file {gt} holds {rows.dtype} values; {expected}")
+    pairs = rows.dtype != object  # [M, 2] (query, database) pairs: a query may repeat
+    found: dict[int, list[int]] = {}
+    first_row: dict[int, int] = {}
+    for i, row in enumerate(rows):
+        q = _gt_index(row[0], gt, f"row {i}: query index")
+        if not 0 <= q < n_queries:
+            raise ValueError(f"{gt}: row {i}: query index {q} out of range for {n_queries} query images")
+        if q in found and not pairs:
+            raise ValueError(f"{gt}: query {q} is listed twice (rows {first_row[q]} and {i}); list each "
+                             "query once with all its database indices")
+        raw = row[1]
+        items = list(np.ravel(np.asarray(raw, dtype=object))) if not np.isscalar(raw) else [raw]
+        refs = [_gt_index(v, gt, f"query {q}: database index") for v in items]
+        bad = [j for j in refs if not 0 <= j < n_database]
+        if bad:
+            raise ValueError(f"{gt}: query {q} lists database index {bad[0]}, but there are {n_database} images "
+                             f"(indices 0..{n_database - 1})")
+        found.setdefault(q, []).extend(refs)
+        first_row.setdefault(q, i)
+    positives = [np.zeros(0, dtype=np.int64) for _ in range(n_queries)]
+    for q, refs in found.items():
+        positives[q] = np.unique(np.asarray(refs, dtype=np.int64))
+    return positives
+
+
 def ground_truth_file(database: str | Path, queries: str | Path, gt: str | Path) -> VPRDataset:
     """VPR-Bench style: ``gt`` is a .npy of rows ``[query_index, [database indices]]``."""
     db, qs = list_images(database, "database"), list_images(queries, "query")
     gt = Path(gt)
-    if not gt.is_file():
-        raise FileNotFoundError(f"ground-truth file {gt} does not exist")
-    rows = np.load(gt, allow_pickle=True)
-    positives: list[np.ndarray] = [np.zeros(0, dtype=np.int64) for _ in qs]
-    for row in rows:
-        q, refs = int(row[0]), np.atleast_1d(np.asarray(row[1], dtype=np.int64))
-        if not 0 <= q < len(qs):
-            raise ValueError(f"{gt}: query index {q} out of range for {len(qs)} query images")
-        if refs.size and (refs.min() < 0 or refs.max() >= len(db)):
-            raise ValueError(f"{gt}: query {q} lists database index {int(refs.max())}, but there are {len(db)} images")
-        positives[q] = np.sort(refs)
-    return VPRDataset(gt.parent.name, db, qs, positives, {"ground_truth": str(gt)})
+    return VPRDataset(gt.parent.name, db, qs, read_ground_truth(gt, len(qs), len(db)), {"ground_truth": str(gt)})
 
 
 def open_dataset(spec: str, **kwargs) -> VPRDataset:

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image
 from torch import nn
 from tqdm.auto import tqdm
 
@@ -19,11 +18,7 @@ def load_batches(paths: Sequence[Path], size: int, batch_size: int) -> Iterator[
     """Pre-processed image batches [b, 3, size, size]; an unreadable file is named in the error."""
     batch = []
     for path in paths:
-        try:
-            with Image.open(path) as img:
-                batch.append(preprocess(img, size=size))
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"cannot read image {path}: {exc}") from exc
+        batch.append(preprocess(path, size=size))  # an unusable file raises ImageError naming it
         if len(batch) == batch_size:
             yield torch.stack(batch)
             batch = []

@@ -16,7 +16,9 @@ from torch import nn
 from .. import merging
 from ..merging import MergeConfig, fused, sdpa
 from ..merging.hosts import find_host
+from ..errors import InputError
 from ..models import embedded
+from ..models.images import check_images
 from . import aggregators as aggs
 from .datasets import VPRDataset
 from .cache import DescriptorCache, array_digest, combine, file_digest
@@ -108,6 +110,9 @@ class Evaluator:
 
     def __init__(self, model: nn.Module, dataset: VPRDataset, setup: Setup):
         self.model, self.dataset, self.setup = model, dataset, setup
+        unmatched = dataset.unmatched()
+        if unmatched:  # Recall would count them as misses: say so before any work
+            dataset.require_matches(allow_unmatched=False)
         self.cache = DescriptorCache(setup.cache_dir / "descriptors" if setup.cache_dir else None)
         # Image identity is content: a replaced file never returns the old descriptors.
         db = [file_digest(p) for p in dataset.database]
@@ -127,6 +132,37 @@ class Evaluator:
         self.depth = len(host.blocks())
         side = setup.image_size // host.patch_size()
         self.num_patches = side * side
+        if set(aggs.NEEDS_VOCABULARY) & set(setup.aggregators):
+            self._check_vocabulary(int(host.parts(host.blocks()[0], 0).norm1.weight.shape[0]))
+        # Every image opened and decoded before the first forward: a bad file is named now,
+        # not after the database has been encoded.
+        check_images(dataset.database, "database")
+        check_images(dataset.queries, "query")
+
+    def vocabulary_sample(self) -> int:
+        """How many database patch tokens the VLAD vocabulary is fitted on (known before any pass:
+        every batch gives min(its tokens, an equal share of ``vlad_max_tokens``))."""
+        n_db, b = len(self.dataset.database), self.setup.batch_size
+        per_batch = max(1, self.setup.vlad_max_tokens * b // max(1, n_db))
+        sizes = [min(b, n_db - i) for i in range(0, n_db, b)]
+        return sum(min(k * self.num_patches, per_batch) for k in sizes)
+
+    def _check_vocabulary(self, width: int) -> None:
+        """--vlad-clusters against the tokens it is fitted on and the descriptors' memory."""
+        from ..models.config import physical_memory
+
+        k, sample = self.setup.vlad_clusters, self.vocabulary_sample()
+        if k > sample:
+            raise InputError(f"--vlad-clusters {k}: the vocabulary is fitted on {sample} database patch tokens "
+                             f"({len(self.dataset.database)} images x {self.num_patches} tokens, at most "
+                             f"{self.setup.vlad_max_tokens}), fewer than the clusters; use --vlad-clusters <= {sample} "
+                             "(32 is the default)")
+        images = len(self.dataset.database) + len(self.dataset.queries)
+        need, memory = 4 * images * k * width, physical_memory()
+        if memory and need > memory / 2:
+            raise InputError(f"--vlad-clusters {k}: VLAD descriptors of {k} x {width} = {k * width} dimensions for "
+                             f"{images} images need {need / 2**30:.1f} GiB, more than half this machine's "
+                             f"{memory / 2**30:.1f} GiB; use fewer clusters (32 is the default)")
 
     def plan(self, method: str, r: float, **options) -> tuple[MergeConfig | None, list[int]]:
         """(config, tokens removed per block) of one configuration, checked before any work:
@@ -203,7 +239,7 @@ class Evaluator:
             with merging.patched(self.model, method, r, **options), self._runtime():
                 paths = self.dataset.database + self.dataset.queries
                 desc = encode_images(self.model, paths, aggregators, self.setup.image_size, self.setup.batch_size,
-                                     desc=f"{label or method} r={r}", autocast_dtype=DTYPES[self.setup.dtype])
+                                     desc="baseline (unreduced)" if method == "none" else f"{label or method} r={r:g}", autocast_dtype=DTYPES[self.setup.dtype])
             for name, k in keys.items():
                 self.cache.put(k, desc[name], **parts[name])
                 cached[name] = desc[name]

@@ -18,14 +18,16 @@ holds: nothing is encoded twice, nothing is lost.
 from __future__ import annotations
 
 import csv
+import io
 import json
-import os
 import re
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ..cache import atomic_write
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff"}
 MANIFEST = "manifest.json"
@@ -147,12 +149,6 @@ def read_positions(csv_path: str | Path) -> dict[str, dict[str, float]]:
     return {row["path"]: {c: float(row[c]) for c in cols} for row in rows}
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 @dataclass
 class Shard:
     id: int
@@ -205,7 +201,8 @@ class IndexStore:
     def save(self) -> None:
         meta = {"format": FORMAT, "settings": asdict(self.settings), "dim": self.dim,
                 "shards": [asdict(s) for s in self.shards], "failed": self.failed, "index": self.index_knobs}
-        _atomic_write(self.root / MANIFEST, lambda p: p.write_text(json.dumps(meta, indent=1)))
+        text = json.dumps(meta, indent=1)
+        atomic_write(self.root / MANIFEST, lambda f: f.write(text.encode()))
 
     def _shard_paths(self, sid: int) -> tuple[Path, Path]:
         return self.root / "shards" / f"{sid:05d}.npy", self.root / "shards" / f"{sid:05d}.csv"
@@ -239,16 +236,18 @@ class IndexStore:
             raise IndexError_(f"descriptor dimension {desc.shape[1]} differs from the index's {self.dim}")
         sid = max((s.id for s in self.shards), default=-1) + 1
         npy, meta = self._shard_paths(sid)
-        _atomic_write(npy, lambda p: np.save(open(p, "wb"), np.ascontiguousarray(desc, dtype=np.float32)))
+        atomic_write(npy, lambda f: np.save(f, np.ascontiguousarray(desc, dtype=np.float32), allow_pickle=False))
         columns = ["path"] + sorted({k for r in rows for k in r} - {"path"})
 
-        def write_csv(p: Path) -> None:
-            with open(p, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=columns)
-                w.writeheader()
-                w.writerows(rows)
+        def write_csv(f) -> None:
+            text = io.TextIOWrapper(f, newline="", encoding="utf-8")
+            w = csv.DictWriter(text, fieldnames=columns)
+            w.writeheader()
+            w.writerows(rows)
+            text.flush()
+            text.detach()  # leave f open for atomic_write's fsync
 
-        _atomic_write(meta, write_csv)
+        atomic_write(meta, write_csv)
         self.dim = int(desc.shape[1])
         self.shards.append(Shard(sid, len(rows)))
         self.index_knobs = None  # the faiss index no longer covers every shard
@@ -316,15 +315,12 @@ def chunks(items: Sequence[str], size: int) -> Iterable[list[str]]:
 
 def read_images(root: Path, paths: Sequence[str], size: int, strict: bool = False):
     """(tensors of the readable images, their paths, {path: error} for the others)."""
-    from PIL import Image
-
     from ..models import preprocess
 
     tensors, ok, failed = [], [], {}
     for rel in paths:
         try:
-            with Image.open(root / rel) as img:
-                tensors.append(preprocess(img, size=size))
+            tensors.append(preprocess(root / rel, size=size))  # pagtm.models.images' rule
             ok.append(rel)
         except Exception as exc:  # PIL raises OSError, SyntaxError, ValueError, DecompressionBombError...
             if strict:

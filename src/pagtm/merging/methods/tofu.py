@@ -13,7 +13,7 @@ class ToFu(ReductionMethod):
     defaults = {"size_weighted": True, "prop_attn": True}  # built on ToMe's matching, sizes, prop. attention
     order = 20
     options = {"prune_layers": Option(None, "int", "leading blocks that prune instead of merging "
-                                      "(None: the first half)", low=0, none_ok=True)}
+                                      "(None: the first half)", low=0, none_ok=True, blocks=True)}
 
     @property
     def prune_layers(self) -> int:
