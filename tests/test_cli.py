@@ -54,7 +54,7 @@ EVAL_CASES = [
     (["--r", "abc"], "--r: 'abc' is not a number"),
     (["--method", "foo"], "'foo' is not one of"),
     (["--opt", "lambda_pos=abc"], "option lambda_pos='abc' must be a float"),
-    (["--opt", "lambda_size=0.1"], "unknown option(s) lambda_size"),
+    (["--opt", "lambda_size=0.1"], "no method has an option 'lambda_size'"),
     (["--opt", "noequals"], "--opt: takes KEY=VALUE"),
     (["--opt", "tokens_per_layer=100"], "removes 1200 tokens over 12 blocks, but the input has only 529"),
     (["--r", "0.95"], "at this input size r <= "),
@@ -101,7 +101,7 @@ def test_unwritable_out_and_cache_are_refused_up_front(runner, gardens, tmp_path
     assert "cache folder ($PAGTM_CACHE)" in out and "not writable" in out
     res = runner.invoke(main, ["eval", "--data", str(gardens), "--out", str(tmp_path / "out"), "--no-cache",
                                "--limit", "2", "--size", "56", "--agg", "cls"])
-    assert "cache folder" not in res.output  # --no-cache needs no cache folder (fails later only on encoding)
+    assert "cache folder" not in res.output  # --no-cache needs no cache folder (test_no_cache_runs_...)
 
 
 def _bad_weights(tmp_path):
@@ -234,6 +234,58 @@ def test_unknown_error_is_one_line_with_its_type(runner, tmp_path, monkeypatch):
     monkeypatch.setattr(cache_mod, "cache_summary", boom)
     out = _run(runner, ["cache", "info"])
     assert "ZeroDivisionError: something unexpected (run `pagtm --debug ...` for the traceback)" in out
+
+
+EXIT_2_CASES = [
+    (["--opt", "lambda_pos=abc"], "option lambda_pos='abc' must be a float"),
+    (["--opt", "eps=-1"], "eps must be > 0"),
+    (["--opt", "attention_from_layer=99"], "attention_from_layer=99 is beyond the model's 12 blocks"),
+    (["--method", "tofu", "--opt", "prune_layers=13"], "prune_layers=13 is beyond the model's 12 blocks"),
+    (["--opt", "use_pos=maybe"], "option use_pos='maybe' must be a bool"),
+    (["--opt", "tokens_per_layer=abc"], "must be an int or a list of ints"),
+    (["--size", "100002"], "more than this machine's"),
+    (["--limit", "10", "--vlad-clusters", "100000"], "fewer than the clusters; use --vlad-clusters <= 5290"),
+]
+
+
+@pytest.mark.parametrize("extra,message", EXIT_2_CASES, ids=[" ".join(c[0]) for c in EXIT_2_CASES])
+def test_bad_values_exit_2_before_any_work(runner, gardens, tmp_path, no_encoding, extra, message):
+    res = runner.invoke(main, ["eval", "--data", str(gardens), "--out", str(tmp_path / "out"), *extra])
+    assert res.exit_code == 2 and message in res.output, res.output
+
+
+def test_no_cache_runs_with_an_unwritable_cache(runner, gardens, tmp_path, monkeypatch):
+    monkeypatch.setenv("PAGTM_CACHE", "/proc/pagtm-cache")  # cannot be created
+    res = runner.invoke(main, ["eval", "--data", str(gardens), "--out", str(tmp_path / "out"), "--no-cache",
+                               "--limit", "2", "--size", "56", "--agg", "cls", "--method", "none"])
+    assert res.exit_code == 0, res.output
+    assert "No such file" not in res.output and "baseline" in (tmp_path / "out" / "eval.md").read_text()
+
+
+def test_bad_query_image_is_found_before_the_database_is_encoded(runner, gardens, tmp_path, no_encoding):
+    import struct
+    import zlib
+
+    (tmp_path / "db").mkdir()
+    (tmp_path / "q").mkdir()
+    for i in range(3):
+        Image.open(gardens / "day_left" / f"Image{i:03d}.jpg").resize((64, 36)).save(tmp_path / "db" / f"{i}.png")
+        Image.open(gardens / "day_right" / f"Image{i:03d}.jpg").resize((64, 36)).save(tmp_path / "q" / f"{i}.png")
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    bomb = tmp_path / "q" / "2.png"  # a header claiming 14000 x 14000 pixels
+    bomb.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 14000, 14000, 8, 0, 0, 0, 0))
+                     + chunk(b"IEND", b""))
+    out = _run(runner, ["eval", "--data", f"{tmp_path / 'db'}:{tmp_path / 'q'}", "--size", "56", "--agg", "cls",
+                        "--out", str(tmp_path / "out")])
+    assert f"image {bomb} is above the limit of 89 M pixels, a decompression bomb" in out
+    Image.open(gardens / "day_right" / "Image002.jpg").resize((64, 36)).save(bomb)
+    (tmp_path / "q" / "1.png").write_bytes((tmp_path / "q" / "1.png").read_bytes()[:200])  # truncated
+    out = _run(runner, ["eval", "--data", f"{tmp_path / 'db'}:{tmp_path / 'q'}", "--size", "56", "--agg", "cls",
+                        "--out", str(tmp_path / "out")])
+    assert "1 of 3 query images cannot be used" in out and f"cannot read image {tmp_path / 'q' / '1.png'}" in out
 
 
 def test_corrupt_image_in_a_dataset_is_named(runner, gardens, tmp_path):

@@ -11,5 +11,5 @@
 from . import merging, models
 from .merging import MergeConfig, apply, last_state, patched, remove, unmerge, unmerge_to_grid
 
-__version__ = "0.11.0"
+__version__ = "0.12.0"
 __all__ = ["MergeConfig", "apply", "last_state", "merging", "models", "patched", "remove", "unmerge", "unmerge_to_grid"]

@@ -135,3 +135,21 @@ def test_localize_gives_evals_recall_at_1(tmp_path, gardens):
     res = runner.invoke(main, ["localize", str(tmp_path / "idx"), str(q), "--method", "pagtm"])
     assert res.exit_code == 1 and "encoded differently" in res.output
     assert "method: index 'tome', asked 'pagtm'" in res.output
+
+
+def test_shards_are_written_through_closed_files(tmp_path):
+    """Every shard file is closed and fsync'ed before its rename: no ResourceWarning, no .tmp left."""
+    import gc
+    import warnings
+
+    store = vi.IndexStore.create_or_resume(tmp_path / "idx", _settings())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        store.add_shard(np.ones((2, 3), np.float32), [{"path": "a.jpg"}, {"path": "b.jpg", "utm_east": 1.0}])
+        store.save()
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)], [str(w.message) for w in caught]
+    assert not list((tmp_path / "idx").rglob("*.tmp"))
+    reopened = vi.IndexStore.open(tmp_path / "idx")
+    np.testing.assert_array_equal(reopened.descriptors(), np.ones((2, 3), np.float32))
+    assert [r["path"] for r in reopened.rows()] == ["a.jpg", "b.jpg"]

@@ -87,7 +87,8 @@ def open_rgb(path: str | Path, max_pixels: int = MAX_PIXELS) -> Image.Image:
     except ImageError:
         raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
-        raise ImageError(f"image {path}: {exc}; downscale it") from None
+        raise ImageError(f"image {path} is above the limit of {max_pixels / 1e6:.0f} M pixels, a decompression bomb "
+                         f"or far larger than the model input ({exc}); downscale it") from None
     except FileNotFoundError:
         raise ImageError(f"image {path} does not exist") from None
     except Exception as exc:  # PIL: UnidentifiedImageError, OSError (truncated), SyntaxError, ValueError...
