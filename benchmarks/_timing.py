@@ -6,7 +6,6 @@ import argparse
 
 from torch import nn
 
-import pagtm
 from pagtm.bench.allocator import choose_allocator
 from pagtm.bench.throughput import keep_kernels_cached
 
@@ -30,4 +29,6 @@ def prepare(args: argparse.Namespace) -> str:
 def load_model(name: str) -> nn.Module:
     """The embedded ViT-S/14 with its weights; any other model with random weights (its cost
     does not depend on them)."""
-    return pagtm.models.load(name) if name == "dinov2_vits14" else pagtm.models.create_model(name)
+    from pagtm.bench.run import load_model as load
+
+    return load(name)

@@ -1,4 +1,4 @@
-"""Attention time per token count: why merging blocks pad SDPA's keys in bf16 (pagtm.merging.sdpa).
+"""Attention time per token count: why merging blocks pad SDPA's keys in bf16 (pagtm.kernels.sdpa).
 
 python benchmarks/attention_lengths.py --out runs/attention_lengths
 python benchmarks/attention_lengths.py --heads 12 --out runs/attention_lengths_vitb
@@ -30,7 +30,8 @@ import torch.nn.functional as F
 
 from pagtm.bench.report import environment, machine_label
 from pagtm.merging import attention as A
-from pagtm.merging import fused, sdpa
+from pagtm.kernels import build, resolve, sdpa
+from pagtm.kernels.policy import REDUCED, attention_unavailable
 
 COUNTS = [100, 128, 130, 160, 192, 200, 232, 256, 264, 272, 288, 304, 310, 320, 332, 336, 354, 368, 376, 384, 398, 400, 420, 432, 442, 448, 464, 486, 496,
           508, 512, 530, 544]
@@ -44,24 +45,20 @@ def variants(q, k, v, bias):
         return lambda: F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
     def padded(b):
-        def run():
-            if not sdpa.applies(q.device, q.dtype):
-                raise RuntimeError(f"key padding does not apply to {q.dtype} (PAGTM_PAD_KEYS=0?)")
-            return sdpa.attention(q, k, v, b)
-        return run
+        return lambda: sdpa.attention(q, k, v, b, pad_keys=True)
 
     out = {"sdpa": unpadded(None), "sdpa, bias": unpadded(bias)}
-    if q.dtype in sdpa.REDUCED:
+    if q.dtype in REDUCED:
         out.update({"padded": padded(None), "padded, bias": padded(bias)})
-    out["explicit + importance"] = lambda: A._chunked_explicit(q, k, v, scale, None)  # what PAGTM runs
-    if fused.brgemm_applies(q.dtype, q.shape[-1]) or fused.brgemm_upcasts(q.dtype):
+    path = resolve("auto").attention[q.dtype]  # what PAGTM runs here
+    out["explicit + importance"] = lambda: A.explicit_attention(q, k, v, scale, None, path)
+    if path.startswith("brgemm"):
         # there the brgemm kernel (packed or on float32 copies): the path without it next to it
-        def without_brgemm():
-            with fused.brgemm_turned_off():
-                return A._chunked_explicit(q, k, v, scale, None)
-        # float32 without it: ATen matmuls per (image, head); bf16/fp16: batched (bmm, fused softmax, bmm)
-        label = "per-head mm + importance" if q.dtype in fused.WHOLE_ATTENTION_DTYPES else "batched + importance"
-        out[label] = without_brgemm
+        # (float32: ATen matmuls per (image, head); bf16/fp16: batched, bmm, fused softmax, bmm)
+        other = "per-head" if q.dtype == torch.float32 else "fused"
+        if attention_unavailable(other, q.dtype) is None:
+            label = "per-head mm + importance" if other == "per-head" else "batched + importance"
+            out[label] = lambda: A.explicit_attention(q, k, v, scale, None, other)
     return out
 
 
@@ -80,7 +77,7 @@ def main():
     B, H, D = args.batch_size, args.heads, args.head_dim
     g = torch.Generator().manual_seed(0)
     results = {"env": environment(), "command": "python benchmarks/attention_lengths.py " + " ".join(sys.argv[1:]),
-               "shape": {"batch": B, "heads": H, "head_dim": D}, "fused_softmax": fused.status(), "rows": []}
+               "shape": {"batch": B, "heads": H, "head_dim": D}, "kernels": resolve("auto").describe(), "kernel_build": build.status(), "rows": []}
     text = []
     for name in args.dtypes.split(","):
         dtype = dtypes[name]

@@ -23,7 +23,7 @@ from pagtm.merging import MergeConfig
 from pagtm.merging.methods.pagtm import PAGTM, attention_penalty, grid_distance, positional_proximity
 from pagtm.merging.state import TokenState
 from pagtm.merging import attention as A
-from pagtm.merging import fused
+from pagtm.kernels import resolve
 
 
 def best_ms(fn, n: int = 15) -> float:
@@ -55,16 +55,8 @@ def sdpa_lse_importance(q, k, v, scale: float):
     return out, received / (heads * n)
 
 
-def unfused(fn):
-    """fn() with the fused softmax kernel turned off (pagtm.merging.fused)."""
-    with fused.turned_off():
-        return fn()
-
-
-def torch_select(fn):
-    """fn() with PAGTM's pair selection in torch ops (PAGTM_FUSED_SELECT=0)."""
-    with fused.select_turned_off():
-        return fn()
+AUTO = resolve("auto")  # what a patched model runs here
+TORCH = resolve("torch")  # the torch reference paths
 
 
 def main() -> None:
@@ -97,11 +89,12 @@ def main() -> None:
             sp, dp = M.select_pairs(scores, 22)
             merge = M.make_merge(src.gather(1, sp), dst.gather(1, dp), n, prefix=1)
             xr = xx + blk.ls1(out)
-            pagtm_method = PAGTM(MergeConfig(method="pagtm", r=0.5), 12)
+            pagtm_method = PAGTM(MergeConfig(method="pagtm", r=0.5), 12, AUTO)
+            torch_method = PAGTM(MergeConfig(method="pagtm", r=0.5), 12, TORCH)
             cells = [
-                best_ms(lambda: A.attend(blk.attn, xn, return_keys=True)),
-                best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_importance=True)),
-                best_ms(lambda: unfused(lambda: A.attend(blk.attn, xn, return_keys=True, return_importance=True))),
+                best_ms(lambda: A.attend(blk.attn, xn, kernels=AUTO, return_keys=True)),
+                best_ms(lambda: A.attend(blk.attn, xn, kernels=AUTO, return_keys=True, return_importance=True)),
+                best_ms(lambda: A.attend(blk.attn, xn, kernels=TORCH, return_keys=True, return_importance=True)),
                 best_ms(lambda: blk.attn.proj(sdpa_lse_importance(*A.fused_qkv(blk.attn, xn), 64**-0.5)[0]
                                               .transpose(1, 2).reshape(B, N, C))),
                 best_ms(lambda: A.attend(blk.attn, xn, return_keys=True, return_cls_probs=True)),
@@ -111,7 +104,7 @@ def main() -> None:
                 best_ms(lambda: attention_penalty(imp, src, dst, 1e-6)),
                 best_ms(lambda: M.select_pairs(scores, 22)),
                 best_ms(lambda: M.select_pairs(pagtm_method.scores(5, keys, imp, state, src, dst), 22)),
-                best_ms(lambda: torch_select(lambda: pagtm_method.select(5, keys, imp, state, src, dst, 22))),
+                best_ms(lambda: torch_method.select(5, keys, imp, state, src, dst, 22)),
                 best_ms(lambda: pagtm_method.select(5, keys, imp, state, src, dst, 22)),
                 best_ms(lambda: M.make_merge(src.gather(1, sp), dst.gather(1, dp), n, prefix=1)),
                 best_ms(lambda: M.weighted_mean(merge, xr, state.size)),

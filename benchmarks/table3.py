@@ -16,7 +16,7 @@ import _timing
 import pagtm
 from pagtm.bench import Config, bench, markdown_table
 from pagtm.bench.report import environment, machine_label
-from pagtm.merging import fused, sdpa
+from pagtm.kernels import build, resolve
 
 
 def main() -> None:
@@ -33,10 +33,10 @@ def main() -> None:
     ap.add_argument("--cls-importance", action="store_true",
                     help="also time PAGTM with importance='cls' (CLS-row importance next to SDPA)")
     ap.add_argument("--unfused", action="store_true",
-                    help="also time PAGTM without the fused kernels (pagtm.merging.fused), in the same run")
+                    help="also time PAGTM without the C++ attention kernels (pagtm.kernels), in the same run")
     ap.add_argument("--unpadded", default="",
                     help="also time these methods (comma-separated) with SDPA on unpadded keys in bf16/fp16 "
-                         "(pagtm.merging.sdpa), in the same run")
+                         "(pagtm.kernels.sdpa), in the same run")
     ap.add_argument("--batched", action="store_true",
                     help="also time PAGTM without the brgemm attention kernel (PAGTM_BRGEMM_ATTENTION=0: "
                          "bf16/fp16 batched, bmm, fused softmax, bmm; float32 ATen matmuls per (image, head)), "
@@ -86,20 +86,18 @@ def main() -> None:
         precision = "fp16 autocast" if args.fp16 else "bf16 autocast" if args.bf16 else "fp32"
         title = (f"{name}, {args.size}x{args.size}, batch {args.batch_size}, {args.device}, {precision} "
                  f"({machine_label(env)}, {env['threads']} threads), malloc: {malloc}, "
-                 f"PAGTM softmax: {fused.describe(amp or torch.float32, args.device)}"
-                 + (" (rows 'unfused': without it)" if args.unfused else "")
-                 + (f" (rows 'batched': {fused.BRGEMM_ENV}=0)" if args.batched else "")
-                 + (f" (rows 'torch-select': {fused.SELECT_ENV}=0)" if args.torch_select else "")
-                 + (f", SDPA keys padded to a multiple of {sdpa.KEY_MULTIPLE}"
-                    + (" (rows 'unpadded': not)" if args.unpadded else "")
-                    if amp is not None and sdpa.applies(args.device, amp) else ""))
+                 f"{resolve('auto', args.device).describe(amp or torch.float32)}"
+                 + (" (rows 'unfused': attention torch)" if args.unfused else "")
+                 + (" (rows 'batched': attention without brgemm)" if args.batched else "")
+                 + (" (rows 'torch-select': pair selection torch)" if args.torch_select else "")
+                 + (" (rows 'unpadded': SDPA keys unpadded)" if args.unpadded else ""))
         table = markdown_table(rows)
         if args.runs > 1:
             table += "\n\n" + runs_table(rows, args.runs)
         print(f"\n{title}\n\n{table}")
         text.append(f"### {title}\n\n{table}")
         results["tables"][name] = rows
-    results["fused_softmax"] = fused.status()
+    results["kernel_build"] = build.status()
     (out / "table3.md").write_text("\n\n".join(text) + "\n")
     (out / "table3.json").write_text(json.dumps(results, indent=2))
 

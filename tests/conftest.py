@@ -15,11 +15,33 @@ GARDENS = DATA / "gardens_point_walking"
 
 torch.set_num_threads(max(1, os.cpu_count() or 1))
 
+# Filled by tests/kernels/test_paths.py: kernel path -> "ran: ..." or "skipped: why", printed at the end.
+KERNEL_PATHS: dict[str, str] = {}
+
+
+def pytest_terminal_summary(terminalreporter):
+    if KERNEL_PATHS:
+        terminalreporter.section("kernel paths on this CPU")
+        for step, outcome in sorted(KERNEL_PATHS.items()):
+            terminalreporter.write_line(f"{step}: {outcome}")
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _cache(tmp_path_factory):
     # Tests convert the embedded weights into their own cache, never the user's.
     os.environ.setdefault("PAGTM_CACHE", str(tmp_path_factory.mktemp("pagtm-cache")))
+
+
+@pytest.fixture(scope="module")
+def kernel():
+    """pagtm's compiled ops (``torch.ops.pagtm_kernels``), built if need be; skips, saying why,
+    where they cannot be built."""
+    from pagtm.kernels import build
+
+    try:
+        return build.load()
+    except RuntimeError as exc:  # no compiler here: said, not passed
+        pytest.skip(f"pagtm's C++ kernels not built on this machine: {exc}")
 
 
 @pytest.fixture(scope="session")

@@ -226,7 +226,7 @@ def test_empty_batch_through_every_method(vits14):
 
 
 def test_unknown_error_is_one_line_with_its_type(runner, tmp_path, monkeypatch):
-    import pagtm.vpr.cache as cache_mod
+    import pagtm.cache as cache_mod
 
     def boom(*a, **k):
         raise ZeroDivisionError("something unexpected")
@@ -259,7 +259,8 @@ def test_no_cache_runs_with_an_unwritable_cache(runner, gardens, tmp_path, monke
     res = runner.invoke(main, ["eval", "--data", str(gardens), "--out", str(tmp_path / "out"), "--no-cache",
                                "--limit", "2", "--size", "56", "--agg", "cls", "--method", "none"])
     assert res.exit_code == 0, res.output
-    assert "No such file" not in res.output and "baseline" in (tmp_path / "out" / "eval.md").read_text()
+    assert "No such file" not in res.output
+    assert "| none | 0 | 100.00" in (tmp_path / "out" / "eval.md").read_text()
 
 
 def test_bad_query_image_is_found_before_the_database_is_encoded(runner, gardens, tmp_path, no_encoding):
@@ -301,30 +302,25 @@ def test_corrupt_image_in_a_dataset_is_named(runner, gardens, tmp_path):
 
 
 def test_kernel_command_builds_or_says_why(monkeypatch):
-    from pagtm.merging import fused
+    from pagtm.kernels import availability, build
 
-    monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
+    monkeypatch.setattr(build, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
+    monkeypatch.setattr(build, "_PACKS", {})
     res = CliRunner().invoke(main, ["kernel"])
     if res.exit_code == 0:
-        assert f"fused softmax kernel: ready for {fused.capability()}" in res.output
-        assert fused.status()["available"]
-        import torch
-
-        bf16 = ("bf16: PAGTM's attention runs in one brgemm kernel" if fused.brgemm_applies(torch.bfloat16)
-                else "PAGTM's attention runs in the fp32 brgemm kernel on fp32 copies" if fused.brgemm_upcasts(torch.bfloat16)
-                else "bf16: this CPU does not pack bf16 for oneDNN's brgemm; PAGTM's attention runs batched")
-        assert bf16 in res.output  # which attention bf16 PAGTM runs here, said
-        assert "PAGTM's pair selection: one pass of the fused kernel" in res.output
+        assert f"C++ kernels: ready for {build.capability()}" in res.output
+        assert build.status()["available"]
+        for step, paths in availability().items():  # every path of every step, run here or why not
+            line = next(x for x in res.output.splitlines() if x.startswith(f"{step}: "))
+            for path, why in paths.items():
+                assert (f"{path}: no, {why}" if why else path) in line
+        assert "(chosen)" in res.output and "default (auto): kernels auto: fp32 attention" in res.output
     else:  # no compiler here: the reason and the fix, not a traceback
         assert "could not be built" in res.output and "ninja" in res.output
-    monkeypatch.setattr(fused, "_build", lambda verbose: (_ for _ in ()).throw(OSError("c++: not found")))
-    monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
+    monkeypatch.setattr(build, "_build", lambda verbose: (_ for _ in ()).throw(OSError("c++: not found")))
+    monkeypatch.setattr(build, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
     res = CliRunner().invoke(main, ["kernel"])
-    assert res.exit_code == 1 and "OSError: c++: not found" in res.output
-    monkeypatch.setenv(fused.ENV, "0")  # the softmax unfused: the pair selection still wants the build
-    monkeypatch.setattr(fused, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
-    res = CliRunner().invoke(main, ["kernel"])
-    assert res.exit_code == 1 and "runs its softmax unfused" in res.output and "OSError: c++: not found" in res.output
-    monkeypatch.setenv(fused.SELECT_ENV, "0")
+    assert res.exit_code == 1 and "OSError: c++: not found" in res.output and "kernels='torch'" in res.output
+    monkeypatch.setenv("PAGTM_KERNELS", "torch")
     res = CliRunner().invoke(main, ["kernel"])
     assert res.exit_code == 0 and "nothing to build" in res.output

@@ -2,14 +2,15 @@
 
     import pagtm
     model = pagtm.models.load("dinov2_vits14")     # embedded DINOv2 ViT-S/14, offline
-    pagtm.apply(model, method="pagtm", r=0.5)       # or "tome", "tofu"
+    pagtm.apply(model, method="pagtm", r=0.5)       # or "tome", "tofu", ...; kernels="auto" by default
     feats = model.forward_features(images)          # fewer patch tokens
     state = pagtm.last_state(model)                 # sizes, positions, source map
     pagtm.remove(model)
 """
 
-from . import merging, models
-from .merging import MergeConfig, apply, last_state, patched, remove, unmerge, unmerge_to_grid
+from . import kernels, merging, models
+from .merging import MergeConfig, apply, context, last_state, patched, remove, unmerge, unmerge_to_grid
 
 __version__ = "0.12.0"
-__all__ = ["MergeConfig", "apply", "last_state", "merging", "models", "patched", "remove", "unmerge", "unmerge_to_grid"]
+__all__ = ["MergeConfig", "apply", "context", "kernels", "last_state", "merging", "models", "patched", "remove",
+           "unmerge", "unmerge_to_grid"]

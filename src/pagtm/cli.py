@@ -18,7 +18,7 @@ from pathlib import Path
 import click
 
 from .errors import InputError
-from .merging import METHODS as REDUCTION_METHODS  # the method registry (imports torch)
+from .merging import registry  # the method registry, read at call time (imports torch)
 
 DEFAULT_AGGS = "cls,gem,vlad"
 PATCH = 14
@@ -44,11 +44,26 @@ def _names(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
 
 
 def _methods_cb(ctx, param, value):
-    return _names("--methods", value, ("none",) + REDUCTION_METHODS)
+    """``--methods``: names from the registry as it is now; unset: the baseline and every method."""
+    if value is None:
+        return ["none", *registry.names()]
+    return _names("--methods", value, ("none",) + registry.names())
 
 
 def _method_list_cb(ctx, param, value):
-    return _names("--method", value, REDUCTION_METHODS)
+    return _names("--method", value, registry.names())
+
+
+def _method_cb(ctx, param, value):
+    """``--method``: one registered method, or "none" (the unreduced model)."""
+    allowed = ("none",) + registry.names()
+    if value not in allowed:
+        raise click.BadParameter(f"{value!r} is not one of {', '.join(allowed)} (`pagtm methods` lists them)",
+                                 param_hint="--method")
+    return value
+
+
+METHODS_DEFAULT_HELP = "comma-separated; default: none (the unreduced model) and every method of `pagtm methods`"
 
 
 def _aggs_cb(ctx, param, value):
@@ -155,6 +170,19 @@ def _opts_cb(ctx, param, pairs):
     return out
 
 
+def _kernels_cb(ctx, param, value):
+    """``--kernels``: resolved now, so a path this machine cannot run is refused before any work."""
+    if value is None:
+        return None
+    from .kernels import resolve
+
+    try:
+        resolve(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--kernels") from None
+    return value
+
+
 def _weights_cb(ctx, param, value):
     if value is None or value == "hub":
         return value
@@ -171,9 +199,6 @@ def _weights_cb(ctx, param, value):
 
 
 def _figure_path_cb(ctx, param, value):
-    import matplotlib
-
-    matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
     kinds = Figure().canvas.get_supported_filetypes()
@@ -305,6 +330,9 @@ def common_options(f):
         click.option("--compile", "compiled", is_flag=True,
                      help="run the backbone through torch.compile, as deployed (one graph per configuration, "
                           "inductor freezing with bf16-weights; minutes to build each)"),
+        click.option("--kernels", default=None, callback=_kernels_cb,
+                     help="fast paths: auto (default, or $PAGTM_KERNELS), torch (the plain reference), or one "
+                          "attention path: fused, per-head, brgemm, brgemm-fp32 (`pagtm kernel` lists what runs here)"),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -312,7 +340,7 @@ def common_options(f):
 
 
 def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
-               reverse, both_directions, allow_unmatched, no_cache, threads, dtype, compiled, out, methods, rs,
+               reverse, both_directions, allow_unmatched, no_cache, threads, dtype, compiled, kernels, out, methods, rs,
                options):
     """Check everything that can be checked, then build the Evaluator (hashes the images)."""
     import torch
@@ -351,7 +379,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     _warn_emulated("cpu", dtype)
     setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
-                  cache_dir=None if no_cache else cache_dir(), dtype=dtype, compile=compiled)
+                  cache_dir=None if no_cache else cache_dir(), dtype=dtype, compile=compiled, kernels=kernels)
     dataset = directions[0]
     click.echo(f"{dataset.name}: {len(dataset.queries)} queries, {len(dataset.database)} database images; "
                f"{model_name} at {image_size}x{image_size}, {dtype}{', compiled' if compiled else ''}"
@@ -435,7 +463,8 @@ def main(debug: bool) -> None:
 
 @main.command("eval")
 @common_options
-@click.option("--method", default="pagtm", show_default=True, type=click.Choice(("none",) + REDUCTION_METHODS))
+@click.option("--method", default="pagtm", show_default=True, callback=_method_cb,
+              help="a method of `pagtm methods`, or none (the unreduced model)")
 @click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb, help="fraction of patch tokens removed")
 @click.option("--opt", "opts", multiple=True, callback=_opts_cb,
               help="method option KEY=VALUE (e.g. lambda_pos=0.3), repeatable")
@@ -467,7 +496,7 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, **kw):
 
 @main.command("table")
 @common_options
-@click.option("--methods", default="none," + ",".join(REDUCTION_METHODS), show_default=True, callback=_methods_cb)
+@click.option("--methods", default=None, callback=_methods_cb, help=METHODS_DEFAULT_HELP)
 @click.option("--r", "rs", default="0.5", show_default=True, callback=_ratios_cb,
               help="one or more ratios, comma-separated")
 @click.option("--attention-rule", default="published", show_default=True, type=click.Choice(["published", "on", "off"]),
@@ -497,20 +526,27 @@ def table_cmd(methods, rs, attention_rule, **kw):
 
 @main.command("ablate")
 @common_options
+@click.option("--method", default="pagtm", show_default=True, callback=_method_cb,
+              help="the method whose declared ablation runs (`pagtm methods`)")
 @click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
-@click.option("--readings", is_flag=True, help="also the paper's open readings (importance=cls, I range over "
-              "candidates, k_max per block), PAGTM with proportional attention and sizes, ToMe, and "
-              "protection alone (Top-K pruning by PAGTM's importance)")
-def ablate_cmd(r, readings, **kw):
+@click.option("--readings", is_flag=True, help="also the method's open readings of its paper and the rows it sets "
+              "beside them (PAGTM: importance=cls, I range over candidates, k_max per block, proportional "
+              "attention and sizes, ToMe, and protection alone: Top-K pruning by PAGTM's importance)")
+def ablate_cmd(method, r, readings, **kw):
     """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection."""
     from .vpr.evaluate import ablation, evidence_markdown, markdown, paired_tests
 
-    evs = _evaluator(**kw, methods=["pagtm"], rs=[r], options={})
+    cls = registry.method_class(method) if method != "none" else None
+    if cls is None or not cls.ablation:
+        having = [m for m in registry.names() if registry.method_class(m).ablation]
+        raise click.BadParameter(f"{method} declares no ablation; methods with one: {', '.join(having)}",
+                                 param_hint="--method")
+    evs = _evaluator(**kw, methods=[method], rs=[r], options={})
     ev = evs[0]
-    results = _run_all(evs, lambda e: [e.run("none", 0.0, label="baseline")] + ablation(e, r, readings))
+    results = _run_all(evs, lambda e: [e.run("none", 0.0, label="baseline")] + ablation(e, r, readings, method))
     tests = paired_tests(results, ev.setup.aggregators)
-    text = (f"PAGTM ablation, r = {r:g}, {_name(evs)}\n\n" + markdown(results, ev.setup.aggregators) + "\n\n"
-            + NOTE + "\n\nEvidence\n\n" + evidence_markdown(results, ev.setup.aggregators, tests) + "\n\n"
+    text = (f"{cls.display_name()} ablation, r = {r:g}, {_name(evs)}\n\n" + markdown(results, ev.setup.aggregators)
+            + "\n\n" + NOTE + "\n\nEvidence\n\n" + evidence_markdown(results, ev.setup.aggregators, tests) + "\n\n"
             + EVIDENCE_NOTE)
     click.echo(text)
     _write(Path(kw["out"]), "ablation", results, {**_meta(evs, _command_line(), "ablation"), "paired_tests": tests},
@@ -520,7 +556,7 @@ def ablate_cmd(r, readings, **kw):
 @main.command("bench")
 @click.option("--model", "model_name", default="dinov2_vits14", show_default=True,
               help="architecture; dinov2_vits14 uses the embedded weights, others random weights (cost only)")
-@click.option("--methods", default="none," + ",".join(REDUCTION_METHODS), show_default=True, callback=_methods_cb)
+@click.option("--methods", default=None, callback=_methods_cb, help=METHODS_DEFAULT_HELP)
 @click.option("--r", "rs", default="0.3,0.5,0.7", show_default=True, callback=_ratios_cb)
 @click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb)
 @click.option("--batch-size", default=8, show_default=True, type=POSITIVE)
@@ -546,139 +582,44 @@ def ablate_cmd(r, readings, **kw):
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
               memory, salad_head, threads, keep_freed_memory, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
+    from .bench.allocator import choose_allocator
+    from .bench.run import BenchSetup, run
     from .bench.throughput import keep_kernels_cached
-    from .merging import fused, sdpa
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
-    from .bench.allocator import choose_allocator
-
     try:
         allocator = choose_allocator(keep_freed_memory)
     except RuntimeError as e:
         raise click.BadParameter(str(e), param_hint="--keep-freed-memory") from None
-    import torch
-
     from . import models
-    from .bench import Config, bench, markdown_table
-    from .bench.report import environment, machine_label
 
     _check_model(model_name, image_size, batch_size)
-    try:
-        dev = torch.device(device)
-    except RuntimeError:
-        raise click.BadParameter(f"{device!r} is not a device; use cpu or cuda", param_hint="--device") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise click.BadParameter(f"{device}: this torch build has no CUDA device ({torch.__version__}); use --device cpu",
-                                 param_hint="--device")
-    if dev.type not in ("cpu", "cuda"):
-        raise click.BadParameter(f"{device}: only cpu and cuda are supported", param_hint="--device")
-    if dtype == "bf16-weights":  # eval/table's spelling of --dtype bf16 --cast
-        dtype, cast = "bf16", True
-    if dtype == "fp16" and dev.type != "cuda":
-        raise click.BadParameter("float16 is for GPUs; on this CPU use --dtype bf16", param_hint="--dtype")
-    if cast and dtype == "fp32":
-        raise click.BadParameter("--cast needs --dtype bf16 or fp16", param_hint="--cast")
-    if runtime != "torch":
-        if dev.type != "cpu":
-            raise click.BadParameter(f"--runtime {runtime} runs on the CPU here; use --device cpu", param_hint="--runtime")
-        if compiled or cast:
-            raise click.BadParameter(f"--compile and --cast are for --runtime torch, not {runtime}", param_hint="--runtime")
-        if runtime == "onnxruntime" and dtype != "fp32":
-            raise click.BadParameter("onnxruntime runs this model in fp32 on the CPU; use --runtime openvino for bf16",
-                                     param_hint="--dtype")
-        from .bench.runtimes import _need
-
-        _need(runtime, "onnx" if runtime == "onnxruntime" else "openvino")
+    setup = BenchSetup(model=model_name, methods=methods, rs=rs, image_size=image_size, batch_size=batch_size,
+                       repeats=repeats, device=device, dtype=dtype, cast=cast, runtime=runtime, compile=compiled,
+                       measure_time=not no_time, memory=memory, salad_head=salad_head, out=out).normalized()
     _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
-    _warn_emulated(dev, dtype, runtime)
+    _warn_emulated(setup.device, setup.dtype, runtime)
     if threads:
+        import torch
+
         torch.set_num_threads(threads)
-    model = models.load(model_name) if model_name == "dinov2_vits14" else models.create_model(model_name)
-    configs = [Config("none", 0.0)] if "none" in methods else []
-    configs += [Config(m, r) for r in rs for m in methods if m != "none"]
-    from .vpr.encode import DTYPES
-
-    torch_dtype = DTYPES[dtype]
-    model = model.to(dev)
-    images = torch.randn(batch_size, 3, image_size, image_size, device=dev)
-    if cast:
-        model, images = model.to(torch_dtype), images.to(torch_dtype)
-    runners = None
-    if not no_time and (runtime != "torch" or compiled):
-        runners = _runners(model, configs, images, runtime, dtype, compiled, torch_dtype if not cast else None, out)
-    rows = bench(model, configs, images, repeats=repeats, measure_time=not no_time,
-                 autocast_dtype=None if cast else torch_dtype, runners=runners, salad_head=salad_head)
-    if memory and dev.type == "cpu":
-        from .bench.memory import peak_rss_mb
-
-        for row in rows:
-            row["peak_mem_mb"] = peak_rss_mb(model_name, row["method"], row["r"], image_size, batch_size)
-    base_tokens = rows[0]["tokens_per_layer"][-1] if rows else 0
-    slower = [r for r in rows if r["method"] != "none" and r["tokens_per_layer"][-1] < base_tokens
-              and (r.get("speedup_paired") or 2) < 0.95]  # 5%: beyond this CPU's run-to-run noise
-    for r in slower:  # merging that does not pay here must not look like a speed-up
-        click.echo(f"warning: {r['label']} is slower than no merging in this run (x{r['speedup_paired']:.3f} paired); "
-                   "at this precision and size the merge step costs more than the tokens it removes", err=True)
-    env = environment()
-    title = (f"{model_name}, {image_size}x{image_size}, batch {batch_size}, {device}, "
-             f"{dtype}{' weights' if cast else ' autocast' if dtype != 'fp32' and runtime == 'torch' else ''}, "
-             f"{runtime}{' compiled' if compiled else ''} "
-             f"({machine_label(env)}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}, "
-             f"PAGTM softmax: {fused.describe(torch_dtype if runtime == 'torch' else None, device)}")
-    keys = sdpa.describe(device, torch_dtype) if runtime == "torch" else None
-    if keys:
-        title += f", SDPA keys: {keys}"
-    text = title + "\n\n" + markdown_table(rows)
-    text += "\n\nMerge step alone (GMACs per image, inside the paper-convention column): " + ", ".join(
-        f"{r['label']} {r['merge_gmacs']:.3f}" for r in rows if r["method"] != "none")
-    if salad_head:
-        text += ("\n\nPaper's SALAD row (backbone without the merge step + SALAD head on the kept tokens, GMACs): "
-                 + ", ".join(f"{r['label']} {r['paper_gmacs_salad']:.2f} ({r.get('paper_gmacs_salad_change_pct', 0):+.2f}%)"
-                             for r in rows))
-    if any(r.get("peak_mem_mb") for r in rows):
-        text += "\n\nPeak memory of one forward (MB): " + ", ".join(
-            f"{r['label']} {r['peak_mem_mb']:.0f}" for r in rows if r.get("peak_mem_mb"))
-    click.echo(text)
+    report = run(setup, allocator=allocator, command=_command_line())
+    for w in report.warnings:  # merging that does not pay here must not look like a speed-up
+        click.echo(f"warning: {w}", err=True)
+    click.echo(report.text)
     outp = Path(out)
-    (outp / "bench.md").write_text(text + "\n")
-    (outp / "bench.json").write_text(json.dumps({"kind": "bench", "command": _command_line(), "env": env,
-                                                 "model": model_name, "image_size": image_size,
-                                                 "batch_size": batch_size, "dtype": dtype, "cast": cast,
-                                                 "runtime": runtime, "compile": compiled,
-                                                 "allocator": allocator, "fused_softmax": fused.status(),
-                                                 "keys_padded": sdpa.mode(device, torch_dtype) if runtime == "torch" else None,
-                                                 "pagtm_attention": fused.attention_mode(device, torch_dtype)
-                                                 if runtime == "torch" else None,
-                                                 "rows": rows}, indent=2))
+    (outp / "bench.md").write_text(report.text + "\n")
+    (outp / "bench.json").write_text(json.dumps(report.meta, indent=2))
     click.echo(f"wrote {outp / 'bench.md'}, {outp / 'bench.json'}", err=True)
-
-
-def _runners(model, configs, images, runtime, dtype, compiled, autocast_dtype, out):
-    """label -> callable running one forward of that configuration in the chosen runtime."""
-    import copy
-
-    from .bench.runtimes import export_onnx, exported_runner, torch_runner
-
-    runners = {}
-    for cfg in configs:
-        if compiled:  # a compiled graph keeps its model: one patched copy per configuration
-            m = copy.deepcopy(model)
-            cfg.apply(m)
-            runners[cfg.label] = torch_runner(m, images, autocast_dtype, compiled=True, freezing=True)
-        else:
-            with cfg.patched(model):
-                path = export_onnx(model, Path(out) / "onnx" / f"{cfg.label.replace(',', '_')}.onnx",
-                                   images.shape[-1], images.shape[0])
-            runners[cfg.label] = exported_runner(path, runtime, images, dtype)
-    return runners
 
 
 @main.command("export")
 @click.argument("output", type=click.Path(dir_okay=False))
 @click.option("--model", "model_name", default="dinov2_vits14", show_default=True)
 @click.option("--weights", default=None, callback=_weights_cb)
-@click.option("--method", default="pagtm", show_default=True, type=click.Choice(("none",) + REDUCTION_METHODS))
+@click.option("--method", default="pagtm", show_default=True, callback=_method_cb,
+              help="a method of `pagtm methods`, or none (the unreduced model)")
 @click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
 @click.option("--opt", "opts", multiple=True, callback=_opts_cb, help="method option KEY=VALUE, repeatable")
 @click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb)
@@ -754,7 +695,7 @@ def curves_cmd(table_path, bench_path, metric, convention, out):
 @main.command("show")
 @click.argument("image", type=click.Path(exists=True, dir_okay=False))
 @click.option("--method", "methods", default="tome,pagtm", show_default=True, callback=_method_list_cb,
-              help="one or more of " + ", ".join(REDUCTION_METHODS) + ", comma-separated")
+              help="one or more methods of `pagtm methods`, comma-separated")
 @click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
 @click.option("--layers", default="3,6,12", show_default=True, callback=_layers_cb,
               help="blocks (1-indexed) whose PAGTM importance map (or merge groups for other methods) to draw")
@@ -817,7 +758,8 @@ def _encoding_options(f):
         click.option("--model", "model_name", default="dinov2_vits14", show_default=True, help="architecture"),
         click.option("--weights", default=None, callback=_weights_cb,
                      help="checkpoint path or 'hub' (default: embedded ViT-S/14 weights)"),
-        click.option("--method", default="pagtm", show_default=True, type=click.Choice(("none",) + REDUCTION_METHODS)),
+        click.option("--method", default="pagtm", show_default=True, callback=_method_cb,
+              help="a method of `pagtm methods`, or none (the unreduced model)"),
         click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb),
         click.option("--opt", "opts", multiple=True, callback=_opts_cb, help="method option KEY=VALUE, repeatable"),
         click.option("--agg", default="gem", show_default=True, type=click.Choice(["cls", "mean", "gem"]),
@@ -868,30 +810,17 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
     _warn_emulated("cpu", dtype)
     settings = _index_settings(model_name, weights, image_size, method, r, opts, agg, dtype, batch_size, size_weighted)
     knobs = vi.IndexKnobs(kind=kind, nlist=nlist, pq_m=pq_m, pq_bits=pq_bits, hnsw_m=hnsw_m)
-    store = vi.IndexStore.create_or_resume(out, settings)
-    todo = vi.pending_images(store, Path(db_dir), append)
-    pos = vi.read_positions(positions) if positions else None
-    click.echo(f"{out}: {sum(s.rows for s in store.shards)} images indexed, {len(todo)} to encode "
+    done, todo = vi.pending(db_dir, out, settings, append)
+    click.echo(f"{out}: {done} images indexed, {todo} to encode "
                f"({settings.method} r={settings.r:g}, {agg}, {image_size}px, {dtype}, engine {engine})", err=True)
-    if todo:
-        with tqdm(total=len(todo), desc="indexing", unit="img") as bar:
-            if engine == "ray":
-                from .vpr.ray_engine import build_ray
-
-                build_ray(store, Path(db_dir), settings, weights, todo, shard_size, pos, strict, workers, threads,
-                          bar.update)
-            else:
-                vi.build_local(store, Path(db_dir), vi.Encoder(settings, weights, threads), todo, shard_size, pos,
-                            strict, bar.update)
-    built = store.build_index(knobs)
-    n_failed = len(store.failed)
-    if n_failed:
-        report = Path(out) / "failed.csv"
-        with open(report, "w", newline="") as f:
-            csv.writer(f).writerows([("path", "error"), *sorted(store.failed.items())])
-        warnings.warn(f"{n_failed} image(s) could not be read and are not in the index; see {report}")
-    click.echo(f"wrote {out}: {built['rows']} descriptors of dimension {store.dim}, {kind} index "
-               f"({Path(out, 'index.faiss').stat().st_size / 2**20:.1f} MB)")
+    with tqdm(total=todo, desc="indexing", unit="img", disable=not todo) as bar:
+        built = vi.build(db_dir, out, settings, knobs, weights, threads, shard_size, positions, append, strict,
+                         engine, workers, bar.update)
+    if built["failed"]:
+        warnings.warn(f"{len(built['failed'])} image(s) could not be read and are not in the index; see "
+                      f"{built['report']}")
+    click.echo(f"wrote {out}: {built['rows']} descriptors of dimension {built['dim']}, {kind} index "
+               f"({built['index_bytes'] / 2**20:.1f} MB)")
 
 
 @main.command("localize")
@@ -911,90 +840,67 @@ def localize_cmd(index_dir, query, top_k, out, nprobe, ef_search, rerank, method
     """Localize a query image (or a folder of them) against an index: one CSV row per query and rank."""
     from .vpr import index as vi
 
-    store = vi.IndexStore.open(index_dir)
-    st = store.settings
-    asked = {"method": method, "r": r}
-    wrong = [f"{k}: index {getattr(st, k)!r}, asked {v!r}" for k, v in asked.items() if v is not None and v != getattr(st, k)]
-    from . import __version__
-    from .vpr.evaluate import model_id
-
-    if model_id(st.model_name, weights) != st.model:
-        wrong.append(f"weights: index {st.model}, given {model_id(st.model_name, weights)}")
-    if st.pagtm_version != __version__:
-        wrong.append(f"pagtm version: index {st.pagtm_version}, this pagtm {__version__}")
-    if wrong:
-        raise click.ClickException("queries would be encoded differently from the index (" + "; ".join(wrong)
-                                   + "); rebuild the index or query with its settings")
+    vi.check_query_settings(vi.IndexStore.open(index_dir), weights, method, r)  # before any model loads
     _check_writable(Path(out).resolve().parent, "output folder")
-    q = Path(query)
-    root, paths = (q, vi.list_images(q)) if q.is_dir() else (q.parent, [q.name])
-    encoder = vi.Encoder(st, weights, threads)
-    desc, ok, failed = encoder(root, paths)
-    for p, e in failed.items():
-        warnings.warn(f"query {root / p} skipped: {e}")
-    dist, idx = store.search(desc, top_k, nprobe, ef_search, rerank)
-    rows = store.rows()
-    qpos = vi.metadata_rows(ok)
-    cols = sorted({k for r_ in rows for k in r_} - {"path"})
-    with open(out, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["query", "rank", "database", "distance"] + [f"query_{c}" for c in cols] + [f"database_{c}" for c in cols])
-        for qi, qpath in enumerate(ok):
-            for rank in range(idx.shape[1]):
-                j = int(idx[qi, rank])
-                if j < 0:
-                    continue
-                w.writerow([qpath, rank + 1, rows[j]["path"], f"{float(dist[qi, rank]):.6f}"]
-                           + [qpos[qi].get(c, "") for c in cols] + [rows[j].get(c, "") for c in cols])
-    click.echo(f"wrote {out}: {len(ok)} queries x top {idx.shape[1]}")
+    matches = vi.localize(index_dir, query, top_k, nprobe, ef_search, rerank, weights, threads, method, r)
+    vi.write_matches(matches, out)
+    queries = len({m.query for m in matches})
+    click.echo(f"wrote {out}: {queries} queries x top {max((m.rank for m in matches), default=0)}")
 
 
 @main.command("kernel")
 def kernel_cmd():
-    """Build PAGTM's fused softmax kernel now (once per machine; e.g. while building a container
-    image, instead of at the first PAGTM forward) and say how it stands."""
+    """Build pagtm's C++ kernels now (once per machine; e.g. while building a container image,
+    instead of at the first PAGTM forward) and list every kernel path: which runs here, and why not."""
     from torch.utils.cpp_extension import get_default_build_root
 
     import torch
 
     from .bench.machine import cpu_info, emulation_warning
-    from .merging import fused
+    from .kernels import availability, build, resolve
+    from .kernels.policy import DTYPES, default_request
 
     click.echo(f"CPU: {cpu_info().summary()}")
     for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
         warning = emulation_warning("cpu", dtype)
         if warning:
             click.echo(f"{name}: {warning}")
-    if not fused.enabled():
-        click.echo(f"{fused.ENV}=0: PAGTM runs its softmax unfused")
-        if not fused.select_enabled():
-            click.echo(f"{fused.SELECT_ENV}=0: PAGTM selects its pairs with torch ops; nothing to build")
-            return
+    if default_request() == "torch":
+        click.echo("PAGTM_KERNELS=torch: every step runs in torch ops; nothing to build")
+        return
     try:
-        fused.load()
+        build.load()
     except RuntimeError as exc:
         raise click.ClickException(str(exc)) from None
-    st = fused.status()
+    st = build.status()
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()
-    what = "fused softmax kernel" if fused.enabled() else "fused kernels (for the pair selection only)"
-    click.echo(f"{what}: ready for {st['capability']} ({st['build_s'] or 0:.1f} s to build or load; "
-               f"builds are cached under {root}, later processes only load them)")
-    for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
-        if fused.brgemm_applies(dtype):
-            click.echo(f"{name}: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: batched)")
-        elif fused.brgemm_upcasts(dtype):
-            click.echo(f"{name}: this CPU does not pack {name} for oneDNN's brgemm; PAGTM's attention runs in the "
-                       f"fp32 brgemm kernel on fp32 copies of q, k, v ({fused.BRGEMM_ENV}=0: batched)")
-        elif fused.brgemm_enabled() and fused.enabled():
-            click.echo(f"{name}: this CPU does not pack {name} for oneDNN's brgemm; PAGTM's attention runs batched")
-    if fused.brgemm_applies(torch.float32):
-        click.echo(f"fp32: PAGTM's attention runs in one brgemm kernel ({fused.BRGEMM_ENV}=0: ATen matmuls per "
-                   "(image, head))")
-    if fused.select_mode("cpu") == "fused":
-        click.echo(f"PAGTM's pair selection: one pass of the fused kernel, every precision ({fused.SELECT_ENV}=0: "
-                   "torch ops)")
-    else:
-        click.echo(f"PAGTM's pair selection: torch ops ({fused.SELECT_ENV}=0)")
+    click.echo(f"C++ kernels: ready for {st['capability']} ({st['build_s'] or 0:.1f} s to build or load; builds are "
+               f"cached under {root}, later processes only load them)")
+    policy = resolve(None, "cpu")
+    chosen = {f"{name} attention": policy.attention[d] for d, name in zip(DTYPES, ("fp32", "bf16", "fp16"))}
+    chosen["pair selection"] = policy.select
+    for step, paths in availability("cpu").items():
+        cells = [f"{p}{' (chosen)' if chosen.get(step) == p else ''}" if why is None else f"{p}: no, {why}"
+                 for p, why in paths.items()]
+        click.echo(f"{step}: " + "; ".join(cells))
+    click.echo(f"default ({policy.request}): {policy.describe()}")
+
+
+@main.command("methods")
+def methods_cmd():
+    """Every registered method with its options, their types and published defaults."""
+    from .merging.config import SHARED_OPTIONS
+
+    for name in registry.names():
+        cls = registry.method_class(name)
+        module = cls.__module__
+        origin = "" if module.startswith("pagtm.") else f"  (from {module})"
+        shared = ", ".join(f"{k}={cls.defaults.get(k, v)}" for k, v in (("size_weighted", True), ("prop_attn", False)))
+        click.echo(f"{name}: {cls.display_name()}{origin}; {shared}")
+        for key, opt in cls.options.items():
+            click.echo(f"  --opt {key}=...  {opt.describe()}" + (f"; {opt.doc}" if opt.doc else ""))
+    click.echo("every method also takes: " + ", ".join(sorted(SHARED_OPTIONS - {"record"}))
+               + " (tokens_per_layer: an int or a list, one per block, instead of --r)")
 
 
 @main.group("cache")

@@ -8,3 +8,7 @@ from __future__ import annotations
 
 class InputError(ValueError):
     """A value the user chose cannot work here; the message names it and the fix."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read, or does not fit the requested DINOv2 architecture."""

@@ -68,10 +68,8 @@ def test_kernel_command_names_the_cpu_and_what_it_emulates(monkeypatch):
     from click.testing import CliRunner
 
     from pagtm.cli import main
-    from pagtm.merging import fused
 
-    monkeypatch.setenv(fused.ENV, "0")  # said before anything is built, whether it builds or not
-    monkeypatch.setenv(fused.SELECT_ENV, "0")
+    monkeypatch.setenv("PAGTM_KERNELS", "torch")  # said before anything is built, whether it builds or not
     monkeypatch.setattr(machine, "cpu_info", lambda: SKYLAKE)
     res = CliRunner().invoke(main, ["kernel"])
     assert res.exit_code == 0, res.output

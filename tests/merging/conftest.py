@@ -4,18 +4,6 @@ import pytest
 import torch
 
 
-@pytest.fixture(scope="module")
-def kernel():
-    """pagtm's compiled ops (``torch.ops.pagtm_kernels``), built if need be; skips, saying why,
-    where they cannot be built."""
-    from pagtm.merging import fused
-
-    try:
-        return fused.load()
-    except RuntimeError as exc:  # no compiler here: said, not passed
-        pytest.skip(f"fused kernel not built on this machine: {exc}")
-
-
 @pytest.fixture(scope="session")
 def real_case(vits14):
     """Tokens, keys and attention of block 5 of the embedded ViT-S/14 on an image (GardensPoint

@@ -42,12 +42,18 @@ def test_bf16_importance_is_float32_and_close():
     assert abs(extras.importance.sum(dim=1).double().mean().item() - 1.0) < 1e-2  # a distribution over keys
 
 
-# float32: the per-head kernel; bf16 with head size 4: the batched path where the CPU packs bf16,
-# 16: the brgemm kernel there; where the CPU emulates bf16, both the float32 kernel on float32
-# copies (every path returns the same [B, N, H, D] layout the fake op declares)
+# Every attention path this machine runs, as the compiled graphs call it (bf16 with head size 4 is
+# not a packed width: "brgemm" takes the batched path there); each returns the [B, N, H, D] layout
+# the fake op declares.
 @pytest.mark.parametrize("dtype,head_dim", [(torch.float32, 4), (torch.bfloat16, 4), (torch.bfloat16, 16)])
-def test_importance_op_for_compile_passes_opcheck(dtype, head_dim):
+@pytest.mark.parametrize("path", ["torch", "fused", "per-head", "brgemm", "brgemm-fp32"])
+def test_importance_op_for_compile_passes_opcheck(dtype, head_dim, path):
+    from pagtm.kernels import attention_unavailable
+
+    why = attention_unavailable(path, dtype)
+    if why is not None:
+        pytest.skip(why)
     q, k, v = _qkv(B=2, H=2, N=9, D=head_dim, dtype=dtype)
     bias = torch.rand(2, 9)  # [B, N]: one bias per key
     for key_bias in (None, bias):
-        torch.library.opcheck(torch.ops.pagtm.attention_importance.default, (q, k, v, 0.5, key_bias))
+        torch.library.opcheck(torch.ops.pagtm.attention_importance.default, (q, k, v, 0.5, key_bias, path))

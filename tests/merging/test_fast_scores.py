@@ -1,4 +1,5 @@
-"""PAGTM's fused pair selection (``PAGTM.select``) against Eq. 5 written out (``PAGTM.scores``)."""
+"""PAGTM's pair selection (``PAGTM.select``, torch ops and the C++ pass) against Eq. 5 written out
+(``PAGTM.scores``)."""
 
 import pytest
 import torch
@@ -177,18 +178,25 @@ def test_pair_best_names_bad_shapes(kernel):
 
 
 def _counting_pair_best(monkeypatch):
-    from pagtm.merging import fused
+    from pagtm.kernels import ops
 
     calls = []
-    real = fused.pair_best
+    real = ops.pair_best
 
     def spy(*args):
-        got = real(*args)
-        calls.append(got is not None)
-        return got
+        calls.append(True)
+        return real(*args)
 
-    monkeypatch.setattr(fused, "pair_best", spy)
+    monkeypatch.setattr(ops, "pair_best", spy)
     return calls
+
+
+def _methods(options=None):
+    """PAGTM with the fused pair selection, and with the torch ops."""
+    from pagtm.kernels import resolve
+
+    cfg = MergeConfig(method="pagtm", r=0.5, **(options or {}))
+    return PAGTM(cfg, 12, resolve({"select": "fused"})), PAGTM(cfg, 12, resolve("torch"))
 
 
 @pytest.mark.parametrize("options", VARIANTS)
@@ -198,34 +206,28 @@ def test_fused_select_picks_the_torch_ops_pairs(kernel, options, seed, monkeypat
     both compute the same float32 operations in the same order: identical, ties included (integer
     distances tie everywhere); with it the cosine's matmul differs (bmm + kernel against baddbmm)
     by rounding only."""
-    from pagtm.merging import fused
-
     calls = _counting_pair_best(monkeypatch)
-    method = PAGTM(MergeConfig(method="pagtm", r=0.5, **options), 12)
+    method, plain = _methods(options)
     keys, importance, state, src, dst = _inputs(seed, torch.float32, B=3)
     for layer in (0, 5):
         got = _pairs(*method.select(layer, keys, importance, state, src, dst, 40))
-        with fused.select_turned_off():
-            want = _pairs(*method.select(layer, keys, importance, state, src, dst, 40))
+        want = _pairs(*plain.select(layer, keys, importance, state, src, dst, 40))
         if options.get("use_feat", True):
             assert torch.isin(got, want).float().mean().item() >= 0.98, f"layer {layer}"
         else:
             assert torch.equal(got, want), f"layer {layer}"
-    assert calls == [True, False, True, False]  # the kernel ran, then the torch ops did
+    assert calls == [True, True]  # the kernel ran for the fused method only, once per layer
 
 
 def test_fused_select_agrees_on_real_tokens(kernel, real_case, monkeypatch):
-    from pagtm.merging import fused
-
     calls = _counting_pair_best(monkeypatch)
     x, extras, state = real_case
     P = state.num_prefix
     keys, importance = extras.keys[:, P:], extras.importance[:, P:]
     n = keys.shape[1]
-    method = PAGTM(MergeConfig(method="pagtm", r=0.5), 12)
+    method, plain = _methods()
     src, dst = matching.split_candidates(n, keys.shape[0], "cpu")
     got = _pairs(*method.select(5, keys, importance, state, src, dst, n // 4))
-    with fused.select_turned_off():
-        want = _pairs(*method.select(5, keys, importance, state, src, dst, n // 4))
-    assert calls[0] is True
+    want = _pairs(*plain.select(5, keys, importance, state, src, dst, n // 4))
+    assert calls == [True]
     assert torch.isin(got, want).float().mean().item() >= 0.99

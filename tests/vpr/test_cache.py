@@ -75,7 +75,7 @@ def test_package_upgrade_never_reads_old_entries(vits14, small_set, tmp_path, mo
 def test_pagtm_softmax_kind_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
     """The fused and the unfused softmax round differently: PAGTM's descriptors are cached apart,
     ToMe's (no explicit attention) are shared."""
-    from pagtm.merging import fused
+    from pagtm.kernels import build
 
     cache = tmp_path / "cache"
     opts = dict(tokens_per_layer=1)
@@ -83,25 +83,23 @@ def test_pagtm_softmax_kind_is_part_of_the_key(vits14, small_set, tmp_path, monk
         _evaluator(vits14, small_set, cache).descriptors("pagtm", 0.5, **opts)
         _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
     assert len(count_encodes) == 2  # once each, then read back
-    monkeypatch.setenv(fused.ENV, "0")
+    monkeypatch.setenv("PAGTM_FUSED_SOFTMAX", "0")  # the default policy: no C++ attention
     _evaluator(vits14, small_set, cache).descriptors("pagtm", 0.5, **opts)
     _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
-    expected = 3 if fused.status()["available"] else 2  # where the kernel is not built both are unfused
+    expected = 3 if build.status()["available"] else 2  # where the kernel is not built both are unfused
     assert len(count_encodes) == expected
 
 
 def test_padded_sdpa_keys_are_part_of_the_bf16_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
     """bf16 merging blocks round differently with padded and unpadded keys: cached apart; float32
     never pads, and the unreduced model never runs merging blocks: shared."""
-    from pagtm.merging import sdpa
-
     cache = tmp_path / "cache"
     for _ in range(2):
         for dtype in ("bf16", "fp32"):
             _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
         _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)
     assert len(count_encodes) == 3  # once each, then read back
-    monkeypatch.setenv(sdpa.ENV, "0")
+    monkeypatch.setenv("PAGTM_PAD_KEYS", "0")
     for dtype in ("bf16", "fp32"):
         _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
     _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)
@@ -113,15 +111,15 @@ def test_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, 
     CPU emulates bf16) or without it (bf16 batched, float32 ATen matmuls per head): the two round
     differently, cached apart, in each dtype where the CPU runs the kernel; where it cannot, both
     runs took the same path and share their entry."""
-    from pagtm.merging import fused
+    from pagtm.kernels import resolve
 
     cache = tmp_path / "cache"
     for _ in range(2):
         for dtype in ("bf16", "fp32"):
             _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2  # once each, then read back
-    ran_brgemm = [fused.attention_mode("cpu", dt).startswith("brgemm") for dt in (torch.bfloat16, torch.float32)]
-    monkeypatch.setenv(fused.BRGEMM_ENV, "0")
+    ran_brgemm = [resolve().attention[dt].startswith("brgemm") for dt in (torch.bfloat16, torch.float32)]
+    monkeypatch.setenv("PAGTM_BRGEMM_ATTENTION", "0")
     for dtype in ("bf16", "fp32"):
         _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2 + sum(ran_brgemm)  # encoded again only where the kernel had run
@@ -130,14 +128,14 @@ def test_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, 
 def test_pagtm_pair_selection_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
     """PAGTM's pairs from the fused kernel or from torch ops (PAGTM_FUSED_SELECT=0) round
     differently: cached apart; ToMe, which never runs it, shares its entry."""
-    from pagtm.merging import fused
+    from pagtm.kernels import resolve
 
     cache = tmp_path / "cache"
     for method in ("pagtm", "tome"):
         _evaluator(vits14, small_set, cache, dtype="fp32").descriptors(method, 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2
-    ran = fused.select_mode("cpu") == "fused"
-    monkeypatch.setenv(fused.SELECT_ENV, "0")
+    ran = resolve().select == "fused"
+    monkeypatch.setenv("PAGTM_FUSED_SELECT", "0")
     for method in ("pagtm", "tome"):
         _evaluator(vits14, small_set, cache, dtype="fp32").descriptors(method, 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2 + ran  # PAGTM again where the kernel had run

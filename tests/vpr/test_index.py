@@ -131,6 +131,16 @@ def test_localize_gives_evals_recall_at_1(tmp_path, gardens):
     hits = [abs(int(qn[5:8]) - int(top1[qn][5:8])) <= 2 for qn in sorted(top1)]  # GardensPoint: +-2 frames
     assert len(hits) == 24
     assert 100.0 * sum(hits) / len(hits) == pytest.approx(ev, abs=0.005)  # eval.json keeps 2 decimals
+    # the Python API gives the CLI's rows
+    with open(tmp_path / "res.csv") as f:
+        cli_rows = [(r["query"], int(r["rank"]), r["database"], r["distance"]) for r in csv.DictReader(f)]
+    matches = vi.localize(tmp_path / "idx", q, top_k=3)
+    assert [(m.query, m.rank, m.database, f"{m.distance:.6f}") for m in matches] == cli_rows
+    by_list = vi.localize(tmp_path / "idx", [q / cli_rows[0][0]], top_k=1)
+    assert [(m.rank, m.database) for m in by_list] == [(1, cli_rows[0][2])] and by_list[0].query == str(
+        (q / cli_rows[0][0]).resolve())
+    with pytest.raises(vi.IndexError_, match="method: index 'tome', asked 'pagtm'"):
+        vi.localize(tmp_path / "idx", q, method="pagtm")
     # a query encoded differently is refused
     res = runner.invoke(main, ["localize", str(tmp_path / "idx"), str(q), "--method", "pagtm"])
     assert res.exit_code == 1 and "encoded differently" in res.output

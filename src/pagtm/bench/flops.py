@@ -87,11 +87,18 @@ def _op_name(op) -> str:
 @torch.no_grad()
 def count_flops(model: torch.nn.Module, images: torch.Tensor) -> FlopReport:
     """Count one forward of ``model.forward_features(images)``, merging step included."""
-    from ..merging import context, fused
+    from dataclasses import replace
+
+    from ..kernels.policy import DTYPES
+    from ..merging import context
 
     ctx = context(model)
     merge = 0
+    kernels = None
     if ctx is not None:  # count the reduction steps apart, without a branch in the block forward
+        # the C++ attention kernels are opaque to the counter: count the torch ops of the same maths
+        kernels = ctx.kernels
+        ctx.kernels = replace(kernels, attention={d: "torch" for d in DTYPES})
         reduce = ctx.method.reduce
 
         def counted(*args):
@@ -103,13 +110,12 @@ def count_flops(model: torch.nn.Module, images: torch.Tensor) -> FlopReport:
 
         ctx.method.reduce = counted
     try:
-        # the fused kernels (merging/fused.py) are opaque to the counter: count the standard ops
-        # of the same maths instead
-        with FlopCounterMode(display=False) as counter, fused.turned_off():
+        with FlopCounterMode(display=False) as counter:
             model.forward_features(images)
     finally:
         if ctx is not None:
             del ctx.method.reduce
+            ctx.kernels = kernels
     by_op: dict[str, int] = {}
     for op, n in counter.get_flop_counts()["Global"].items():
         by_op[_op_name(op)] = by_op.get(_op_name(op), 0) + int(n)

@@ -6,13 +6,11 @@ from __future__ import annotations
 import os
 import statistics
 import time
-from contextlib import ExitStack
 from dataclasses import dataclass, field
 
 import torch
 
 from .. import merging
-from ..merging import fused, sdpa
 from .allocator import KernelTime
 
 
@@ -55,28 +53,37 @@ class Config:
         return " ".join(w for w, on in (("unfused", self.fused), ("unpadded", self.padded_keys),
                                         ("batched", self.brgemm), ("torch-select", self.fused_select)) if not on)
 
-    def switches(self) -> ExitStack:
-        """``with cfg.switches():`` the kernels this configuration turns off are off."""
-        stack = ExitStack()
+    def kernels(self, device: str | torch.device = "cpu"):
+        """The kernel request of this row (:func:`pagtm.kernels.resolve`): None (the default) when
+        it turns nothing off; else a dict with the paths it turns off replaced by the next one."""
+        if not self.variant:
+            return None
+        from ..kernels.policy import DTYPES, attention_unavailable
+
+        spec: dict = {}
         if not self.fused:
-            stack.enter_context(fused.turned_off())
-        if not self.padded_keys:
-            stack.enter_context(sdpa.turned_off())
-        if not self.brgemm:
-            stack.enter_context(fused.brgemm_turned_off())
+            spec["attention"] = "torch"
+        elif not self.brgemm:  # float32 per (image, head) with ATen matmuls, 16-bit batched around the kernel
+            spec["attention"] = {d: next(p for p in (("per-head",) if d == torch.float32 else ("fused",)) + ("torch",)
+                                         if attention_unavailable(p, d, device) is None) for d in DTYPES}
         if not self.fused_select:
-            stack.enter_context(fused.select_turned_off())
-        return stack
+            spec["select"] = "torch"
+        if not self.padded_keys:
+            spec["pad_keys"] = False
+        return spec
 
     def patched(self, model: torch.nn.Module):
         """``with cfg.patched(model):`` this configuration, restored afterwards."""
-        return merging.patched(model, "none" if self.r == 0 else self.method, self.r, **self.options)
+        device = next(model.parameters()).device
+        return merging.patched(model, "none" if self.r == 0 else self.method, self.r, kernels=self.kernels(device),
+                               **self.options)
 
     def apply(self, model: torch.nn.Module) -> None:
         if self.method == "none" or self.r == 0:
             merging.remove(model)
         else:
-            merging.apply(model, self.method, self.r, **self.options)
+            merging.apply(model, self.method, self.r, kernels=self.kernels(next(model.parameters()).device),
+                          **self.options)
 
 
 @dataclass
@@ -134,14 +141,8 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
         with torch.autocast(device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
             return model.forward_features(images)
 
-    def switched(cfg: Config):
-        def run():
-            with cfg.switches():
-                return forward()
-        return run
-
     runners = runners or {}
-    calls = {c.label: runners.get(c.label, forward if not c.variant else switched(c)) for c in configs}
+    calls = {c.label: runners.get(c.label, forward) for c in configs}  # each config's kernels are in its patch
     # the shared model is patched for each config right before its (untimed) turn
     prepare = {c.label: (lambda c=c: c.apply(model)) for c in configs if c.label not in runners}
     baseline = configs[0].label if paired and configs else None

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from . import fused, sdpa
+from ..kernels import ops, sdpa
+from ..kernels.policy import KernelPolicy
 
 
 @dataclass
@@ -63,16 +64,16 @@ def map_batch_chunks(fn, per_image_bytes: int, budget: int, *tensors: Tensor | N
 
 
 def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None,
-              fuse: bool = True) -> tuple[Tensor, Tensor]:
+              fuse: bool = False) -> tuple[Tensor, Tensor]:
     """softmax(q k^T * scale + key_bias) v and the probabilities' mean over heads and queries.
 
     q, k, v: [b, H, N, D], key_bias: [b, N] or None -> ([b, H, N, D], [b, N]).
-    ``fuse``: the softmax and the column sums from one pass of the fused kernel (``fused``) where
-    it is built; the unfused ops otherwise (and for export, which traces them)."""
+    ``fuse``: the softmax and the column sums from one pass of the fused kernel (CPU; not while
+    autograd records, which the kernel does not support); the torch ops otherwise."""
     heads, n = q.shape[1], q.shape[2]
     logits = (q * scale) @ k.contiguous().transpose(-2, -1)  # a transposed contiguous k: no copy in bmm
-    received = fused.softmax_colsum_(logits, key_bias) if fuse else None  # in place: logits -> probs
-    if received is not None:
+    if fuse and not (torch.is_grad_enabled() and logits.requires_grad):
+        received = ops.softmax_colsum_(logits, key_bias)  # in place: logits -> probs
         return logits @ v, received.sum(dim=1) * (1.0 / (heads * n))
     if key_bias is not None:
         logits = logits + key_bias[:, None, None, :].to(q.dtype)
@@ -86,34 +87,47 @@ def _explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | 
     return probs @ v, received.sum(dim=1) * (1.0 / (heads * n))
 
 
-def _chunked_explicit(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
-    """:func:`_explicit` over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` probabilities
-    (``FUSED_CHUNK_BYTES`` where the fused kernel runs); on the CPU in float32, and in bf16/fp16
-    where oneDNN packs them, the fused per-(image, head) attention (``fused.attention_colsum``)."""
+def explicit_attention(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None,
+                       path: str = "torch") -> tuple[Tensor, Tensor]:
+    """PAGTM's attention with importance along ``path`` (``pagtm.kernels.policy``): "torch" and
+    "fused" over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` / ``FUSED_CHUNK_BYTES``
+    probabilities, "per-head", "brgemm" and "brgemm-fp32" one (image, head) at a time.
+    q, k, v: [B, H, N, D] -> (out [B, H, N, D], importance [B, N]). A 16-bit k whose rows are not
+    32-bit aligned, or a 16-bit head size other than 16, 32, 48, 64, cannot be packed for brgemm:
+    that call takes "fused"; under autograd every path takes "torch" (the kernels have no backward)."""
     _, heads, N, _ = q.shape
-    whole = fused.attention_colsum(q, k, v, scale, key_bias)  # the per-head kernels, no chunks
-    if whole is not None:
-        out, received = whole
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)):
+        path = "torch"  # the C++ kernels have no backward: under autograd the same maths in torch ops
+    if path == "brgemm" and q.dtype != torch.float32 and not (ops.brgemm_aligned(q, k) and q.shape[-1] in (16, 32, 48, 64)):
+        path = "fused"  # 16-bit operands are packed in 32-bit pairs of head sizes 16-64 (every DINOv2's is 64)
+    if path in ("per-head", "brgemm", "brgemm-fp32"):
+        if any(t.stride(-1) != 1 for t in (q, k, v)):
+            q, k, v = q.contiguous(), k.contiguous(), v.contiguous()
+        if path == "per-head":
+            out, received = ops.attention_per_head(q, k, v, scale, key_bias)
+        else:
+            out, received = ops.attention_brgemm(q, k, v, scale, key_bias, upcast=path == "brgemm-fp32")
         return out, received.sum(dim=1) * (1.0 / (heads * N))
-    budget = FUSED_CHUNK_BYTES if fused.applies(q) else EXPLICIT_CHUNK_BYTES
-    return map_batch_chunks(lambda q, k, v, key_bias: _explicit(q, k, v, scale, key_bias),
+    fuse = path == "fused"
+    budget = FUSED_CHUNK_BYTES if fuse else EXPLICIT_CHUNK_BYTES
+    return map_batch_chunks(lambda q, k, v, key_bias: _explicit(q, k, v, scale, key_bias, fuse),
                             heads * N * N * q.element_size(), budget, q, k, v, key_bias)
 
 
 @torch.library.custom_op("pagtm::attention_importance", mutates_args=())
 def _attention_importance_op(q: Tensor, k: Tensor, v: Tensor, scale: float,
-                             key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
-    """:func:`_chunked_explicit` as one op for torch.compile (called by compiled graphs as is).
+                             key_bias: Tensor | None, path: str) -> tuple[Tensor, Tensor]:
+    """:func:`explicit_attention` as one op for torch.compile (called by compiled graphs as is).
     The output [B, H, N, D] is laid out as [B, N, H, D] whatever path ran: what the per-head
     kernels write, and what the output projection reads after ``transpose(1, 2)`` without a copy."""
-    out, importance = _chunked_explicit(q, k, v, scale, key_bias)
+    out, importance = explicit_attention(q, k, v, scale, key_bias, path)
     if not out.transpose(1, 2).is_contiguous():  # the batched path's [B, H, N, D]
         out = out.transpose(1, 2).contiguous().transpose(1, 2)
     return out, importance.contiguous()
 
 
 @_attention_importance_op.register_fake
-def _(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
+def _(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None, path: str) -> tuple[Tensor, Tensor]:
     B, heads, N, _ = q.shape
     importance_dtype = torch.promote_types(q.dtype, torch.float32)
     return q.new_empty(B, N, heads, v.shape[-1]).transpose(1, 2), q.new_empty(B, N, dtype=importance_dtype)
@@ -128,13 +142,16 @@ def attention(
     return_probs: bool = False,
     return_cls_probs: bool = False,
     return_importance: bool = False,
+    kernels: KernelPolicy | None = None,
 ) -> tuple[Tensor, AttentionExtras]:
     """Multi-head attention of q, k, v: [B, H, N, D] -> ([B, N, H*D] before the output projection, extras).
 
     key_bias: [B, N] added to the logits of every query for each key (ToMe's proportional
     attention passes log(size)). Uses SDPA (``sdpa.attention``) unless probabilities are needed: the full tensor
     (``return_probs``, for figures) or their mean received per token (``return_importance``,
-    PAGTM), both from one explicit softmax whose result also gives the output.
+    PAGTM), both from one explicit softmax whose result also gives the output. ``kernels``: the
+    patch's policy (which path the explicit attention takes, whether SDPA pads keys); None: the
+    torch reference paths.
     """
     B, heads, N, D = q.shape
     scale = D**-0.5
@@ -150,14 +167,16 @@ def attention(
         out = probs @ v
         extras.probs = probs
     elif return_importance:
+        path = "torch" if kernels is None else kernels.attention_path(q.dtype)
         if _tracing_for_export():  # one batch-generic graph of standard ops
-            out, extras.importance = _explicit(q, k, v, scale, key_bias, fuse=False)
+            out, extras.importance = _explicit(q, k, v, scale, key_bias)
         elif torch.compiler.is_compiling():  # an opaque op: inductor's own softmax is slower here
-            out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, key_bias)
+            out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, key_bias, path)
         else:
-            out, extras.importance = _chunked_explicit(q, k, v, scale, key_bias)
+            out, extras.importance = explicit_attention(q, k, v, scale, key_bias, path)
     else:
-        out = sdpa.attention(q, k, v, key_bias)  # keys padded to the CPU kernel's multiple in bf16
+        pad = kernels is not None and kernels.pads_keys(q.dtype)  # the CPU kernel's multiple in bf16/fp16
+        out = sdpa.attention(q, k, v, key_bias, pad)
         if return_cls_probs:
             # k is a strided view of the qkv output; a contiguous copy, then its transpose, is ~2.5x
             # cheaper than the transposing copy bmm makes of k.transpose(-2, -1) itself
@@ -185,8 +204,9 @@ def fused_qkv(attn: nn.Module, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return q, k, v
 
 
-def attend(attn: nn.Module, x: Tensor, key_bias: Tensor | None = None, **request: bool) -> tuple[Tensor, AttentionExtras]:
+def attend(attn: nn.Module, x: Tensor, key_bias: Tensor | None = None, kernels: KernelPolicy | None = None,
+           **request: bool) -> tuple[Tensor, AttentionExtras]:
     """Attention of a dinov2-style module (``qkv``, ``proj``, ``num_heads``) on x: [B, N, C],
     with the side outputs ``request`` asks for (see :func:`attention`)."""
-    out, extras = attention(*fused_qkv(attn, x), key_bias, **request)
+    out, extras = attention(*fused_qkv(attn, x), key_bias, kernels=kernels, **request)
     return attn.proj(out), extras

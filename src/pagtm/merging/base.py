@@ -25,6 +25,28 @@ class ReductionMethod:
     order = 100  # position in tables and listings (registration order breaks ties)
     defaults: dict = {}  # shared options whose default is this method's own (size_weighted, prop_attn)
     options: dict[str, Option] = {}  # this method's own knobs, with their published defaults
+    # What other code needs to know, declared here so that evaluation, figures and caches name no method:
+    label = ""  # how legends and figures name it (default: ``name``)
+    style: tuple[str, str] | None = None  # (matplotlib colour, marker) of its curves; None: one is picked
+    fused_selection = False  # its pair selection can run pagtm's C++ kernel (cache keys record the path)
+    ablation: dict[str, dict] = {}  # Table II: label -> options, each row adding one component
+    readings: dict[str, dict] = {}  # its paper's open readings (label -> options), for ``ablate --readings``
+    reading_references: tuple[tuple[str, str, dict], ...] = ()  # (method, label, options) rows set beside them
+
+    @classmethod
+    def display_name(cls) -> str:
+        return cls.label or cls.name
+
+    @classmethod
+    def importance_kind(cls, cfg: MergeConfig) -> str:
+        """Which attention a token's importance is: "mean" (received from all queries) or "cls"
+        (from the CLS query), for methods with an ``importance`` option; "mean" otherwise."""
+        return cfg.options.get("importance", "mean")
+
+    @classmethod
+    def importance_label(cls, cfg: MergeConfig) -> str:
+        """How figures title this method's token importance."""
+        return "CLS attention" if cls.importance_kind(cfg) == "cls" else "importance"
 
     @classmethod
     def check_options(cls, cfg: MergeConfig) -> None:
@@ -46,9 +68,10 @@ class ReductionMethod:
         bipartite matching merges each source at most once, sources are half the candidates."""
         return max(n - protected, 0) // 2
 
-    def __init__(self, cfg: MergeConfig, depth: int):
+    def __init__(self, cfg: MergeConfig, depth: int, kernels=None):
         self.cfg = cfg
         self.depth = depth
+        self.kernels = kernels  # the patch's KernelPolicy (None: the torch reference), fixed at patch time
 
     # --- what subclasses change -------------------------------------------------------
     def needs_importance(self, layer: int) -> bool:
@@ -69,15 +92,13 @@ class ReductionMethod:
         return weighted_mean
 
     def candidates(self, layer: int, keys: Tensor, importance: Tensor | None, protected: Tensor | None,
-                   k: int, m: int) -> tuple[Tensor, Tensor]:
+                   k: int, m: int) -> tuple[Tensor, Tensor, dict]:
         """Split the n patch tokens into sources and destinations before m of them merge: ToMe's
         alternating bipartite split of the unprotected ones. keys: [B, n, D] -> (src [B, ns],
-        dst [B, nd]) indices."""
-        return split_candidates(keys.shape[1], keys.shape[0], keys.device, protected, k if protected is not None else 0)
-
-    def record_extras(self) -> dict:
-        """Entries this method adds to a ``record=True`` history step (e.g. PiToMe's energy)."""
-        return {}
+        dst [B, nd] indices, entries for a ``record=True`` history step, e.g. PiToMe's energy)."""
+        src, dst = split_candidates(keys.shape[1], keys.shape[0], keys.device, protected,
+                                    k if protected is not None else 0)
+        return src, dst, {}
 
     def merge_weights(self, layer: int, state: TokenState, importance: Tensor | None) -> Tensor:
         """[B, n] weight of every token in the merge: its size (ToMe) or 1 (plain average)."""
@@ -87,16 +108,14 @@ class ReductionMethod:
     def attention_request(self, layer: int) -> dict[str, bool]:
         """Side outputs the attention of block ``layer`` must return."""
         imp = self.needs_importance(layer)
-        return {
-            "return_keys": True,
-            "return_importance": imp and self.cfg.importance == "mean",
-            "return_cls_probs": imp and self.cfg.importance == "cls",
-        }
+        kind = self.importance_kind(self.cfg)
+        return {"return_keys": True, "return_importance": imp and kind == "mean",
+                "return_cls_probs": imp and kind == "cls"}
 
     def importance(self, extras: AttentionExtras, num_prefix: int) -> Tensor:
         """[B, n] attention each patch token receives, averaged over heads and over all queries
         (``importance="mean"``) or over heads for the CLS query only (``"cls"``)."""
-        if self.cfg.importance == "cls":
+        if self.importance_kind(self.cfg) == "cls":
             return extras.cls_probs.mean(dim=1)[:, num_prefix:]
         return extras.importance[:, num_prefix:]
 
@@ -113,7 +132,7 @@ class ReductionMethod:
         if self.protects(self.cfg, layer) and k > 0:
             top = importance.topk(k, dim=1).indices
             protected = torch.zeros(B, n, dtype=torch.bool, device=x.device).scatter(1, top, True)
-        src_idx, dst_idx = self.candidates(layer, keys, importance, protected, k, m)
+        src_idx, dst_idx, recorded = self.candidates(layer, keys, importance, protected, k, m)
         src_pick, dst_pick = self.select(layer, keys, importance, state, src_idx, dst_idx, m)
         merge = make_merge(src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick), n, prefix=P)
         x = self.merge_fn(layer)(merge, x, self.merge_weights(layer, state, importance))
@@ -124,7 +143,7 @@ class ReductionMethod:
                 "assign": state.assign,
                 "importance": importance,
                 "energy": None,
-                **self.record_extras(),
+                **recorded,
                 "protected": protected,
                 "src": merge.src,
                 "dst": merge.dst,

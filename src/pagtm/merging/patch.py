@@ -12,6 +12,7 @@ from types import MethodType
 
 from torch import Tensor, nn
 
+from ..kernels.policy import KernelPolicy, resolve as resolve_kernels
 from .attention import attention
 from .base import ReductionMethod
 from .config import MergeConfig
@@ -29,11 +30,12 @@ def find_vit(model: nn.Module) -> nn.Module:
 class MergeContext:
     """Schedule and token state shared by the blocks of one patched ViT."""
 
-    def __init__(self, cfg: MergeConfig, host: Host, depth: int):
+    def __init__(self, cfg: MergeConfig, host: Host, depth: int, kernels: KernelPolicy):
         self.cfg = cfg
         self.depth = depth
         self.host = host
-        self.method: ReductionMethod = method_class(cfg.method)(cfg, depth)
+        self.kernels = kernels  # resolved once; runs and reports every fast path of this patch
+        self.method: ReductionMethod = method_class(cfg.method)(cfg, depth, kernels)
         self.num_prefix = host.num_prefix()
         self.patch_size = host.patch_size()
         self.grid: tuple[int, int] | None = None
@@ -77,7 +79,7 @@ def _merging_block_forward(self: nn.Module, *args, **kwargs):
     parts: BlockParts = self._pagtm_parts
     request = ctx.method.attention_request(layer) if m > 0 else {}
     bias = state.key_bias() if ctx.cfg.prop_attn and state.merged else None
-    out, extras = attention(*parts.qkv(parts.norm1(x)), bias, **request)
+    out, extras = attention(*parts.qkv(parts.norm1(x)), bias, kernels=ctx.kernels, **request)
     x = x + parts.ls1(parts.proj(out))
     if m > 0:
         x = ctx.method.reduce(x, extras, state, layer, m, ctx.ks[layer])
@@ -95,14 +97,28 @@ def _record_grid(ctx: MergeContext):
     return hook
 
 
-def apply_config(model: nn.Module, cfg: MergeConfig) -> nn.Module:
-    """Patch the DINOv2 ViT in ``model`` in place with ``cfg``; returns ``model``."""
+def uses_kernels(cfg: MergeConfig, depth: int) -> tuple[bool, bool]:
+    """(needs PAGTM's explicit attention in some block, has a fused pair selection) for ``cfg``."""
+    cls = method_class(cfg.method)
+    method = cls(cfg, depth)
+    attention = any(method.attention_request(layer)["return_importance"] for layer in range(depth))
+    return attention, cls.fused_selection
+
+
+def apply_config(model: nn.Module, cfg: MergeConfig, kernels: str | dict | KernelPolicy | None = None) -> nn.Module:
+    """Patch the DINOv2 ViT in ``model`` in place with ``cfg``; returns ``model``. ``kernels``:
+    which fast paths run (:func:`pagtm.kernels.resolve`: "auto", "torch", a path name, a dict, or
+    a resolved policy), resolved here once for the model's device."""
     remove(model)
     host = find_host(model)
     host.check()
     vit = host.vit
     blocks = host.blocks()
-    ctx = MergeContext(cfg, host, len(blocks))
+    if not isinstance(kernels, KernelPolicy):
+        needs_attention, needs_select = uses_kernels(cfg, len(blocks))
+        device = next(vit.parameters()).device
+        kernels = resolve_kernels(kernels, device, needs_attention, needs_select)
+    ctx = MergeContext(cfg, host, len(blocks), kernels)
     for i, blk in enumerate(blocks):
         blk._pagtm_ctx = ctx
         blk._pagtm_layer = i

@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from ..errors import CheckpointError
 from .config import ViTConfig
 from .convert import is_packed_swiglu, from_hf, from_timm
 
@@ -28,10 +29,6 @@ StateDict = dict[str, Tensor]
 _UPSTREAM_ANCHOR = "blocks.0.attn.qkv.weight"
 _UPSTREAM_CHUNKED = re.compile(r"blocks\.\d+\.(\d+)\.attn\.qkv\.weight$")
 _HF_ANCHOR = "embeddings.patch_embeddings.projection.weight"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that does not fit the requested DINOv2 architecture."""
 
 
 def read_checkpoint(path: str | Path) -> StateDict:

@@ -20,6 +20,8 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
+from ..errors import CheckpointError
+
 from .pos_embed import interpolate_pos_embed
 
 StateDict = dict[str, Tensor]
@@ -92,8 +94,6 @@ def from_hf(sd: Mapping[str, Tensor]) -> StateDict:
     """Hugging Face Dinov2 keys (4.x or 5.x layout) -> pagtm keys (query/key/value fused into qkv).
 
     Keys it does not know are passed through, so that a strict load names them."""
-    from .checkpoints import CheckpointError
-
     top = {hf: ours for ours, hf in _HF_TOP.items()}
     block = {names[c]: ours for ours, names in _HF_BLOCK.items() for c in (0, 1) if names[c]}
     out: StateDict = {}
@@ -231,8 +231,6 @@ def to_timm_model(model: nn.Module, img_size: int | None = None, dynamic_img_siz
 
 
 def _load_exact(host: nn.Module, sd: Mapping[str, Tensor]) -> None:
-    from .checkpoints import CheckpointError
-
     result = host.load_state_dict(sd, strict=False)
     if result.missing_keys or result.unexpected_keys:
         raise CheckpointError(f"{type(host).__name__}: missing {result.missing_keys[:8]}, "

@@ -7,18 +7,21 @@ from pathlib import Path
 
 from .save import save_figure
 
-STYLE = {"tome": ("tab:blue", "o", "ToMe"), "tofu": ("tab:red", "s", "ToFu"), "pagtm": ("tab:green", "^", "PAGTM"),
-         "pitome": ("tab:purple", "D", "PiToMe"), "topk": ("tab:orange", "v", "Top-K")}
 _EXTRA = [("tab:brown", "P"), ("tab:pink", "X"), ("tab:olive", "*"), ("tab:cyan", "h"), ("tab:gray", "p")]
 MIN_SPAN = 10.0  # recall points: a panel's y-axis never zooms in so far that 1 point looks like a cliff
 
 
 def style_of(method: str, index: int) -> tuple[str, str, str]:
-    """(colour, marker, label) of a method; methods without an entry get their own, never none."""
-    if method in STYLE:
-        return STYLE[method]
-    color, marker = _EXTRA[index % len(_EXTRA)]
-    return color, marker, method
+    """(colour, marker, label) of a method as its class declares them (``style``, ``label``);
+    a method without a style, or a name no method has, gets one of its own, never none."""
+    from ..merging import registry
+
+    try:
+        cls = registry.method_class(method)
+    except ValueError:
+        cls = None
+    color, marker = (cls.style if cls is not None and cls.style else None) or _EXTRA[index % len(_EXTRA)]
+    return color, marker, cls.display_name() if cls is not None else method
 
 
 def axis_label(convention: str) -> str:
@@ -41,12 +44,13 @@ def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | P
     """table: ``pagtm table`` JSON; flops: (method, r) -> compute per image (r = 0 for the baseline).
 
     One shared y-axis of at least ``MIN_SPAN`` points, so panels compare at a glance."""
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     rows = table["rows"]
     aggs = table.get("aggregators") or sorted({k.split("_R@")[0] for r in rows for k in r if "_R@" in k})
     methods = list(dict.fromkeys(r["method"] for r in rows if r["method"] != "none"))
-    fig, axes = plt.subplots(1, len(aggs), figsize=(4.6 * len(aggs), 4.1), squeeze=False, sharey=True)
+    fig = Figure(figsize=(4.6 * len(aggs), 4.1))
+    axes = fig.subplots(1, len(aggs), squeeze=False, sharey=True)
     base = next((r for r in rows if r["method"] == "none"), None)
     ys_all = [r[f"{a}_{metric}"] for r in rows for a in aggs]
     for ax, agg in zip(axes[0], aggs):

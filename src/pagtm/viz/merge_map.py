@@ -80,7 +80,7 @@ def show(model, image_path: str | Path, methods: list[str], r: float, out: str |
     """One row per method: input | merge groups | tokens kept intact | one panel per layer in
     ``layers``: PAGTM's attention importance (protected tokens outlined), or for the other
     methods the merge groups entering that block."""
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -92,8 +92,8 @@ def show(model, image_path: str | Path, methods: list[str], r: float, out: str |
     shown = np.asarray(pil.resize((w * 14, h * 14), Image.BICUBIC)).astype(np.float32) / 255
     cols = 3 + len(layers)
     aspect = w / h
-    fig, axes = plt.subplots(len(methods), cols, figsize=(2.9 * aspect * cols + 0.6, 3.1 * len(methods) + 0.7),
-                             squeeze=False)
+    fig = Figure(figsize=(2.9 * aspect * cols + 0.6, 3.1 * len(methods) + 0.7))
+    axes = fig.subplots(len(methods), cols, squeeze=False)
     for row, method in zip(axes, methods):
         state = run_merge(model, tensor, method, r, **options)
         assign = state.assign[0].numpy()
@@ -125,8 +125,8 @@ def show(model, image_path: str | Path, methods: list[str], r: float, out: str |
             bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
             bar.ax.tick_params(labelsize=6)
             prot = rec["protected"]
-            kind = "energy" if rec.get("energy") is not None else (
-                "CLS attention" if method == "topk" and options.get("importance", "cls") == "cls" else "importance")
+            kind = "energy" if rec.get("energy") is not None else merging.registry.method_class(method).importance_label(
+                merging.MergeConfig.from_options(method, r, **options))
             title = f"{kind}, block {layer}"
             if prot is not None:
                 title += f" ({int(prot[0].sum())} prot.)"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,11 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from ..models import preprocess
+from .retrieval import IndexError_
 from .tokens import TokenSet, encode_tokens
+
+if TYPE_CHECKING:
+    from .index import IndexSettings
 
 
 def load_batches(paths: Sequence[Path], size: int, batch_size: int) -> Iterator[torch.Tensor]:
@@ -78,3 +83,61 @@ def encode_images(
             for name, agg in aggregators.items():
                 out[name].append(agg(tokens).float().cpu().numpy())
     return {name: np.concatenate(parts) for name, parts in out.items()}
+
+
+def read_images(root: Path, paths: Sequence[str], size: int, strict: bool = False):
+    """(tensors of the readable images, their paths, {path: error} for the others)."""
+    from ..models import preprocess
+
+    tensors, ok, failed = [], [], {}
+    for rel in paths:
+        try:
+            tensors.append(preprocess(root / rel, size=size))  # pagtm.models.images' rule
+            ok.append(rel)
+        except Exception as exc:  # PIL raises OSError, SyntaxError, ValueError, DecompressionBombError...
+            if strict:
+                raise IndexError_(f"cannot read image {root / rel}: {exc} (without --strict it is listed in the "
+                                  "index's report and skipped)") from exc
+            failed[rel] = f"{type(exc).__name__}: {exc}"
+    return tensors, ok, failed
+
+
+class Encoder:
+    """Images -> descriptors with fixed settings: one model (patched as the settings say) and one
+    aggregator. The unit of work of both engines."""
+
+    def __init__(self, settings: IndexSettings, weights: str | None = None, threads: int | None = None):
+        import torch
+
+        from .. import merging, models
+        from . import aggregators as aggs
+        from .encode import DTYPES
+
+        if threads:
+            torch.set_num_threads(threads)
+        self.settings = settings
+        self.model = models.load(settings.model_name, weights)
+        if settings.method != "none" and settings.r > 0:
+            merging.apply(self.model, settings.method, settings.r, **settings.options)
+        if settings.aggregator in aggs.NEEDS_VOCABULARY:
+            raise IndexError_(f"--agg {settings.aggregator} needs a vocabulary fitted on the database, which pagtm "
+                              "index does not build yet; use cls, mean or gem")
+        self.aggregator = aggs.build(settings.aggregator, settings.size_weighted)
+        self.autocast = DTYPES[settings.dtype]
+
+    def __call__(self, root: Path, paths: Sequence[str], strict: bool = False):
+        """(L2-normalised descriptors [n, D], paths of those n, {path: error})."""
+        import torch
+
+        from .encode import encode_batch
+        from .retrieval import l2_normalize
+
+        tensors, ok, failed = read_images(root, paths, self.settings.image_size, strict)
+        out = []
+        b = self.settings.batch_size
+        with torch.inference_mode():
+            for i in range(0, len(tensors), b):
+                tokens = encode_batch(self.model, torch.stack(tensors[i : i + b]), self.autocast)
+                out.append(self.aggregator(tokens).float().numpy())
+        desc = l2_normalize(np.concatenate(out)) if out else np.zeros((0, 0), np.float32)
+        return desc, ok, failed

@@ -14,7 +14,9 @@ import torch
 from torch import nn
 
 from .. import merging
-from ..merging import MergeConfig, fused, sdpa
+from ..kernels.policy import KernelPolicy, resolve as resolve_kernels
+from ..merging import MergeConfig
+from ..merging.patch import uses_kernels
 from ..merging.hosts import find_host
 from ..errors import InputError
 from ..models import embedded
@@ -26,22 +28,6 @@ from .encode import DTYPES, WEIGHT_DTYPES, encode_images, weight_dtype
 from .retrieval import RECALL_VALUES, recall_at_n, search
 from .stats import ALPHA, bootstrap_ci, descriptor_drift, hits_at_n, mcnemar_exact, top1_agreement
 
-ABLATION = {
-    "feat": {"use_pos": False, "use_att_penalty": False, "use_protection": False},
-    "feat+pos": {"use_att_penalty": False, "use_protection": False},
-    "feat+pos+att": {"use_protection": False},
-    "feat+pos+att+prot": {},
-}
-
-
-# The readings the paper leaves open, and one variant beyond it (docs/methods.md says which is
-# the default and why), each measured against faithful PAGTM by ``pagtm ablate --readings``.
-READINGS = {
-    "importance=cls": {"importance": "cls"},
-    "I range=candidates": {"importance_range": "candidates"},
-    "k_max per block": {"k_max_from": "layer"},
-    "+prop. attention, sizes": {"prop_attn": True, "size_weighted": True},
-}
 # One attention rule for all methods (Table I in both settings): the published defaults differ.
 ATTENTION_RULES = {"published": {}, "on": {"prop_attn": True, "size_weighted": True},
                    "off": {"prop_attn": False, "size_weighted": False}}
@@ -63,6 +49,7 @@ class Setup:
     index: Any = None  # pagtm.vpr.index.IndexKnobs of an approximate faiss index; None: exact search
     nprobe: int | None = None
     compile: bool = False  # every backbone pass through torch.compile (the deployed runtime), graphs per configuration
+    kernels: Any = None  # pagtm.kernels.resolve's request ("auto", "torch", a path, a dict); None: $PAGTM_KERNELS or auto
 
 
 class NothingMergedWarning(UserWarning):
@@ -120,6 +107,7 @@ class Evaluator:
         self.db_fingerprint, self.fingerprint = combine(db), combine(db + qs)
         self._vocab: np.ndarray | None = None
         self._baseline: dict[str, np.ndarray] | None = None
+        self._policies: dict[bool, KernelPolicy] = {}
         self._base_top1: dict[str, np.ndarray] | None = None
         for name in setup.aggregators:
             aggs.build(name, vocabulary=np.zeros((1, 1)))  # fail early on an unknown name
@@ -220,14 +208,13 @@ class Evaluator:
                 "block: this row is the unreduced model (marked in the table). Use a larger r or --size.",
                 NothingMergedWarning, stacklevel=3)
         cfg_dict = {} if cfg is None else asdict(cfg)
-        softmax = self._softmax(cfg)
+        kernels, kernel_key = self.kernels_for(cfg)
         aggregators = self._aggregators()
         vocab_id = None if self._vocab is None else array_digest(self._vocab)
         parts = {
             name: dict(kind="desc", model=self.setup.model_id, size=self.setup.image_size, method=method,
                        cfg=cfg_dict, agg=name, size_weighted=self.setup.size_weighted,
-                       batch_size=self.setup.batch_size, dtype=self.setup.dtype, softmax=softmax,
-                       keys_padded=self._keys_padded(cfg), pair_select=self._pair_select(cfg),
+                       batch_size=self.setup.batch_size, dtype=self.setup.dtype, kernels=kernel_key,
                        compiled=self.setup.compile,
                        vocab=vocab_id if name in aggs.NEEDS_VOCABULARY else None,
                        files=self.fingerprint)
@@ -236,7 +223,7 @@ class Evaluator:
         keys = {name: self.cache.key(**p) for name, p in parts.items()}
         cached = {name: self.cache.get(k) for name, k in keys.items()}
         if any(v is None for v in cached.values()):
-            with merging.patched(self.model, method, r, **options), self._runtime():
+            with merging.patched(self.model, method, r, kernels=kernels, **options), self._runtime():
                 paths = self.dataset.database + self.dataset.queries
                 desc = encode_images(self.model, paths, aggregators, self.setup.image_size, self.setup.batch_size,
                                      desc="baseline (unreduced)" if method == "none" else f"{label or method} r={r:g}", autocast_dtype=DTYPES[self.setup.dtype])
@@ -279,32 +266,21 @@ class Evaluator:
         """The dtype the backbone's activations have in this setup: autocast's, else the weights'."""
         return DTYPES[self.setup.dtype] or weight_dtype(self.setup.dtype)
 
-    def _softmax(self, cfg: MergeConfig | None) -> str | None:
-        """Which explicit attention this configuration runs ("brgemm" kernel, "fused" softmax or
-        "unfused", see ``fused.attention_mode``; None where no block needs PAGTM's mean
-        importance): part of the cache key."""
+    def kernels_for(self, cfg: MergeConfig | None) -> tuple[KernelPolicy | None, dict | None]:
+        """(the kernel policy this configuration is patched with, its cache-key part). The policy
+        is resolved once per evaluator from ``Setup.kernels`` (two: one that builds the C++
+        kernels for configurations using PAGTM's attention or pair selection, one that does not),
+        and the same object runs the configuration and names its paths in the key."""
         if cfg is None:
-            return None
-        method = merging.registry.method_class(cfg.method)(cfg, self.depth)
-        if not any(method.attention_request(layer)["return_importance"] for layer in range(self.depth)):
-            return None
-        return fused.attention_mode(next(self.model.parameters()).device.type, self._activation_dtype())
-
-    def _pair_select(self, cfg: MergeConfig | None) -> str | None:
-        """How PAGTM selects its pairs ("fused" kernel or "torch" ops, see ``fused.select_mode``;
-        compiled graphs always "torch"; None for other methods): part of the cache key."""
-        if cfg is None or cfg.method != "pagtm":
-            return None
-        if self.setup.compile:
-            return "torch"
-        return fused.select_mode(next(self.model.parameters()).device.type)
-
-    def _keys_padded(self, cfg: MergeConfig | None) -> str | None:
-        """Whether merging blocks pad SDPA's keys ("padded"/"unpadded", see ``merging.sdpa``; None
-        for the unreduced model and where it never applies, e.g. float32): part of the cache key."""
-        if cfg is None:
-            return None
-        return sdpa.mode(next(self.model.parameters()).device, self._activation_dtype())
+            return None, None
+        attention, select = uses_kernels(cfg, self.depth)
+        select = select and not self.setup.compile  # compiled graphs select in torch ops
+        need = attention or select
+        if need not in self._policies:
+            device = next(self.model.parameters()).device
+            self._policies[need] = resolve_kernels(self.setup.kernels, device, need, need)
+        policy = self._policies[need]
+        return policy, policy.key(self._activation_dtype(), attention, select)
 
     def _baseline_top1(self, base: dict[str, np.ndarray], n_db: int) -> dict[str, np.ndarray]:
         """Top-1 database match of every query for the unreduced model, searched once per evaluator."""
@@ -413,14 +389,19 @@ def evidence_markdown(results: list[Result], aggregators: list[str], tests: list
     return "\n".join(lines)
 
 
-def ablation(evaluator: Evaluator, r: float, readings: bool = False) -> list[Result]:
-    """Table II: PAGTM's four configurations, each adding one component; ``readings`` adds
-    faithful PAGTM under each open reading of the paper, ToMe at the same r, and protection
-    alone: Top-K pruning by PAGTM's own importance (keep the most attended, merge nothing)."""
-    configs = [("pagtm", label, opts) for label, opts in ABLATION.items()]
+def ablation(evaluator: Evaluator, r: float, readings: bool = False, method: str = "pagtm") -> list[Result]:
+    """Table II: the configurations ``method`` declares in its ``ablation`` (PAGTM: four, each
+    adding one component); ``readings`` adds the method under each open reading of its paper
+    (``readings``) and the rows it declares beside them (``reading_references``; PAGTM: ToMe at
+    the same r, and protection alone: Top-K pruning by PAGTM's own importance)."""
+    cls = merging.registry.method_class(method)
+    if not cls.ablation:
+        raise ValueError(f"{method} declares no ablation; methods with one: "
+                         + ", ".join(m for m in merging.registry.names() if merging.registry.method_class(m).ablation))
+    configs = [(method, label, opts) for label, opts in cls.ablation.items()]
     if readings:
-        configs += [("pagtm", f"pagtm {label}", opts) for label, opts in READINGS.items()] + [("tome", "tome", {})]
-        configs += [("topk", "protection alone (topk importance=mean)", {"importance": "mean"})]
+        configs += [(method, f"{method} {label}", opts) for label, opts in cls.readings.items()]
+        configs += list(cls.reading_references)
     for method, _, opts in configs:
         evaluator.plan(method, r, **opts)
     return [evaluator.run(method, r, label=label, fidelity=True, **opts) for method, label, opts in configs]
@@ -455,5 +436,5 @@ def model_id(name: str, weights: str | None) -> str:
     return f"{name}:{weights}"
 
 
-__all__ = ["ABLATION", "ATTENTION_RULES", "READINGS", "Evaluator", "NothingMergedWarning", "Result", "Setup", "ablation", "evidence_markdown",
+__all__ = ["ATTENTION_RULES", "Evaluator", "NothingMergedWarning", "Result", "Setup", "ablation", "evidence_markdown",
            "markdown", "model_id", "paired_tests", "pool", "table"]

@@ -28,16 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import atomic_write
+from .encode import Encoder, read_images  # noqa: F401 - the unit of work of both engines (re-exported)
+from .retrieval import INDEX_KINDS, IndexError_, IndexKnobs, faiss_index  # noqa: F401 - re-exported
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff"}
 MANIFEST = "manifest.json"
 INDEX_FILE = "index.faiss"
-INDEX_KINDS = ("flat", "ivf-flat", "ivf-pq", "hnsw")
 FORMAT = 1
-
-
-class IndexError_(ValueError):  # noqa: N801 - "IndexError" is a builtin
-    """An index folder that cannot be used as asked (settings mismatch, damage, bad knobs)."""
 
 
 @dataclass
@@ -63,57 +60,6 @@ class IndexSettings:
     def differences(self, other: "IndexSettings") -> list[str]:
         a, b = asdict(self), asdict(other)
         return [f"{k}: index {a[k]!r}, query {b[k]!r}" for k in a if a[k] != b[k]]
-
-
-@dataclass
-class IndexKnobs:
-    """faiss index type and its parameters (defaults: faiss's usual starting points)."""
-
-    kind: str = "flat"
-    nlist: int | None = None  # IVF cells; None: about 4 sqrt(N), at most N / 39 (faiss wants 39 points per cell)
-    pq_m: int = 16  # IVF-PQ sub-quantizers (descriptor dim must divide by it)
-    pq_bits: int = 8
-    hnsw_m: int = 32
-    ef_construction: int = 40
-
-    def check(self, dim: int) -> None:
-        if self.kind not in INDEX_KINDS:
-            raise IndexError_(f"unknown index kind {self.kind!r}; choose one of: {', '.join(INDEX_KINDS)}")
-        if self.kind == "ivf-pq" and dim % self.pq_m:
-            divisors = [m for m in (4, 8, 12, 16, 24, 32, 48, 64, 96) if dim % m == 0]
-            raise IndexError_(f"IVF-PQ needs the descriptor dimension ({dim}) to divide by pq_m={self.pq_m}; "
-                              f"try one of {divisors}")
-
-
-def faiss_index(x: np.ndarray, knobs: IndexKnobs):
-    """A faiss index of ``knobs.kind`` holding x: [N, D] (trained where the kind needs it), and
-    the knobs with the defaults it resolved (nlist). L2 search, as the exact evaluation uses."""
-    import faiss
-
-    x = np.ascontiguousarray(x, dtype=np.float32)
-    knobs.check(x.shape[1])
-    d, n = x.shape[1], len(x)
-    if knobs.kind == "flat":
-        index = faiss.IndexFlatL2(d)
-    elif knobs.kind == "hnsw":
-        index = faiss.IndexHNSWFlat(d, knobs.hnsw_m)
-        index.hnsw.efConstruction = knobs.ef_construction
-    else:
-        nlist = knobs.nlist or max(1, min(int(4 * np.sqrt(n)), n // 39))
-        need = max(nlist, 2**knobs.pq_bits if knobs.kind == "ivf-pq" else 0)
-        if n < need:
-            raise IndexError_(f"{knobs.kind} with nlist={nlist}" + (f", pq_bits={knobs.pq_bits}" if knobs.kind == "ivf-pq"
-                              else "") + f" needs at least {need} descriptors to train, there are {n}; lower them "
-                              "(--nlist, --pq-bits) or use the flat index for small databases")
-        quantizer = faiss.IndexFlatL2(d)
-        if knobs.kind == "ivf-flat":
-            index = faiss.IndexIVFFlat(quantizer, d, nlist)
-        else:
-            index = faiss.IndexIVFPQ(quantizer, d, nlist, knobs.pq_m, knobs.pq_bits)
-        index.train(x)
-        knobs = IndexKnobs(**{**asdict(knobs), "nlist": nlist})
-    index.add(x)
-    return index, knobs
 
 
 def list_images(root: str | Path) -> list[str]:
@@ -147,6 +93,17 @@ def read_positions(csv_path: str | Path) -> dict[str, dict[str, float]]:
     if not cols:
         raise IndexError_(f"{csv_path}: no position columns (utm_east,utm_north or lat,lon)")
     return {row["path"]: {c: float(row[c]) for c in cols} for row in rows}
+
+
+def write_csv(path: Path, rows: Iterable[Sequence]) -> None:
+    """Rows (the first one the header) as a CSV file, written atomically (:func:`atomic_write`)."""
+    def write(f) -> None:
+        text = io.TextIOWrapper(f, newline="", encoding="utf-8")
+        csv.writer(text).writerows(rows)
+        text.flush()
+        text.detach()  # leave f open for atomic_write's fsync
+
+    atomic_write(path, write)
 
 
 @dataclass
@@ -239,15 +196,7 @@ class IndexStore:
         atomic_write(npy, lambda f: np.save(f, np.ascontiguousarray(desc, dtype=np.float32), allow_pickle=False))
         columns = ["path"] + sorted({k for r in rows for k in r} - {"path"})
 
-        def write_csv(f) -> None:
-            text = io.TextIOWrapper(f, newline="", encoding="utf-8")
-            w = csv.DictWriter(text, fieldnames=columns)
-            w.writeheader()
-            w.writerows(rows)
-            text.flush()
-            text.detach()  # leave f open for atomic_write's fsync
-
-        atomic_write(meta, write_csv)
+        write_csv(meta, [columns] + [[r.get(c, "") for c in columns] for r in rows])
         self.dim = int(desc.shape[1])
         self.shards.append(Shard(sid, len(rows)))
         self.index_knobs = None  # the faiss index no longer covers every shard
@@ -310,67 +259,6 @@ def chunks(items: Sequence[str], size: int) -> Iterable[list[str]]:
         yield list(items[i : i + size])
 
 
-# --- encoding (local engine; pagtm.vpr.ray_engine runs the same function in Ray actors) ----------
-
-
-def read_images(root: Path, paths: Sequence[str], size: int, strict: bool = False):
-    """(tensors of the readable images, their paths, {path: error} for the others)."""
-    from ..models import preprocess
-
-    tensors, ok, failed = [], [], {}
-    for rel in paths:
-        try:
-            tensors.append(preprocess(root / rel, size=size))  # pagtm.models.images' rule
-            ok.append(rel)
-        except Exception as exc:  # PIL raises OSError, SyntaxError, ValueError, DecompressionBombError...
-            if strict:
-                raise IndexError_(f"cannot read image {root / rel}: {exc} (without --strict it is listed in the "
-                                  "index's report and skipped)") from exc
-            failed[rel] = f"{type(exc).__name__}: {exc}"
-    return tensors, ok, failed
-
-
-class Encoder:
-    """Images -> descriptors with fixed settings: one model (patched as the settings say) and one
-    aggregator. The unit of work of both engines."""
-
-    def __init__(self, settings: IndexSettings, weights: str | None = None, threads: int | None = None):
-        import torch
-
-        from .. import merging, models
-        from . import aggregators as aggs
-        from .encode import DTYPES
-
-        if threads:
-            torch.set_num_threads(threads)
-        self.settings = settings
-        self.model = models.load(settings.model_name, weights)
-        if settings.method != "none" and settings.r > 0:
-            merging.apply(self.model, settings.method, settings.r, **settings.options)
-        if settings.aggregator in aggs.NEEDS_VOCABULARY:
-            raise IndexError_(f"--agg {settings.aggregator} needs a vocabulary fitted on the database, which pagtm "
-                              "index does not build yet; use cls, mean or gem")
-        self.aggregator = aggs.build(settings.aggregator, settings.size_weighted)
-        self.autocast = DTYPES[settings.dtype]
-
-    def __call__(self, root: Path, paths: Sequence[str], strict: bool = False):
-        """(L2-normalised descriptors [n, D], paths of those n, {path: error})."""
-        import torch
-
-        from .encode import encode_batch
-        from .retrieval import l2_normalize
-
-        tensors, ok, failed = read_images(root, paths, self.settings.image_size, strict)
-        out = []
-        b = self.settings.batch_size
-        with torch.inference_mode():
-            for i in range(0, len(tensors), b):
-                tokens = encode_batch(self.model, torch.stack(tensors[i : i + b]), self.autocast)
-                out.append(self.aggregator(tokens).float().numpy())
-        desc = l2_normalize(np.concatenate(out)) if out else np.zeros((0, 0), np.float32)
-        return desc, ok, failed
-
-
 def metadata_rows(paths: Sequence[str], positions: dict[str, dict[str, float]] | None = None) -> list[dict]:
     rows = []
     for p in paths:
@@ -407,3 +295,127 @@ def build_local(store: IndexStore, db_dir: Path, encoder: Encoder, todo: Sequenc
     indexed = store.indexed_paths()
     store.failed = {p: e for p, e in {**store.failed, **failed_now}.items() if p not in indexed}
     store.save()
+
+
+# --- the Python API that ``pagtm index`` and ``pagtm localize`` print over -------------------
+
+
+def build(db_dir: str | Path, out: str | Path, settings: IndexSettings, knobs: IndexKnobs | None = None,
+          weights: str | None = None, threads: int | None = None, shard_size: int = 1000,
+          positions: str | Path | None = None, append: bool = False, strict: bool = False, engine: str = "local",
+          workers: int = 2, progress=None) -> dict:
+    """Encode the images of ``db_dir`` into the index folder ``out`` (created, or resumed where an
+    earlier run stopped; ``append``: add the images a finished index does not hold), then build its
+    faiss index. Unreadable images are listed in ``out/failed.csv`` (``strict``: the first one
+    raises). ``progress(n)`` is called as images are encoded. Returns ``{"rows", "dim", "kind",
+    "index_bytes", "failed": {path: error}, "report": failed.csv path or None}``."""
+    knobs = knobs or IndexKnobs()
+    db_dir, out = Path(db_dir), Path(out)
+    if not db_dir.is_dir():
+        raise IndexError_(f"{db_dir} is not a folder of images")
+    if engine not in ("local", "ray"):
+        raise IndexError_(f"engine must be 'local' or 'ray', got {engine!r}")
+    store = IndexStore.create_or_resume(out, settings)
+    todo = pending_images(store, db_dir, append)
+    pos = read_positions(positions) if positions else None
+    if todo:
+        if engine == "ray":
+            from .ray_engine import build_ray
+
+            build_ray(store, db_dir, settings, weights, todo, shard_size, pos, strict, workers, threads, progress)
+        else:
+            build_local(store, db_dir, Encoder(settings, weights, threads), todo, shard_size, pos, strict, progress)
+    built = store.build_index(knobs)
+    report = None
+    if store.failed:
+        report = out / "failed.csv"
+        write_csv(report, [("path", "error"), *sorted(store.failed.items())])
+    return {"rows": built["rows"], "dim": store.dim, "kind": knobs.kind,
+            "index_bytes": (out / INDEX_FILE).stat().st_size, "failed": dict(store.failed), "report": report}
+
+
+def pending(db_dir: str | Path, out: str | Path, settings: IndexSettings, append: bool = False) -> tuple[int, int]:
+    """(images the index folder holds, images of ``db_dir`` still to encode), without encoding any."""
+    store = IndexStore.create_or_resume(out, settings)
+    return sum(s.rows for s in store.shards), len(pending_images(store, Path(db_dir), append))
+
+
+def check_query_settings(store: IndexStore, weights: str | None = None, method: str | None = None,
+                         r: float | None = None) -> None:
+    """Refuse to localize where queries would be encoded differently from the index's database
+    (another method, r, weights or pagtm version), naming every difference."""
+    from .. import __version__
+    from .evaluate import model_id
+
+    st = store.settings
+    asked = {"method": method, "r": r}
+    wrong = [f"{k}: index {getattr(st, k)!r}, asked {v!r}" for k, v in asked.items() if v is not None and v != getattr(st, k)]
+    if model_id(st.model_name, weights) != st.model:
+        wrong.append(f"weights: index {st.model}, given {model_id(st.model_name, weights)}")
+    if st.pagtm_version != __version__:
+        wrong.append(f"pagtm version: index {st.pagtm_version}, this pagtm {__version__}")
+    if wrong:
+        raise IndexError_("queries would be encoded differently from the index (" + "; ".join(wrong)
+                          + "); rebuild the index or query with its settings")
+
+
+@dataclass
+class Match:
+    """One ranked database image for one query; ``*_meta``: positions from file names or CSV."""
+
+    query: str
+    rank: int  # 1 = nearest
+    database: str
+    distance: float  # squared L2 between L2-normalised descriptors
+    query_meta: dict = field(default_factory=dict)
+    database_meta: dict = field(default_factory=dict)
+
+
+def localize(index_dir: str | Path, queries: str | Path | Sequence[str | Path], top_k: int = 5,
+             nprobe: int | None = None, ef_search: int | None = None, rerank: int | None = None,
+             weights: str | None = None, threads: int | None = None, method: str | None = None,
+             r: float | None = None, encoder: Encoder | None = None) -> list[Match]:
+    """The ``top_k`` database images nearest to each query (an image, a folder of them, or a list of
+    image paths), encoded with the index's own settings (checked: :func:`check_query_settings`).
+    Unreadable queries are skipped with a warning that names them. Pass ``encoder`` (an
+    :class:`Encoder` of the index's settings) to reuse one model across calls."""
+    import warnings
+
+    store = IndexStore.open(index_dir)
+    check_query_settings(store, weights, method, r)
+    if isinstance(queries, (str, Path)):
+        q = Path(queries)
+        if not q.exists():
+            raise FileNotFoundError(f"query {q} does not exist")
+        root, paths = (q, list_images(q)) if q.is_dir() else (q.parent, [q.name])
+    else:
+        root, paths = Path("/"), [str(Path(p).resolve()).lstrip("/") for p in queries]
+    encoder = encoder or Encoder(store.settings, weights, threads)
+    desc, ok, failed = encoder(root, paths)
+    for p, e in failed.items():
+        warnings.warn(f"query {root / p} skipped: {e}", stacklevel=2)
+    if not ok:
+        return []
+    dist, idx = store.search(desc, top_k, nprobe, ef_search, rerank)
+    rows, qmeta = store.rows(), metadata_rows(ok)
+    out = []
+    for qi, qpath in enumerate(ok):
+        shown = qpath if root != Path("/") else "/" + qpath
+        for rank in range(idx.shape[1]):
+            j = int(idx[qi, rank])
+            if j < 0:  # IVF may find fewer than asked
+                continue
+            db_meta = {k: v for k, v in rows[j].items() if k != "path"}
+            out.append(Match(shown, rank + 1, rows[j]["path"], float(dist[qi, rank]),
+                             {k: v for k, v in qmeta[qi].items() if k != "path"}, db_meta))
+    return out
+
+
+def write_matches(matches: Sequence[Match], out: str | Path) -> Path:
+    """``pagtm localize``'s CSV: query, rank, database, distance, then query_* and database_* positions."""
+    cols = sorted({k for m in matches for k in (*m.query_meta, *m.database_meta)})
+    rows = [["query", "rank", "database", "distance"] + [f"query_{c}" for c in cols] + [f"database_{c}" for c in cols]]
+    rows += [[m.query, m.rank, m.database, f"{m.distance:.6f}"] + [m.query_meta.get(c, "") for c in cols]
+             + [m.database_meta.get(c, "") for c in cols] for m in matches]
+    write_csv(Path(out), rows)
+    return Path(out)

@@ -3,8 +3,67 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 
 import numpy as np
+
+INDEX_KINDS = ("flat", "ivf-flat", "ivf-pq", "hnsw")
+
+
+class IndexError_(ValueError):  # noqa: N801 - "IndexError" is a builtin
+    """An index folder that cannot be used as asked (settings mismatch, damage, bad knobs)."""
+
+
+@dataclass
+class IndexKnobs:
+    """faiss index type and its parameters (defaults: faiss's usual starting points)."""
+
+    kind: str = "flat"
+    nlist: int | None = None  # IVF cells; None: about 4 sqrt(N), at most N / 39 (faiss wants 39 points per cell)
+    pq_m: int = 16  # IVF-PQ sub-quantizers (descriptor dim must divide by it)
+    pq_bits: int = 8
+    hnsw_m: int = 32
+    ef_construction: int = 40
+
+    def check(self, dim: int) -> None:
+        if self.kind not in INDEX_KINDS:
+            raise IndexError_(f"unknown index kind {self.kind!r}; choose one of: {', '.join(INDEX_KINDS)}")
+        if self.kind == "ivf-pq" and dim % self.pq_m:
+            divisors = [m for m in (4, 8, 12, 16, 24, 32, 48, 64, 96) if dim % m == 0]
+            raise IndexError_(f"IVF-PQ needs the descriptor dimension ({dim}) to divide by pq_m={self.pq_m}; "
+                              f"try one of {divisors}")
+
+
+def faiss_index(x: np.ndarray, knobs: IndexKnobs):
+    """A faiss index of ``knobs.kind`` holding x: [N, D] (trained where the kind needs it), and
+    the knobs with the defaults it resolved (nlist). L2 search, as the exact evaluation uses."""
+    import faiss
+
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    knobs.check(x.shape[1])
+    d, n = x.shape[1], len(x)
+    if knobs.kind == "flat":
+        index = faiss.IndexFlatL2(d)
+    elif knobs.kind == "hnsw":
+        index = faiss.IndexHNSWFlat(d, knobs.hnsw_m)
+        index.hnsw.efConstruction = knobs.ef_construction
+    else:
+        nlist = knobs.nlist or max(1, min(int(4 * np.sqrt(n)), n // 39))
+        need = max(nlist, 2**knobs.pq_bits if knobs.kind == "ivf-pq" else 0)
+        if n < need:
+            raise IndexError_(f"{knobs.kind} with nlist={nlist}" + (f", pq_bits={knobs.pq_bits}" if knobs.kind == "ivf-pq"
+                              else "") + f" needs at least {need} descriptors to train, there are {n}; lower them "
+                              "(--nlist, --pq-bits) or use the flat index for small databases")
+        quantizer = faiss.IndexFlatL2(d)
+        if knobs.kind == "ivf-flat":
+            index = faiss.IndexIVFFlat(quantizer, d, nlist)
+        else:
+            index = faiss.IndexIVFPQ(quantizer, d, nlist, knobs.pq_m, knobs.pq_bits)
+        index.train(x)
+        knobs = IndexKnobs(**{**asdict(knobs), "nlist": nlist})
+    index.add(x)
+    return index, knobs
+
 
 RECALL_VALUES = (1, 5, 10, 20)
 
@@ -27,8 +86,6 @@ def search(db: np.ndarray, queries: np.ndarray, k: int, index=None, nprobe: int 
         flat.add(db)
         _, idx = flat.search(queries, min(k, len(db)))
         return idx
-    from .index import faiss_index
-
     built, _ = faiss_index(db, index)
     if nprobe is not None and hasattr(built, "nprobe"):
         built.nprobe = nprobe

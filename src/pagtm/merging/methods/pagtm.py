@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .. import fused
+from ...kernels import ops
 from ..attention import _exporting
 from ..base import ReductionMethod, cosine_scores
 from ..matching import batched_take as batched_rows, select_pairs
@@ -74,7 +74,27 @@ def attention_penalty(importance: Tensor, src: Tensor, dst: Tensor, eps: float, 
 @register
 class PAGTM(ReductionMethod):
     name = "pagtm"
+    label = "PAGTM"
+    style = ("tab:green", "^")
     order = 30
+    fused_selection = True  # Eq. 5's pair selection in one C++ pass (pagtm.kernels.ops.pair_best)
+    ablation = {  # Table II: each row adds one component
+        "feat": {"use_pos": False, "use_att_penalty": False, "use_protection": False},
+        "feat+pos": {"use_att_penalty": False, "use_protection": False},
+        "feat+pos+att": {"use_protection": False},
+        "feat+pos+att+prot": {},
+    }
+    # The readings the paper leaves open, and one variant beyond it (docs/methods.md says which is
+    # the default and why), each measured against faithful PAGTM by ``pagtm ablate --readings``,
+    # beside ToMe at the same r and protection alone (Top-K pruning by PAGTM's own importance).
+    readings = {
+        "importance=cls": {"importance": "cls"},
+        "I range=candidates": {"importance_range": "candidates"},
+        "k_max per block": {"k_max_from": "layer"},
+        "+prop. attention, sizes": {"prop_attn": True, "size_weighted": True},
+    }
+    reading_references = (("tome", "tome", {}), ("topk", "protection alone (topk importance=mean)",
+                                                 {"importance": "mean"}))
     defaults = {"size_weighted": False, "prop_attn": False}  # Eq. 6: plain average; no proportional attention
     options = {  # defaults are the paper's (III-B..F)
         "lambda_feat": Option(0.6, "float", "weight of S_feat, key cosine (Eq. 5)"),
@@ -140,9 +160,9 @@ class PAGTM(ReductionMethod):
         this size). Picks equal :meth:`scores`' up to float rounding (tests/merging/test_fast_scores.py).
 
         Eager float32 scores on the CPU (bf16/fp16 activations included) take everything after the
-        cosine's matmul in one pass of the fused kernel (:func:`fused.pair_best`: distances on the
-        fly, each row read once); ``PAGTM_FUSED_SELECT=0``, compiled graphs and exports take the
-        torch ops below.
+        cosine's matmul in one pass of the fused kernel (:func:`pagtm.kernels.ops.pair_best`:
+        distances on the fly, each row read once) where the patch's policy says ``select="fused"``;
+        ``select="torch"``, compiled graphs and exports take the torch ops below.
         """
         cfg = self.cfg
         dtype = torch.promote_types(keys.dtype, torch.float32)  # float32 for bf16/fp16 activations
@@ -163,16 +183,17 @@ class PAGTM(ReductionMethod):
                 k = keys.to(dtype)
                 k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
                 ks, kd = batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
-            if dtype == torch.float32 and not _exporting():
-                # the rest in one pass of the fused kernel (csrc/pair_best.cpp) where it runs
-                got = fused.pair_best(ks, kd, state.pos, src, dst, state.grid[1], dst_bias, cfg.lambda_feat,
-                                      cfg.lambda_pos if cfg.use_pos else 0.0, cfg.eps)
-                if got is not None:
-                    best, best_dst = got
-                    if src_bias is not None:
-                        best = best + src_bias
-                    src_pick = best.argsort(dim=-1, descending=True)[:, :m]
-                    return src_pick, best_dst.gather(1, src_pick)
+            fused_select = self.kernels is not None and self.kernels.select == "fused"
+            if fused_select and dtype == torch.float32 and keys.device.type == "cpu" and not _exporting():
+                # the rest in one pass of the fused kernel (csrc/pair_best.cpp)
+                cos = torch.bmm(ks, kd) if ks is not None else None
+                best, best_dst = ops.pair_best(cos, state.pos.gather(1, src), state.pos.gather(1, dst),
+                                               state.grid[1], dst_bias, cfg.lambda_feat,
+                                               cfg.lambda_pos if cfg.use_pos else 0.0, cfg.eps)
+                if src_bias is not None:
+                    best = best + src_bias
+                src_pick = best.argsort(dim=-1, descending=True)[:, :m]
+                return src_pick, best_dst.gather(1, src_pick)
             bias = None if dst_bias is None else dst_bias.unsqueeze(1)  # [B, ns, nd] or broadcastable
             if cfg.use_pos:  # in place where possible: fresh [B, ns, nd] buffers cost page faults on CPU
                 d = pair_distance(state.pos, state.grid[1], src, dst).to(dtype).reshape(B, ns * nd)

@@ -56,6 +56,8 @@ def energy_split(energy: Tensor, m: int) -> tuple[Tensor, Tensor]:
 @register
 class PiToMe(ReductionMethod):
     name = "pitome"
+    label = "PiToMe"
+    style = ("tab:purple", "D")
     order = 40
     defaults = {"size_weighted": True, "prop_attn": True}  # built on ToMe's merge and proportional attention
     options = {
@@ -73,9 +75,6 @@ class PiToMe(ReductionMethod):
         return self.cfg.margin * (1 - layer / self.depth)
 
     def candidates(self, layer: int, keys: Tensor, importance: Tensor | None, protected: Tensor | None,
-                   k: int, m: int) -> tuple[Tensor, Tensor]:
-        self._energy = energy_scores(keys, self.margin_at(layer), self.cfg.alpha)
-        return energy_split(self._energy, m)
-
-    def record_extras(self) -> dict:
-        return {"energy": self._energy}  # for figures: pagtm show draws it
+                   k: int, m: int) -> tuple[Tensor, Tensor, dict]:
+        energy = energy_scores(keys, self.margin_at(layer), self.cfg.alpha)
+        return (*energy_split(energy, m), {"energy": energy})  # the energy for figures: pagtm show draws it

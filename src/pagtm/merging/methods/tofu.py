@@ -10,6 +10,8 @@ from ..registry import register
 @register
 class ToFu(ReductionMethod):
     name = "tofu"
+    label = "ToFu"
+    style = ("tab:red", "s")
     defaults = {"size_weighted": True, "prop_attn": True}  # built on ToMe's matching, sizes, prop. attention
     order = 20
     options = {"prune_layers": Option(None, "int", "leading blocks that prune instead of merging "

@@ -8,5 +8,7 @@ from ..registry import register
 @register
 class ToMe(ReductionMethod):
     name = "tome"
+    label = "ToMe"
+    style = ("tab:blue", "o")
     order = 10
     defaults = {"size_weighted": True, "prop_attn": True}  # ToMe's size-weighted average, proportional attention

@@ -21,6 +21,8 @@ from ..state import TokenState
 @register
 class TopK(ReductionMethod):
     name = "topk"
+    label = "Top-K"
+    style = ("tab:orange", "v")
     order = 50
     defaults = {"size_weighted": False, "prop_attn": False}  # EViT has neither
     options = {
@@ -37,11 +39,11 @@ class TopK(ReductionMethod):
         return max(n - 2, 0)  # keep at least one token, and one more for a fused token
 
     def candidates(self, layer: int, keys: Tensor, importance: Tensor | None, protected: Tensor | None,
-                   k: int, m: int) -> tuple[Tensor, Tensor]:
+                   k: int, m: int) -> tuple[Tensor, Tensor, dict]:
         order = importance.argsort(dim=1)  # least attended first
         if self.cfg.fuse:  # the m least attended fuse into the (m+1)-th: one token for m + 1
-            return order[:, :m], order[:, m : m + 1]
-        return order[:, :m], order[:, m:]
+            return order[:, :m], order[:, m : m + 1], {}
+        return order[:, :m], order[:, m:], {}
 
     def merge_fn(self, layer: int) -> MergeFn:
         return weighted_mean if self.cfg.fuse else prune

@@ -1,4 +1,5 @@
-"""On-by-default speed paths that an environment variable turns off (to compare, or to rule out)."""
+"""Environment variables that set the defaults of :func:`pagtm.kernels.policy.resolve` ("auto"),
+and a context manager to set one for a block (tests, benchmarks)."""
 
 from __future__ import annotations
 

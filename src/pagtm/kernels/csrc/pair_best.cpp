@@ -9,7 +9,7 @@
 // and reads them back for the row maxima and again for the chosen rows' argmax; here the
 // distances never leave registers and each row is read once.
 //
-// Built with softmax_colsum.cpp into one extension (pagtm/merging/fused.py).
+// Built with softmax_colsum.cpp into one extension (pagtm/kernels/build.py).
 #define CPU_CAPABILITY pagtm_fused
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>

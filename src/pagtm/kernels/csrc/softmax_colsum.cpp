@@ -2,7 +2,7 @@
 // probabilities (the attention each key receives, summed over the queries): PAGTM's importance
 // from the same pass as the softmax, instead of a softmax plus a second read of [B, H, N, N].
 //
-// Built on first use by pagtm/merging/fused.py (torch.utils.cpp_extension.load), which passes
+// Built on first use by pagtm/kernels/build.py (torch.utils.cpp_extension.load), which passes
 // -DCPU_CAPABILITY_AVX512 / _AVX2 and the matching -m flags for the CPU torch reports, so the
 // ATen vector types below are the ones that CPU runs; otherwise the portable fallbacks.
 // The vector code lives in its own inline namespace (CPU_CAPABILITY) so it cannot clash with

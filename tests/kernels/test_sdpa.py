@@ -1,11 +1,12 @@
-"""SDPA with keys padded to the CPU flash kernel's multiple in bf16/fp16 (merging/sdpa.py)."""
+"""SDPA with keys padded to the CPU flash kernel's multiple in bf16/fp16 (kernels/sdpa.py)."""
 
 import pytest
 import torch
 import torch.nn.functional as F
 
 import pagtm
-import pagtm.merging.sdpa as sdpa
+import pagtm.kernels.sdpa as sdpa
+from pagtm.kernels import resolve
 
 
 def _qkv(n, dtype, b=2, h=3, d=16, seed=0):
@@ -40,29 +41,32 @@ def key_lengths(monkeypatch):
 def test_padded_keys_give_the_same_attention(dtype, tol, n, with_bias, key_lengths):
     q, k, v = _qkv(n, dtype)
     bias = torch.rand(2, n).log() if with_bias else None
-    out = sdpa.attention(q, k, v, bias)
+    out = sdpa.attention(q, k, v, bias, pad_keys=True)
     assert key_lengths == [-(-n // 16) * 16]  # padded: the padding rows got weight 0, not a share
     assert out.shape == q.shape and out.dtype == dtype
     assert (out.double() - _reference(q, k, v, bias)).abs().max().item() < tol
-    with sdpa.turned_off():
-        plain = sdpa.attention(q, k, v, bias)
+    plain = sdpa.attention(q, k, v, bias)
     assert key_lengths[-1] == n
     assert (out.double() - plain.double()).abs().max().item() < tol
 
 
-def test_only_reduced_precision_on_the_cpu_and_only_off_the_multiple(key_lengths, monkeypatch):
-    sdpa.attention(*_qkv(37, torch.float32))
-    sdpa.attention(*_qkv(48, torch.bfloat16))
+def test_the_policy_pads_reduced_precision_on_the_cpu_only(key_lengths, monkeypatch):
+    policy = resolve("auto", needs_attention=False, needs_select=False)
+    for dtype in (torch.float32, torch.bfloat16):
+        sdpa.attention(*_qkv(37, dtype), None, policy.pads_keys(dtype))
+    sdpa.attention(*_qkv(48, torch.bfloat16), None, True)  # on the multiple already
     monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
-    sdpa.attention(*_qkv(37, torch.bfloat16))  # exported graphs run other runtimes' kernels
-    assert key_lengths == [37, 48, 37]
-    assert sdpa.mode("cpu", torch.float32) is None and sdpa.mode("cuda", torch.bfloat16) is None
-    assert sdpa.mode("cpu", torch.bfloat16) == "padded"
-    assert sdpa.describe("cpu", torch.bfloat16) == "padded to a multiple of 16"
-    assert sdpa.describe("cpu", torch.float32) is None
-    monkeypatch.setenv(sdpa.ENV, "0")
-    assert sdpa.mode("cpu", torch.bfloat16) == "unpadded" and not sdpa.applies("cpu", torch.bfloat16)
-    assert sdpa.describe("cpu", torch.bfloat16) == "unpadded (PAGTM_PAD_KEYS=0)"
+    sdpa.attention(*_qkv(37, torch.bfloat16), None, True)  # exported graphs run other runtimes' kernels
+    assert key_lengths == [37, 48, 48, 37]
+    assert policy.key(torch.float32)["pad_keys"] is None and policy.key(torch.bfloat16)["pad_keys"] == "padded"
+    assert not resolve("auto", "cuda", False, False).pads_keys(torch.bfloat16)
+    assert "SDPA keys padded to a multiple of 16" in policy.describe(torch.bfloat16)
+    assert "SDPA keys" not in policy.describe(torch.float32)
+    monkeypatch.setenv("PAGTM_PAD_KEYS", "0")  # the default off
+    off = resolve("auto", needs_attention=False, needs_select=False)
+    assert not off.pads_keys(torch.bfloat16) and off.key(torch.bfloat16)["pad_keys"] == "unpadded"
+    assert "SDPA keys unpadded" in off.describe(torch.bfloat16)
+    assert resolve({"pad_keys": True}, needs_attention=False, needs_select=False).pads_keys(torch.bfloat16)
 
 
 @pytest.mark.parametrize("method", ["tome", "pagtm"])
@@ -76,7 +80,8 @@ def test_a_merged_bf16_forward_pads_its_merging_blocks(vits14, method, key_lengt
         tokens = [t + 1 for t in pagtm.last_state(vits14).tokens_per_layer]
         assert key_lengths and all(n % 16 == 0 for n in key_lengths), key_lengths
         assert any(n % 16 for n in tokens)  # the schedule does visit counts off the multiple
-        with sdpa.turned_off():
-            plain = vits14.forward_features(x)["x_norm_clstoken"].float()
+    with torch.inference_mode(), pagtm.patched(vits14, method, r=0.5, kernels={"pad_keys": False}), \
+            torch.autocast("cpu", dtype=torch.bfloat16):
+        plain = vits14.forward_features(x)["x_norm_clstoken"].float()
     assert F.cosine_similarity(padded, plain).min().item() > 0.999
 

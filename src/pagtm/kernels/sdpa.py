@@ -10,7 +10,8 @@ the output is the same attention, only rounded in another order. The queries are
 (their count does not matter to the kernel), so the output keeps its N rows.
 
 Only on the CPU and in bf16/fp16 (elsewhere padding would only cost), never while exporting to
-ONNX (other runtimes have other kernels). ``PAGTM_PAD_KEYS=0`` turns it off (e.g. to compare).
+ONNX (other runtimes have other kernels); whether it applies is the patch's
+:class:`~pagtm.kernels.policy.KernelPolicy` (``pad_keys``; ``PAGTM_PAD_KEYS=0`` sets its default off).
 """
 
 from __future__ import annotations
@@ -19,50 +20,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .switches import env_enabled, env_turned_off
 
-ENV = "PAGTM_PAD_KEYS"
 KEY_MULTIPLE = 16  # the step in benchmarks/attention_lengths.py's sweep
-REDUCED = (torch.bfloat16, torch.float16)
 
 
-def enabled() -> bool:
-    """False when ``PAGTM_PAD_KEYS=0`` (or ``false``/``off``) asks for unpadded keys."""
-    return env_enabled(ENV)
-
-
-def turned_off():
-    """``with turned_off():`` SDPA on the keys as they are, restored afterwards."""
-    return env_turned_off(ENV)
-
-
-def mode(device: torch.device | str, dtype: torch.dtype | None) -> str | None:
-    """"padded" or "unpadded" where the choice applies (CPU, bf16/fp16), else None (cache keys)."""
-    if torch.device(device).type != "cpu" or dtype not in REDUCED:
-        return None
-    return "padded" if enabled() else "unpadded"
-
-
-def applies(device: torch.device | str, dtype: torch.dtype) -> bool:
-    """Whether merging blocks pad the keys for activations of ``dtype`` on ``device``."""
-    return mode(device, dtype) == "padded"
-
-
-def describe(device: torch.device | str, dtype: torch.dtype | None) -> str | None:
-    """For table titles: whether merging blocks pad SDPA's keys here; None where it never applies."""
-    m = mode(device, dtype)
-    if m is None:
-        return None
-    return f"padded to a multiple of {KEY_MULTIPLE}" if m == "padded" else f"unpadded ({ENV}=0)"
-
-
-def attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None = None) -> Tensor:
+def attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None = None, pad_keys: bool = False) -> Tensor:
     """softmax(q k^T / sqrt(D) + key_bias) v with SDPA. q: [B, H, Nq, D], k, v: [B, H, N, D],
-    key_bias: [B, N] or None -> [B, H, Nq, D]. Keys padded to a multiple of ``KEY_MULTIPLE``
-    where :func:`applies` (and not while tracing for ONNX export)."""
+    key_bias: [B, N] or None -> [B, H, Nq, D]. ``pad_keys``: keys padded to a multiple of
+    ``KEY_MULTIPLE`` (not while tracing for ONNX export)."""
     n = k.shape[2]
     pad = -n % KEY_MULTIPLE
-    if pad == 0 or not applies(q.device, q.dtype) or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+    if pad == 0 or not pad_keys or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
         mask = None if key_bias is None else key_bias[:, None, None, :].to(q.dtype)
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
     bias = q.new_zeros(1, n) if key_bias is None else key_bias.to(q.dtype)  # one row without a bias: broadcast

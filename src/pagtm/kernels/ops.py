@@ -1,0 +1,64 @@
+"""The C++ kernels as functions on tensors. Each runs its kernel, nothing else: whether it should
+run is :class:`pagtm.kernels.policy.KernelPolicy`'s decision, made once when a model is patched.
+
+- :func:`softmax_colsum_`: softmax over the last dim in place and the probabilities summed over
+  the queries, in one pass per row (ATen's ``exp_u20`` for float32 logits, its 3rd-degree
+  ``fexp_u20`` for bf16/fp16 logits, whose probabilities are rounded to 8 (11) bits anyway);
+- :func:`attention_per_head`: softmax(q k^T * scale + bias) v and the column sums, one (image,
+  head) at a time with ATen matmuls around that softmax, so the [N, N] logits stay in cache;
+- :func:`attention_brgemm`: the same with oneDNN's batch-reduce matmul per block of 64 queries,
+  float32 logits, no [B, H, N, N] tensor (PyTorch's CPU flash attention minus its online
+  rescaling); in float32 wherever oneDNN's float32 brgemm runs (AVX2, AVX512), in bf16/fp16 where
+  the CPU packs them (AMX, AVX512-BF16/FP16); ``upcast`` runs 16-bit q, k, v through the float32
+  kernel on exact float32 copies (for CPUs that emulate 16-bit matmuls);
+- :func:`pair_best`: PAGTM's Eq. 5 best destination of every source in one pass.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .build import load
+
+
+def softmax_colsum_(logits: Tensor, key_bias: Tensor | None = None) -> Tensor:
+    """logits: [b, H, N, M] contiguous (float32/bf16/fp16, CPU) -> probabilities in place; returns
+    their float32 sums over the N queries [b, H, M]. key_bias: [b, M] added to every row first."""
+    b, heads, n, m = logits.shape
+    return load().softmax_colsum_(logits.view(b * heads, n, m), key_bias, heads).view(b, heads, m)
+
+
+def attention_per_head(q: Tensor, k: Tensor, v: Tensor, scale: float,
+                       key_bias: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """q, k, v: [B, H, N, D] float32 (strided views are fine), key_bias: [B, N] or None ->
+    (out [B, H, N, D], a view of a [B, N, H, D] tensor; column sums [B, H, N] float32)."""
+    out, sums = load().attention_colsum(q * scale, k, v, key_bias)  # the bias made float32 there
+    return out.transpose(1, 2), sums
+
+
+def brgemm_aligned(q: Tensor, k: Tensor) -> bool:
+    """16-bit operands are packed as 32-bit pairs: k's rows must start on 32-bit boundaries."""
+    return q.dtype == torch.float32 or (k.stride(2) % 2 == 0 and k.data_ptr() % 4 == 0)
+
+
+def attention_brgemm(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: Tensor | None = None,
+                     upcast: bool = False) -> tuple[Tensor, Tensor]:
+    """As :func:`attention_per_head` with oneDNN's brgemm (any dtype it runs; ``upcast``: 16-bit
+    inputs through the float32 kernel, the output rounded back to their dtype)."""
+    if upcast:
+        out, sums = load().attention_colsum_brgemm(q.float(), k.float(), v.float(), key_bias, scale)
+        out = out.to(q.dtype)  # [B, N, H, D] kept
+    else:
+        out, sums = load().attention_colsum_brgemm(q, k, v, key_bias, scale)
+    return out.transpose(1, 2), sums
+
+
+def pair_best(cos: Tensor | None, src_pos: Tensor, dst_pos: Tensor, width: int, dst_bias: Tensor | None,
+              alpha: float, lambda_pos: float, eps: float) -> tuple[Tensor, Tensor]:
+    """Every source's best destination under s_ij = alpha cos_ij + a d_ij + dst_bias_j, with d_ij
+    the grid distance of the two tokens' patches and a = -lambda_pos / (d_max - d_min + eps) per
+    image. cos: [B, ns, nd] float32 or None; src_pos [B, ns], dst_pos [B, nd]: patch index (row *
+    width + col); dst_bias: [B, nd] float32 or None. -> (best score [B, ns] float32, best
+    destination [B, ns] int64, the first where several tie, as ``max``)."""
+    return load().pair_best(cos, src_pos, dst_pos, width, dst_bias, alpha, lambda_pos, eps)

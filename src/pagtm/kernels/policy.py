@@ -1,0 +1,234 @@
+"""Which implementation runs each kernelised step of a patched model: one object, resolved once.
+
+``pagtm.apply(model, "pagtm", 0.5, kernels="auto")`` resolves a :class:`KernelPolicy` for the
+model's device and stores it on the patch; the patched blocks run what it says, and the same
+object reports it (``describe``, the cache key ``key``, benchmark titles, ``pagtm kernel``), so a
+report cannot name a path other than the one that ran. Three steps have choices:
+
+- ``attention``: PAGTM's explicit attention with importance (column sums), per activation dtype:
+  ``"torch"`` (batched matmuls and softmax, the reference), ``"fused"`` (batched matmuls around
+  the fused softmax + column-sum kernel), ``"per-head"`` (ATen matmuls per (image, head) around
+  it; float32), ``"brgemm"`` (oneDNN's batch-reduce matmul per (image, head): float32 where it
+  runs, bf16/fp16 where the CPU packs them) and ``"brgemm-fp32"`` (bf16/fp16 through the float32
+  brgemm kernel on exact float32 copies, for CPUs that emulate 16-bit matmuls);
+- ``select``: PAGTM's pair selection, ``"torch"`` ops or the ``"fused"`` C++ pass (float32 scores);
+- ``pad_keys``: SDPA's keys padded to a multiple of 16 in bf16/fp16 on the CPU (:mod:`.sdpa`).
+
+``kernels`` is ``"auto"`` (the fastest path this machine runs, per dtype), the name of one
+attention path (also sets ``select``: "torch" for "torch", else "fused"), a dict of any of
+``attention`` (a name, or {dtype: name}), ``select`` and ``pad_keys`` (the rest as "auto"), or a
+``KernelPolicy``. Asking for a path this machine cannot run for any dtype is a ValueError that
+says why; a path requested for a dtype it cannot run is an error at the forward that would need
+it, naming the dtype and the reason. Compiled graphs run the chosen attention path as one opaque
+op and the torch pair selection; ONNX export always traces the torch paths.
+
+Environment variables only set defaults: ``PAGTM_KERNELS`` the request when none is given (e.g.
+``torch``), and for "auto" ``PAGTM_FUSED_SOFTMAX=0`` (no C++ attention), ``PAGTM_BRGEMM_ATTENTION=0``
+(no brgemm), ``PAGTM_FUSED_SELECT=0`` (torch pair selection), ``PAGTM_PAD_KEYS=0`` (unpadded keys).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+
+from . import build
+from .switches import env_enabled
+
+ATTENTION_PATHS = ("torch", "fused", "per-head", "brgemm", "brgemm-fp32")
+SELECT_PATHS = ("torch", "fused")
+DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+REDUCED = (torch.bfloat16, torch.float16)
+# "auto": the first path that runs, per dtype (measured: benchmarks/attention_lengths.py, docs/performance.md)
+_PREFERENCE = {torch.float32: ("brgemm", "per-head", "torch"),
+               torch.bfloat16: ("brgemm", "brgemm-fp32", "fused", "torch"),
+               torch.float16: ("brgemm", "brgemm-fp32", "fused", "torch")}
+_NAMES = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
+ENV_REQUEST = "PAGTM_KERNELS"
+
+
+def dtype_name(dtype: torch.dtype) -> str:
+    return _NAMES.get(dtype, str(dtype).replace("torch.", ""))
+
+
+def attention_unavailable(path: str, dtype: torch.dtype, device: str = "cpu") -> str | None:
+    """Why ``path`` cannot run PAGTM's attention for ``dtype`` activations on ``device`` here, or
+    None when it can (builds the C++ kernels on the first question that needs them)."""
+    if path not in ATTENTION_PATHS:
+        raise ValueError(f"unknown attention path {path!r}; choose one of: {', '.join(ATTENTION_PATHS)}")
+    if path == "torch":
+        return None
+    if torch.device(device).type != "cpu":
+        return f"{path} is a CPU kernel and this model is on {device}"
+    if dtype not in DTYPES:
+        return f"{path} takes float32, bf16 or fp16, not {dtype}"
+    if build.ops_or_none() is None:
+        return f"pagtm's C++ kernels could not be built here ({build.status()['error']})"
+    name = dtype_name(dtype)
+    if path == "per-head" and dtype != torch.float32:
+        return f"per-head runs float32 only ({name} takes fused, brgemm or brgemm-fp32)"
+    if path == "brgemm" and not build.brgemm_runs(dtype):
+        why = ("oneDNN's float32 brgemm does not run on this CPU" if dtype == torch.float32 else
+               f"this CPU does not pack {name} for oneDNN's brgemm (it needs AMX or AVX512-BF16/FP16; "
+               f"{name} matmuls are emulated here: use brgemm-fp32)")
+        return why
+    if path == "brgemm-fp32":
+        if dtype == torch.float32:
+            return "brgemm-fp32 is for bf16/fp16 activations (float32 takes brgemm)"
+        if not build.brgemm_runs(torch.float32):
+            return "oneDNN's float32 brgemm does not run on this CPU"
+    return None
+
+
+def select_unavailable(path: str, device: str = "cpu") -> str | None:
+    """Why PAGTM's pair selection cannot run ``path`` on ``device``, or None when it can."""
+    if path not in SELECT_PATHS:
+        raise ValueError(f"unknown pair-selection path {path!r}; choose one of: {', '.join(SELECT_PATHS)}")
+    if path == "torch":
+        return None
+    if torch.device(device).type != "cpu":
+        return f"the fused pair selection is a CPU kernel and this model is on {device}"
+    if build.ops_or_none() is None:
+        return f"pagtm's C++ kernels could not be built here ({build.status()['error']})"
+    return None
+
+
+@dataclass(frozen=True)
+class KernelPolicy:
+    """The resolved choice of every step (module docstring). ``attention[dtype]`` is a path name,
+    or None with ``refused[dtype]`` saying why that dtype cannot run the requested path."""
+
+    request: str
+    device: str
+    attention: Mapping[torch.dtype, str | None]
+    select: str
+    pad_keys: bool
+    refused: Mapping[torch.dtype, str] = field(default_factory=dict)
+
+    def attention_path(self, dtype: torch.dtype) -> str:
+        """The attention path for activations of ``dtype``; a requested path that cannot run it
+        raises RuntimeError with the reason (never a silent substitute)."""
+        path = self.attention.get(dtype, "torch")
+        if path is None:
+            raise RuntimeError(f"kernels={self.request!r}: {self.refused[dtype]}; use kernels='auto' (or name a path "
+                               f"that runs {dtype_name(dtype)})")
+        return path
+
+    def pads_keys(self, dtype: torch.dtype) -> bool:
+        """Whether merging blocks pad SDPA's keys for activations of ``dtype``."""
+        return self.pad_keys and torch.device(self.device).type == "cpu" and dtype in REDUCED
+
+    def key(self, dtype: torch.dtype, attention: bool = True, select: bool = True) -> dict:
+        """Cache-key parts: what this policy runs for ``dtype`` (``attention``/``select``: whether the
+        configuration uses that step at all; unused steps are None, as are keys where padding never
+        applies), so results computed along different paths, which round differently, never mix."""
+        reduced_cpu = torch.device(self.device).type == "cpu" and dtype in REDUCED
+        return {"attention": self.attention.get(dtype, "torch") if attention else None,
+                "select": self.select if select else None,
+                "pad_keys": ("padded" if self.pad_keys else "unpadded") if reduced_cpu else None}
+
+    def describe(self, dtype: torch.dtype | None = None) -> str:
+        """One line for table titles: the attention path (of ``dtype``, or of each), the pair
+        selection and, where it applies, SDPA's key padding."""
+        dtypes = [dtype] if dtype is not None else list(DTYPES)
+        parts = []
+        for d in dtypes:
+            path = self.attention.get(d)
+            parts.append(f"{dtype_name(d)} attention {path}" if path else
+                         f"{dtype_name(d)} attention refused ({self.refused[d]})")
+        text = f"kernels {self.request}: " + ", ".join(parts) + f", pair selection {self.select}"
+        if any(self.pads_keys(d) for d in dtypes):
+            text += ", SDPA keys padded to a multiple of 16"
+        elif torch.device(self.device).type == "cpu" and any(d in REDUCED for d in dtypes):
+            text += ", SDPA keys unpadded"
+        return text
+
+
+def _auto_attention(dtype: torch.dtype, device: str) -> str:
+    allowed = [p for p in _PREFERENCE.get(dtype, ("torch",))
+               if env_enabled("PAGTM_FUSED_SOFTMAX") or p == "torch"]
+    if not env_enabled("PAGTM_BRGEMM_ATTENTION"):
+        allowed = [p for p in allowed if not p.startswith("brgemm")]
+    return next(p for p in allowed if attention_unavailable(p, dtype, device) is None)
+
+
+def default_request() -> str:
+    """``PAGTM_KERNELS`` or "auto"."""
+    return os.environ.get(ENV_REQUEST, "").strip() or "auto"
+
+
+def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | torch.device = "cpu",
+            needs_attention: bool = True, needs_select: bool = True) -> KernelPolicy:
+    """A :class:`KernelPolicy` for ``device`` (module docstring). ``needs_attention`` /
+    ``needs_select``: whether the patched method uses PAGTM's explicit attention / pair selection;
+    where it does not, those steps are "torch" and the C++ kernels are not built for them."""
+    if isinstance(kernels, KernelPolicy):
+        return kernels
+    device = str(torch.device(device))
+    request = default_request() if kernels is None else kernels
+    label = request if isinstance(request, str) else ",".join(f"{k}={v}" for k, v in dict(request).items())
+    if isinstance(request, str):
+        if request == "auto":
+            spec: dict = {}
+        elif request in ATTENTION_PATHS:
+            spec = {"attention": request, "select": "torch" if request == "torch" else "fused"}
+            if request == "torch":
+                spec["pad_keys"] = False
+        else:
+            raise ValueError(f"kernels={request!r}: choose 'auto' or one of {', '.join(ATTENTION_PATHS)}, or a dict "
+                             "of attention, select and pad_keys")
+    elif isinstance(request, Mapping):
+        unknown = set(request) - {"attention", "select", "pad_keys"}
+        if unknown:
+            raise ValueError(f"kernels: unknown step(s) {', '.join(sorted(unknown))}; the steps are attention, select, "
+                             "pad_keys")
+        spec = dict(request)
+    else:
+        raise TypeError(f"kernels must be a name, a dict or a KernelPolicy, not {type(request).__name__}")
+
+    attention: dict[torch.dtype, str | None] = {}
+    refused: dict[torch.dtype, str] = {}
+    asked = spec.get("attention")
+    for d in DTYPES:
+        want = asked.get(d) if isinstance(asked, Mapping) else asked
+        if not needs_attention:
+            attention[d] = "torch"
+        elif want is None or want == "auto":
+            attention[d] = _auto_attention(d, device)
+        else:
+            why = attention_unavailable(want, d, device)
+            attention[d] = want if why is None else None
+            if why is not None:
+                refused[d] = why
+    if needs_attention and asked not in (None, "auto") and all(attention[d] is None for d in DTYPES):
+        raise ValueError(f"kernels={label!r}: " + "; ".join(sorted(set(refused.values()))))
+
+    want_select = spec.get("select")
+    if not needs_select:
+        select = "torch"
+    elif want_select in (None, "auto"):
+        select = "fused" if env_enabled("PAGTM_FUSED_SELECT") and select_unavailable("fused", device) is None else "torch"
+    else:
+        why = select_unavailable(want_select, device)
+        if why is not None:
+            raise ValueError(f"kernels={label!r}: {why}")
+        select = want_select
+    pad = spec.get("pad_keys")
+    if pad not in (None, "auto", True, False):
+        raise ValueError(f"kernels: pad_keys must be True, False or 'auto', got {pad!r}")
+    pad_keys = env_enabled("PAGTM_PAD_KEYS") if pad in (None, "auto") else bool(pad)
+    return KernelPolicy(label, device, attention, select, pad_keys, refused)
+
+
+def availability(device: str | torch.device = "cpu") -> dict[str, dict[str, str | None]]:
+    """Every path of every step on ``device``: {"fp32 attention": {path: None (runs) or why not},
+    ..., "pair selection": {...}} (what ``pagtm kernel`` prints and the tests check)."""
+    device = str(torch.device(device))
+    out: dict[str, dict[str, str | None]] = {}
+    for d in DTYPES:
+        out[f"{dtype_name(d)} attention"] = {p: attention_unavailable(p, d, device) for p in ATTENTION_PATHS}
+    out["pair selection"] = {p: select_unavailable(p, device) for p in SELECT_PATHS}
+    return out

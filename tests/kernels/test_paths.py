@@ -1,0 +1,212 @@
+"""Every kernel path this machine runs, requested by name, against the plain torch path; the
+suite's summary lists each path with "ran" or "skipped" and why (tests/conftest.py)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import pagtm
+from pagtm.kernels import build
+from pagtm.kernels.policy import (ATTENTION_PATHS, DTYPES, SELECT_PATHS, KernelPolicy, attention_unavailable,
+                                  availability, resolve, select_unavailable)
+from tests.conftest import KERNEL_PATHS
+
+NAMES = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
+# A whole merged ViT-S/14 forward against the torch path. float32: the same merges, the CLS token
+# within 1e-4 (the paths differ only in summation order). 16-bit: every rounding difference can flip
+# a merge, and flips cascade through the blocks, so the bar is the dtype's own noise: a path may
+# differ from the torch path in the same dtype by at most 1.5x what the torch path in that dtype
+# differs from float32, in the CLS token and in the share of patches grouped alike.
+FP32_TOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def image():
+    from tests.conftest import GARDENS
+
+    files = sorted((GARDENS / "day_right").glob("*.jpg"))[:2] if (GARDENS / "day_right").is_dir() else []
+    if files:  # real images: a random image is attended almost uniformly and would hide a wrong softmax
+        return torch.stack([pagtm.models.preprocess(f, size=224) for f in files])
+    return torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(0))
+
+
+def same_groups(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Share of patches whose merge group (the patches that share its token) is the same in two
+    source maps a, b: [B, N] (token indices themselves shift after a single different merge)."""
+    same = total = 0
+    for x, y in zip(a.tolist(), b.tolist()):
+        gx, gy = {}, {}
+        for p, (tx, ty) in enumerate(zip(x, y)):
+            gx.setdefault(tx, set()).add(p)
+            gy.setdefault(ty, set()).add(p)
+        same += sum(gx[tx] == gy[ty] for tx, ty in zip(x, y))
+        total += len(x)
+    return same / total
+
+
+def _forward(model, image, kernels, dtype):
+    with torch.inference_mode(), pagtm.patched(model, "pagtm", 0.5, kernels=kernels):
+        policy = pagtm.context(model).kernels
+        with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
+            out = model.forward_features(image)["x_norm_clstoken"].float()
+        return out, pagtm.last_state(model).assign.clone(), policy
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
+@pytest.mark.parametrize("path", [p for p in ATTENTION_PATHS if p != "torch"])
+def test_each_attention_path_merges_as_torch(vits14, image, path, dtype):
+    step = f"{NAMES[dtype]} attention {path}"
+    why = attention_unavailable(path, dtype)
+    if why is not None:
+        KERNEL_PATHS[step] = f"skipped: {why}"
+        pytest.skip(why)
+    ran = []
+    real = build._state["ops"]
+
+    class Spy:  # which C++ op the forward really called
+        def __getattr__(self, name):
+            op = getattr(real, name)
+            return lambda *a: ran.append(name) or op(*a)
+
+    ref, ref_assign, _ = _forward(vits14, image, "torch", dtype)
+    build._state["ops"] = Spy()
+    try:  # only this step changed: the torch pair selection and unpadded keys, as in the reference
+        out, assign, policy = _forward(vits14, image, {"attention": path, "select": "torch", "pad_keys": False}, dtype)
+    finally:
+        build._state["ops"] = real
+    assert policy.attention[dtype] == path and policy.key(dtype)["attention"] == path
+    want = {"fused": "softmax_colsum_", "per-head": "attention_colsum"}.get(path, "attention_colsum_brgemm")
+    called = [name for name in ran if name != "brgemm_packs"]  # the probe resolve runs once
+    assert called and set(called) == {want}, ran  # the requested kernel ran, and only it
+    _check_against_torch(vits14, image, dtype, out, assign, ref, ref_assign, step)
+
+
+def _check_against_torch(model, image, dtype, out, assign, ref, ref_assign, step):
+    agree, err = same_groups(assign, ref_assign), (out - ref).abs().max().item()
+    KERNEL_PATHS[step] = f"ran: {agree:.1%} of patches in the same merge group as torch, CLS within {err:.1e}"
+    if dtype == torch.float32:
+        assert agree == 1.0 and err < FP32_TOL, KERNEL_PATHS[step]
+        return
+    fp32, fp32_assign, _ = _forward(model, image, "torch", torch.float32)
+    noise_agree, noise_err = same_groups(ref_assign, fp32_assign), (ref - fp32).abs().max().item()
+    KERNEL_PATHS[step] += f" (torch {NAMES[dtype]} against fp32: {noise_agree:.1%}, {noise_err:.1e})"
+    assert err <= 1.5 * noise_err and 1 - agree <= 1.5 * (1 - noise_agree) + 0.02, KERNEL_PATHS[step]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
+def test_fused_pair_selection_merges_as_torch(vits14, image, dtype):
+    step = f"pair selection fused ({NAMES[dtype]} activations)"
+    why = select_unavailable("fused")
+    if why is not None:
+        KERNEL_PATHS[step] = f"skipped: {why}"
+        pytest.skip(why)
+    ref, ref_assign, _ = _forward(vits14, image, "torch", dtype)
+    ran = []
+    real = build._state["ops"]
+
+    class Spy:
+        def __getattr__(self, name):
+            op = getattr(real, name)
+            return lambda *a: ran.append(name) or op(*a)
+
+    build._state["ops"] = Spy()
+    try:
+        out, assign, policy = _forward(vits14, image, {"attention": "torch", "select": "fused", "pad_keys": False},
+                                       dtype)
+    finally:
+        build._state["ops"] = real
+    assert policy.select == "fused" and set(ran) == {"pair_best"}, ran
+    _check_against_torch(vits14, image, dtype, out, assign, ref, ref_assign, step)
+
+
+def test_torch_request_runs_no_cpp_kernel(vits14, image):
+    ran = []
+    real = build._state["ops"]
+
+    class Spy:
+        def __getattr__(self, name):
+            ran.append(name)
+            return getattr(real, name)
+
+    build._state["ops"] = Spy()
+    try:
+        _, _, policy = _forward(vits14, image, "torch", torch.float32)
+    finally:
+        build._state["ops"] = real
+    assert not ran and policy.select == "torch" and set(policy.attention.values()) == {"torch"}
+    assert not policy.pad_keys
+    KERNEL_PATHS["torch (reference)"] = "ran"
+
+
+def test_auto_takes_the_first_path_that_runs():
+    policy = resolve("auto")
+    for d in DTYPES:
+        prefs = {torch.float32: ("brgemm", "per-head", "torch")}.get(d, ("brgemm", "brgemm-fp32", "fused", "torch"))
+        assert policy.attention[d] == next(p for p in prefs if attention_unavailable(p, d) is None)
+    assert policy.select == ("fused" if select_unavailable("fused") is None else "torch")
+    assert policy.describe().startswith("kernels auto: fp32 attention ")
+
+
+def test_a_path_this_machine_cannot_run_is_refused(monkeypatch):
+    monkeypatch.setattr(build, "brgemm_runs", lambda dtype: False)  # a CPU without oneDNN's brgemm
+    with pytest.raises(ValueError, match="kernels='brgemm': .*oneDNN's float32 brgemm does not run on this CPU"):
+        resolve("brgemm")
+    with pytest.raises(ValueError, match="choose 'auto' or one of torch, fused, per-head, brgemm, brgemm-fp32"):
+        resolve("fastest")
+    with pytest.raises(ValueError, match="unknown step"):
+        resolve({"softmax": "fused"})
+    policy = resolve({"attention": "per-head"})  # float32 only: the 16-bit dtypes are refused at their forward
+    assert policy.attention[torch.float32] == "per-head" or policy.attention[torch.float32] is None
+    with pytest.raises(RuntimeError, match="kernels='attention=per-head': per-head runs float32 only"):
+        policy.attention_path(torch.bfloat16)
+
+
+def test_16bit_brgemm_request_fails_at_the_forward_where_the_cpu_emulates_it(vits14, image):
+    why = attention_unavailable("brgemm", torch.bfloat16)
+    if why is None or attention_unavailable("brgemm", torch.float32) is not None:
+        pytest.skip("this CPU packs bf16 for brgemm (or runs no brgemm at all)")
+    with pytest.raises(RuntimeError, match="kernels='brgemm': this CPU does not pack bf16"):
+        _forward(vits14, image, "brgemm", torch.bfloat16)
+    _forward(vits14, image, "brgemm", torch.float32)  # float32 runs it
+
+
+def test_failed_build_auto_is_torch_and_requests_name_why(monkeypatch):
+    def no_compiler(verbose, cap=None):
+        raise OSError("c++: not found")
+
+    monkeypatch.setattr(build, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
+    monkeypatch.setattr(build, "_build", no_compiler)
+    monkeypatch.setattr(build, "_PACKS", {})
+    with pytest.warns(RuntimeWarning, match=r"could not be built \(OSError: c\+\+: not found\).*kernels='torch'"):
+        policy = resolve("auto")
+    assert set(policy.attention.values()) == {"torch"} and policy.select == "torch"
+    with pytest.raises(ValueError, match=r"could not be built here \(OSError: c\+\+: not found\)"):
+        resolve("fused")
+    table = availability()
+    assert table["fp32 attention"]["torch"] is None and "could not be built" in table["fp32 attention"]["brgemm"]
+
+
+def test_policy_is_resolved_once_and_reported(vits14, monkeypatch):
+    pagtm.apply(vits14, "pagtm", 0.5)
+    try:
+        policy = pagtm.context(vits14).kernels
+        assert isinstance(policy, KernelPolicy) and policy.request == "auto"
+        monkeypatch.setenv("PAGTM_FUSED_SELECT", "0")  # later changes of the defaults do not reach it
+        assert pagtm.context(vits14).kernels is policy
+    finally:
+        pagtm.remove(vits14)
+    monkeypatch.setenv("PAGTM_KERNELS", "torch")  # the default request
+    assert resolve().request == "torch"
+    tome = pagtm.apply(vits14, "tome", 0.5)
+    try:  # ToMe needs neither PAGTM's attention nor its pair selection
+        assert set(pagtm.context(tome).kernels.attention.values()) == {"torch"}
+    finally:
+        pagtm.remove(vits14)
+
+
+def test_every_step_is_listed(kernel):
+    table = availability()
+    assert set(table) == {"fp32 attention", "bf16 attention", "fp16 attention", "pair selection"}
+    assert set(table["pair selection"]) == set(SELECT_PATHS)
+    assert all(set(v) == set(ATTENTION_PATHS) for k, v in table.items() if k != "pair selection")
