@@ -1,13 +1,16 @@
-"""Shared by the page builders: append the hand-written notes and write the page."""
+"""Shared by the page builders: the hand-written notes and the generated tables in one page."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 
-def write_page(parts: list[str], notes: str | Path, out: str | Path) -> None:
+def write_page(parts: list[str], notes: str | Path, out: str | Path, notes_first: bool = False) -> None:
+    """parts[0] is the page's title and introduction; the notes follow it (``notes_first``: what
+    the tables say, before them) or close the page."""
     notes = Path(notes)
-    if notes.is_file():
-        parts.append(notes.read_text())
+    text = notes.read_text() if notes.is_file() else None
+    if text is not None:
+        parts = [parts[0], text, *parts[1:]] if notes_first else [*parts, text]
     Path(out).write_text("\n".join(parts))
     print(f"wrote {out}")

@@ -1,10 +1,10 @@
-"""Assemble docs/deployment.md from benchmark outputs (numbers copied, never typed):
+"""Assemble docs/reports/deployment.md from benchmark outputs (numbers copied, never typed):
 runs/deploy_* (benchmarks/deploy.py), runs/table3_bf16 (benchmarks/table3.py --bf16),
 runs/gardens_bf16* (pagtm table --dtype bf16 / bf16-weights), runs/bench_faults_* (pagtm bench
-[--keep-freed-memory]), runs/overhead_bf16* (benchmarks/overhead.py), runs/micro_merge*.md (benchmarks/micro_merge.py) and the prose in docs/deployment_notes.md.
+[--keep-freed-memory]), runs/overhead_bf16* (benchmarks/overhead.py), runs/micro_merge*.md (benchmarks/micro_merge.py) and the prose in docs/reports/deployment_notes.md.
 Folders and files named *_fused are 0.6.0 runs (PAGTM's fused softmax); their titles say so.
 
-    python benchmarks/deployment_page.py --out docs/deployment.md
+    python benchmarks/deployment_page.py --out docs/reports/deployment.md
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ def main() -> None:
                     help="benchmarks/overhead.py outputs")
     ap.add_argument("--recall", nargs="*", default=["runs/gardens_bf16", "runs/gardens_bf16w"])
     ap.add_argument("--micro", nargs="*", default=["runs/micro_merge.md", "runs/micro_merge_fused.md"])
-    ap.add_argument("--notes", default="docs/deployment_notes.md")
-    ap.add_argument("--out", default="docs/deployment.md")
+    ap.add_argument("--notes", default="docs/reports/deployment_notes.md")
+    ap.add_argument("--out", default="docs/reports/deployment.md")
     args = ap.parse_args()
     parts = ["# Deployment: precisions and runtimes on this CPU\n"]
     for d in map(Path, args.deploy):

@@ -1,4 +1,4 @@
-"""Put the five methods' cost at fp32 and bf16 into docs/efficiency.md (the section between the
+"""Put the five methods' cost at fp32 and bf16 into docs/reports/efficiency.md (the section between the
 `<!-- five-methods -->` markers; tables copied from benchmarks/table3.py outputs, never typed).
 
     python benchmarks/table3.py --models dinov2_vits14 --repeats 7 --out runs/table3_5m_fp32
@@ -18,7 +18,7 @@ MARK = "<!-- five-methods -->"
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("runs", nargs="+")
-    ap.add_argument("--page", default="docs/efficiency.md")
+    ap.add_argument("--page", default="docs/reports/efficiency.md")
     args = ap.parse_args()
     parts = [MARK, "## The five methods at fp32 and bf16\n",
              "All five on the same schedule (same tokens per block, so the same FLOPs up to each method's own "

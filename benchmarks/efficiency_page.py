@@ -1,8 +1,8 @@
-"""Assemble docs/efficiency.md from benchmark outputs (numbers copied, never typed):
+"""Assemble docs/reports/efficiency.md from benchmark outputs (numbers copied, never typed):
 runs/table3 (benchmarks/table3.py), runs/bench_* (pagtm bench --memory), runs/profile.json
-(benchmarks/profile_merging.py) and the prose in docs/efficiency_notes.md.
+(benchmarks/profile_merging.py) and the prose in docs/reports/efficiency_notes.md.
 
-    python benchmarks/efficiency_page.py --out docs/efficiency.md
+    python benchmarks/efficiency_page.py --out docs/reports/efficiency.md
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ def main() -> None:
     ap.add_argument("--bench", nargs="*", default=["runs/bench_vits", "runs/bench_vitb"])
     ap.add_argument("--profile", default="runs/profile.json")
     ap.add_argument("--gpu", default="runs/gpu", help="output of benchmarks/gpu_table3.sh, if any")
-    ap.add_argument("--notes", default="docs/efficiency_notes.md")
-    ap.add_argument("--out", default="docs/efficiency.md")
+    ap.add_argument("--notes", default="docs/reports/efficiency_notes.md")
+    ap.add_argument("--out", default="docs/reports/efficiency.md")
     args = ap.parse_args()
     parts = ["# Efficiency (Table III)\n"]
     t3 = Path(args.table3)

@@ -1,5 +1,5 @@
 """Assemble docs/results.md from the Markdown and JSON that `pagtm table` / `pagtm ablate` wrote,
-with the command that made each table above it. Commentary lives in docs/results_notes.md.
+with the command that made each table above it. Commentary lives in docs/reports/results_notes.md.
 
     python benchmarks/results_page.py runs/t1_published_both runs/t1_on_both runs/t1_off_both runs/t2_readings_both \
         runs/t1_published runs/t1_on runs/t1_off runs/t2_readings \
@@ -18,14 +18,14 @@ from _page import write_page
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("runs", nargs="+", help="output folders of pagtm table / ablate")
-    ap.add_argument("--notes", default="docs/results_notes.md")
+    ap.add_argument("--notes", default="docs/reports/results_notes.md")
     ap.add_argument("--out", default="docs/results.md")
     args = ap.parse_args()
     parts = ["# Results\n", "Every table below was written by the command above it (numbers copied by "
              "`benchmarks/results_page.py`, never by hand). GardensPoint Walking, Recall@N in %, positives "
              "within +-2 frames, 322x322, embedded DINOv2 ViT-S/14 (no VPR training). `--data gardens-point` is "
              "day_right -> day_left (queries -> database), `--reverse` the other direction. What the tables say "
-             "is at the end. Tables without PiToMe and Top-K rows were made by pagtm 0.2.0, whose `--methods` "
+             "comes first. Tables without PiToMe and Top-K rows were made by pagtm 0.2.0, whose `--methods` "
              "defaulted to the paper's three (add `--methods none,tome,tofu,pagtm` to make exactly them now); "
              "the maths of those methods did not change in 0.3.0: the first table's baseline, ToMe, ToFu and "
              "PAGTM rows, re-made by 0.3.0, are identical to 0.2.0's to the last digit.\n"]
@@ -42,7 +42,7 @@ def main() -> None:
                 parts.append(f"## `{cmd}`\n\n({meta['queries']} queries, {meta['database']} database images; "
                              f"{seconds:.0f} s of encoding and retrieval on this machine; rows read from the descriptor cache count only their retrieval)\n\n"
                              + md.read_text().strip() + "\n")
-    write_page(parts, args.notes, args.out)
+    write_page(parts, args.notes, args.out, notes_first=True)  # findings first, then each table
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """Assemble docs/scale.md from benchmarks/scale.py and benchmarks/index_throughput.py outputs
-(tables copied, never typed) and the prose of docs/scale_notes.md.
+(tables copied, never typed) and the prose of docs/reports/scale_notes.md.
 
     python benchmarks/scale_page.py --scale runs/scale --throughput runs/index_throughput --out docs/scale.md
 """
@@ -16,7 +16,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scale", default="runs/scale")
     ap.add_argument("--throughput", default="runs/index_throughput")
-    ap.add_argument("--notes", default="docs/scale_notes.md")
+    ap.add_argument("--notes", default="docs/reports/scale_notes.md")
     ap.add_argument("--out", default="docs/scale.md")
     args = ap.parse_args()
     parts = ["# Map scale: index once, localize against it\n"]

@@ -244,6 +244,7 @@ EXIT_2_CASES = [
     (["--opt", "use_pos=maybe"], "option use_pos='maybe' must be a bool"),
     (["--opt", "tokens_per_layer=abc"], "must be an int or a list of ints"),
     (["--size", "100002"], "more than this machine's"),
+    (["--kernels", "fastest"], "choose 'auto' or one of torch, fused, per-head, brgemm, brgemm-fp32"),
     (["--limit", "10", "--vlad-clusters", "100000"], "fewer than the clusters; use --vlad-clusters <= 5290"),
 ]
 

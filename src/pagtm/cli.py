@@ -6,7 +6,6 @@ the fix, and exit code 1 or 2, never a traceback (``pagtm --debug ...`` shows on
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -396,7 +395,7 @@ def _warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
     warning = emulation_warning(device, DTYPES.get(dtype) or weight_dtype(dtype))
     if warning and runtime == "openvino":
         warning += ("; OpenVINO's emulated bf16 is far slower still (ViT-S/14, batch 8: about 46x its fp32 "
-                    "on an AVX512 Xeon without AMX, docs/deployment.md)")
+                    "on an AVX512 Xeon without AMX, docs/reports/deployment.md)")
     if warning:
         click.echo(f"warning: {warning}", err=True)
 
@@ -414,28 +413,16 @@ def _name(evs) -> str:
 
 
 def _write(out: Path, stem: str, results, meta: dict, markdown_text: str) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    rows = [r.row() for r in results]
-    (out / f"{stem}.json").write_text(json.dumps({**meta, "rows": rows}, indent=2, default=str))
-    (out / f"{stem}.md").write_text(markdown_text + "\n")
-    keys = list(dict.fromkeys(k for row in rows for k in row))
-    with open(out / f"{stem}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, keys)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: json.dumps(v) if isinstance(v, dict) else v for k, v in row.items()})
+    from .vpr.report import write_results
+
+    write_results(out, stem, results, meta, markdown_text)
     click.echo(f"wrote {out / stem}.md, .csv, .json", err=True)
 
 
 def _meta(evs, command: str, kind: str) -> dict:
-    ev = evs[0]
-    return {"kind": kind, "command": command, "dataset": _name(evs),
-            "queries": sum(len(e.dataset.queries) for e in evs), "database": len(ev.dataset.database),
-            "unmatched_queries_dropped": sum(e.dataset.info.get("unmatched_dropped", 0) for e in evs),
-            "model": ev.setup.model_id, "image_size": ev.setup.image_size,
-            "aggregators": ev.setup.aggregators, "dtype": ev.setup.dtype, "directions": len(evs),
-            "index": "flat (exact)" if ev.setup.index is None else
-            {**{k: v for k, v in vars(ev.setup.index).items()}, "nprobe": ev.setup.nprobe}}
+    from .vpr.report import metadata
+
+    return metadata(evs, command, kind, _name(evs))
 
 
 def _command_line() -> str:
@@ -744,13 +731,9 @@ def download_cmd(name, folder):
 
 
 def _index_settings(model_name, weights, image_size, method, r, opts, agg, dtype, batch_size, size_weighted):
-    from . import __version__
-    from .vpr.evaluate import model_id
     from .vpr.index import IndexSettings
 
-    return IndexSettings(model=model_id(model_name, weights), image_size=image_size, method=method,
-                         r=0.0 if method == "none" else r, options=dict(opts), aggregator=agg, dtype=dtype,
-                         batch_size=batch_size, size_weighted=size_weighted, pagtm_version=__version__)
+    return IndexSettings.make(model_name, weights, image_size, method, r, opts, agg, dtype, batch_size, size_weighted)
 
 
 def _encoding_options(f):

@@ -49,19 +49,23 @@ def test_curves_from_a_table(tmp_path):
     flops = flops_for(known, None, "dinov2_vits14")
     assert flops[("none", 0.0)] > flops[("pagtm", 0.3)] > flops[("pagtm", 0.6)]
     flops.update({("newmethod", r): flops[("tome", r)] for r in (0.3, 0.6)})  # a method without a style entry
-    import matplotlib.pyplot as plt
+    import pagtm.viz.curves as curves_mod
 
     saved = {}
-    real_close = plt.close
-    plt.close = lambda fig=None: saved.setdefault("fig", fig)
+    real_save = curves_mod.save_figure
+
+    def keep(fig, *args, **kwargs):
+        saved["fig"] = fig
+        return real_save(fig, *args, **kwargs)
+
+    curves_mod.save_figure = keep
     try:
         out = plot_curves(tab, flops, tmp_path / "curves.png")
     finally:
-        plt.close = real_close
+        curves_mod.save_figure = real_save
     _not_blank(out)
     ax = saved["fig"].axes[0]
     labels = {line.get_label() for line in ax.get_lines()}
     assert {"ToMe", "PAGTM", "newmethod", "no reduction"} <= labels  # no method silently dropped
     lo, hi = ax.get_ylim()
     assert hi - lo >= 10
-    real_close(saved["fig"])

@@ -4,7 +4,7 @@ PyTorch's CPU allocator has no cache: each tensor is a malloc and each free a fr
 large blocks (above a threshold that adapts up to 32 MB) with mmap and unmaps them on free, and
 trims the heap top when it is freed, so a ViT forward maps and faults in fresh zeroed pages for
 most of its activations, every forward. Measured here (``pagtm bench --dtype bf16``, ViT-S/14,
-322 px, batch 8; docs/deployment.md): 66.8k page faults and 120 ms of kernel CPU time per
+322 px, batch 8; docs/reports/deployment.md): 66.8k page faults and 120 ms of kernel CPU time per
 forward of the unreduced model; none once mmap is off and trimming is out of reach. Merged models make smaller
 tensors that glibc keeps on its heap, so the default allocator also flatters every speed-up.
 

@@ -59,7 +59,7 @@ class FlopReport:
     def paper_gmacs(self, include_merge: bool = True) -> float:
         """GMACs per image of linear layers, patch embedding and (by default) merging, without
         the attention matmuls: fvcore-style counting, which skips fused attention kernels (see
-        docs/efficiency.md). The paper's rows count no merge step: ``include_merge=False``."""
+        docs/reports/efficiency.md). The paper's rows count no merge step: ``include_merge=False``."""
         merge = self.merge if include_merge else 0
         return (self.linear + self.patch_embed + merge) / 2 / self.batch / 1e9
 

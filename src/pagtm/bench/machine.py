@@ -3,7 +3,7 @@
 bf16 is only fast on a CPU with AMX or AVX512-BF16; elsewhere oneDNN and ATen emulate it with
 float32 arithmetic plus conversions, which is slower than float32 itself (on an AVX512 Xeon
 without either, the unreduced ViT-S/14 forward takes about 3x as long in bf16 autocast as in
-float32: docs/deployment.md, "A CPU without native bf16"). Speed figures are only comparable on the
+float32: docs/reports/deployment.md, "A CPU without native bf16"). Speed figures are only comparable on the
 same CPU, so every benchmark title names it, and asking for an emulated precision warns.
 """
 

@@ -52,6 +52,19 @@ class IndexSettings:
     size_weighted: bool
     pagtm_version: str
 
+    @classmethod
+    def make(cls, model: str = "dinov2_vits14", weights: str | None = None, image_size: int = 322,
+             method: str = "pagtm", r: float = 0.5, options: dict | None = None, aggregator: str = "gem",
+             dtype: str = "fp32", batch_size: int = 8, size_weighted: bool = False) -> "IndexSettings":
+        """Settings of an index of ``model`` (architecture name) with ``weights`` (None: the
+        embedded ones; a checkpoint is identified by its content), this pagtm version."""
+        from .. import __version__
+        from .evaluate import model_id
+
+        return cls(model=model_id(model, weights), image_size=image_size, method=method,
+                   r=0.0 if method == "none" else r, options=dict(options or {}), aggregator=aggregator, dtype=dtype,
+                   batch_size=batch_size, size_weighted=size_weighted, pagtm_version=__version__)
+
     @property
     def model_name(self) -> str:
         """Architecture name (``model`` is ``name:weights-source:digest``)."""
