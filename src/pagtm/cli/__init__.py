@@ -7,7 +7,6 @@ the fix, and exit code 1 or 2, never a traceback (``pagtm --debug ...`` shows on
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import traceback
@@ -16,241 +15,11 @@ from pathlib import Path
 
 import click
 
-from .errors import InputError
-from .merging import registry  # the method registry, read at call time (imports torch)
-
-DEFAULT_AGGS = "cls,gem,vlad"
-PATCH = 14
-
-
-# -- values ----------------------------------------------------------------------------------------
-def _split(value: str) -> list[str]:
-    return [v.strip() for v in value.split(",") if v.strip()]
-
-
-def _names(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
-    items = _split(value)
-    if not items:
-        raise click.BadParameter(f"needs at least one of: {', '.join(allowed)}", param_hint=option)
-    bad = [v for v in items if v not in allowed]
-    if bad:
-        raise click.BadParameter(f"unknown {', '.join(map(repr, bad))}; choose from: {', '.join(allowed)}",
-                                 param_hint=option)
-    dup = sorted({v for v in items if items.count(v) > 1})
-    if dup:
-        raise click.BadParameter(f"{', '.join(dup)} given twice; list each once", param_hint=option)
-    return items
-
-
-def _methods_cb(ctx, param, value):
-    """``--methods``: names from the registry as it is now; unset: the baseline and every method."""
-    if value is None:
-        return ["none", *registry.names()]
-    return _names("--methods", value, ("none",) + registry.names())
-
-
-def _method_list_cb(ctx, param, value):
-    return _names("--method", value, registry.names())
-
-
-def _method_cb(ctx, param, value):
-    """``--method``: one registered method, or "none" (the unreduced model)."""
-    allowed = ("none",) + registry.names()
-    if value not in allowed:
-        raise click.BadParameter(f"{value!r} is not one of {', '.join(allowed)} (`pagtm methods` lists them)",
-                                 param_hint="--method")
-    return value
-
-
-METHODS_DEFAULT_HELP = "comma-separated; default: none (the unreduced model) and every method of `pagtm methods`"
-
-
-def _aggs_cb(ctx, param, value):
-    from .vpr.aggregators import TRAINING_FREE
-
-    return _names("--agg", value, TRAINING_FREE)
-
-
-def _ratio(text: str, option: str) -> float:
-    try:
-        r = float(text)
-    except ValueError:
-        raise click.BadParameter(f"{text!r} is not a number", param_hint=option) from None
-    if math.isnan(r) or not 0 <= r < 1:
-        raise click.BadParameter(f"{text} is not a fraction in [0, 1) (0.5 removes half the patch tokens)",
-                                 param_hint=option)
-    return r
-
-
-def _ratios_cb(ctx, param, value):
-    items = _split(value)
-    if not items:
-        raise click.BadParameter("needs at least one ratio, e.g. --r 0.3,0.5,0.7", param_hint="--r")
-    rs = [_ratio(v, "--r") for v in items]
-    if len(set(rs)) != len(rs):
-        raise click.BadParameter(f"{value!r} lists a ratio twice", param_hint="--r")
-    return rs
-
-
-def _ratio_cb(ctx, param, value):
-    return _ratio(str(value), "--r")
-
-
-def _size_cb(ctx, param, value):
-    from .models.preprocess import nearest_multiple
-
-    if value < PATCH:
-        raise click.BadParameter(f"{value} is smaller than one patch ({PATCH} px); use --size 322 (the paper's)",
-                                 param_hint="--size")
-    if value % PATCH:
-        raise click.BadParameter(f"{value} is not a multiple of the patch size {PATCH}; use --size "
-                                 f"{nearest_multiple(value)}", param_hint="--size")
-    return value
-
-
-def _layers_cb(ctx, param, value):
-    items = _split(value)
-    try:
-        layers = tuple(int(v) for v in items)
-    except ValueError:
-        raise click.BadParameter(f"{value!r}: expected comma-separated block numbers, e.g. 3,6,12",
-                                 param_hint="--layers") from None
-    if not layers:
-        raise click.BadParameter("needs at least one block number, e.g. 3,6,12", param_hint="--layers")
-    return layers
-
-
-_SHARED_KINDS = {"size_weighted": "bool", "prop_attn": "bool", "record": "bool"}
-
-
-def _opt_value(key: str, text: str):
-    """One ``--opt KEY=VALUE`` typed by the ``Option`` the methods declare for KEY (checked when
-    only one declaration exists); ``tokens_per_layer`` takes an int or a JSON list of ints."""
-    from .merging.config import Option
-    from .merging.registry import method_class, names
-
-    if key == "tokens_per_layer":
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = None
-        ok = (isinstance(value, int) and not isinstance(value, bool)) or (
-            isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value))
-        if not ok:
-            raise ValueError(f"option tokens_per_layer={text!r} must be an int or a list of ints, e.g. [8,8,8]")
-        return value
-    if key in _SHARED_KINDS:
-        return Option(None, _SHARED_KINDS[key], none_ok=True).parse(key, text)
-    decl = [method_class(m).options[key] for m in names() if key in method_class(m).options]
-    if not decl:
-        valid = sorted(set(_SHARED_KINDS) | {"tokens_per_layer"} | {k for m in names() for k in method_class(m).options})
-        raise ValueError(f"no method has an option {key!r}; options: {', '.join(valid)} (`pagtm methods` lists "
-                         "each method's)")
-    if len({(o.kind, o.choices, o.low, o.high, o.none_ok) for o in decl}) == 1:
-        return decl[0].parse(key, text)  # type and range checked here
-    kinds = {o.kind for o in decl}
-    loose = Option(None, kinds.pop() if len(kinds) == 1 else "str", none_ok=any(o.none_ok for o in decl))
-    return loose.parse(key, text)  # each method checks its own range
-
-
-def _opts_cb(ctx, param, pairs):
-    """``--opt lambda_pos=0.3 --opt use_protection=false`` -> dict with values of each option's kind."""
-    out = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise click.BadParameter(f"takes KEY=VALUE, got {pair!r}", param_hint="--opt")
-        key, raw = pair.split("=", 1)
-        if key in out:
-            raise click.BadParameter(f"{key} given twice; give each option once", param_hint="--opt")
-        try:
-            out[key] = _opt_value(key.strip(), raw)
-        except ValueError as exc:
-            raise click.BadParameter(str(exc), param_hint="--opt") from None
-    return out
-
-
-def _kernels_cb(ctx, param, value):
-    """``--kernels``: resolved now, so a path this machine cannot run is refused before any work."""
-    if value is None:
-        return None
-    from .kernels import resolve
-
-    try:
-        resolve(value)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--kernels") from None
-    return value
-
-
-def _weights_cb(ctx, param, value):
-    if value is None or value == "hub":
-        return value
-    p = Path(value)
-    if not p.exists():
-        raise click.BadParameter(f"{value} does not exist; pass a checkpoint file, or 'hub' (needs internet), "
-                                 "or leave it out for the embedded ViT-S/14", param_hint="--weights")
-    if p.is_dir():
-        raise click.BadParameter(f"{value} is a directory; pass the checkpoint file in it (.pth, .pt, .ckpt, "
-                                 ".safetensors)", param_hint="--weights")
-    if p.stat().st_size == 0:
-        raise click.BadParameter(f"{value} is empty (0 bytes); download the checkpoint again", param_hint="--weights")
-    return value
-
-
-def _figure_path_cb(ctx, param, value):
-    from matplotlib.figure import Figure
-
-    kinds = Figure().canvas.get_supported_filetypes()
-    suffix = Path(value).suffix.lower().lstrip(".")
-    if suffix not in kinds:
-        shown = ", ".join(f".{k}" for k in ("png", "pdf", "svg", "jpg"))
-        what = f"has the unknown extension .{suffix}" if suffix else "has no file extension"
-        raise click.BadParameter(f"{value} {what}; name the figure file, e.g. {Path(value).stem or 'figure'}.png "
-                                 f"({shown})", param_hint="--out")
-    return value
-
-
-POSITIVE = click.IntRange(min=1)
-
-
-def _check_writable(folder: Path, what: str) -> None:
-    from .vpr.cache import check_writable
-
-    check_writable(folder, what)
-
-
-def _check_model(model_name: str, image_size: int | None = None, batch_size: int = 1) -> None:
-    """A known architecture, and an input size whose forward fits this machine's memory."""
-    from .models import MODEL_CONFIGS
-    from .models.config import check_input_size
-
-    if model_name not in MODEL_CONFIGS:
-        raise click.BadParameter(f"unknown model {model_name!r}; choose from: {', '.join(MODEL_CONFIGS)}",
-                                 param_hint="--model")
-    if image_size is not None:
-        try:
-            check_input_size(MODEL_CONFIGS[model_name], image_size, batch_size)
-        except ValueError as exc:
-            raise click.BadParameter(str(exc), param_hint="--size") from None
-
-
-def _check_configs(methods: list[str], rs: list[float], options: dict, image_size: int, depth: int) -> None:
-    """Every (method, r) is a valid config the schedule can run at this size, before any work."""
-    from .merging import MergeConfig, check_feasible
-
-    from .merging.registry import method_class
-
-    n = (image_size // PATCH) ** 2
-    for m in methods:
-        if m == "none":
-            continue
-        for key, opt in method_class(m).options.items():
-            try:
-                opt.check_depth(key, options.get(key), depth)
-            except ValueError as exc:
-                raise click.BadParameter(str(exc), param_hint="--opt") from None
-        for r in rs:
-            check_feasible(MergeConfig.from_options(m, r, **options), n, depth)
+from ..errors import InputError
+from ..merging import registry  # the method registry, read at call time (imports torch)
+from .options import (METHODS_DEFAULT_HELP, PATCH, POSITIVE, _check_configs, _check_model, _check_writable,
+                      _encoding_options, _figure_path_cb, _layers_cb, _method_cb, _method_list_cb, _methods_cb,
+                      _opts_cb, _ratio_cb, _ratios_cb, _size_cb, _weights_cb, common_options)
 
 
 # -- errors ----------------------------------------------------------------------------------------
@@ -295,49 +64,6 @@ class _Main(click.Group):
                 raise click.ClickException(_one_line(exc)) from None
 
 
-# -- shared options --------------------------------------------------------------------------------
-def common_options(f):
-    opts = [
-        click.option("--data", required=True, help="a dataset name (gardens-point, corridor: a local copy, else "
-                     "downloaded), a folder with day_left/ and day_right/ (GardensPoint), a VPR-datasets-downloader "
-                     "folder, a VPR-Bench folder, or DB_DIR:QUERY_DIR[:GT.npy]"),
-        click.option("--model", "model_name", default="dinov2_vits14", show_default=True, help="architecture"),
-        click.option("--weights", default=None, callback=_weights_cb,
-                     help="checkpoint path or 'hub' (default: embedded ViT-S/14 weights)"),
-        click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb,
-                     help="input side in pixels (multiple of 14)"),
-        click.option("--batch-size", default=8, show_default=True, type=POSITIVE),
-        click.option("--agg", "aggregators", default=DEFAULT_AGGS, show_default=True, callback=_aggs_cb,
-                     help="cls, mean, gem, vlad, vlad-buff"),
-        click.option("--vlad-clusters", default=32, show_default=True, type=POSITIVE),
-        click.option("--size-weighted", is_flag=True, help="weight tokens by how many patches they hold when pooling"),
-        click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images"),
-        click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False),
-                     help="output folder"),
-        click.option("--reverse", is_flag=True, help="swap database and queries (GardensPoint: day_left -> day_right)"),
-        click.option("--both-directions", is_flag=True,
-                     help="run both directions and pool their queries (twice the queries for every interval and test)"),
-        click.option("--allow-unmatched", is_flag=True,
-                     help="leave queries without any true match out of Recall (their number is reported) "
-                          "instead of refusing the ground truth"),
-        click.option("--no-cache", is_flag=True, help="recompute descriptors and weights; read and write no cache"),
-        click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads"),
-        click.option("--dtype", default="fp32", show_default=True,
-                     type=click.Choice(["fp32", "bf16", "fp16", "bf16-weights"]),
-                     help="backbone precision: bf16/fp16 run under torch.autocast (bf16: AMX CPUs, fp16: GPUs); "
-                          "bf16-weights: the model cast with model.to(torch.bfloat16)"),
-        click.option("--compile", "compiled", is_flag=True,
-                     help="run the backbone through torch.compile, as deployed (one graph per configuration, "
-                          "inductor freezing with bf16-weights; minutes to build each)"),
-        click.option("--kernels", default=None, callback=_kernels_cb,
-                     help="fast paths: auto (default, or $PAGTM_KERNELS), torch (the plain reference), or one "
-                          "attention path: fused, per-head, brgemm, brgemm-fp32 (`pagtm kernel` lists what runs here)"),
-    ]
-    for o in reversed(opts):
-        f = o(f)
-    return f
-
-
 def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
                reverse, both_directions, allow_unmatched, no_cache, threads, dtype, compiled, kernels, out, methods, rs,
                options):
@@ -345,10 +71,10 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     import torch
 
     from . import models
-    from .cache import cache_dir
-    from .vpr import Evaluator, Setup, open_dataset
-    from .vpr.download import resolve
-    from .vpr.evaluate import model_id
+    from ..cache import cache_dir
+    from ..vpr import Evaluator, Setup, open_dataset
+    from ..vpr.download import resolve
+    from ..vpr.evaluate import model_id
 
     _check_model(model_name, image_size, batch_size)
     if reverse and both_directions:
@@ -372,7 +98,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
             click.echo(f"{d.name}: {d.info['unmatched_dropped']} queries without a true match left out of Recall "
                        "(--allow-unmatched)", err=True)
     model = models.load(model_name, weights, cache=not no_cache)
-    from .vpr.encode import weight_dtype
+    from ..vpr.encode import weight_dtype
 
     model = model.to(weight_dtype(dtype))
     _warn_emulated("cpu", dtype)
@@ -388,8 +114,8 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
 
 def _warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
     """Say so when the asked precision is emulated on this CPU (slower than fp32, not faster)."""
-    from .bench.machine import emulation_warning
-    from .vpr.encode import DTYPES, weight_dtype
+    from ..bench.machine import emulation_warning
+    from ..vpr.encode import DTYPES, weight_dtype
 
     # the activations' dtype, as the evaluator derives it: autocast's, else the weights'
     warning = emulation_warning(device, DTYPES.get(dtype) or weight_dtype(dtype))
@@ -402,7 +128,7 @@ def _warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
 
 def _run_all(evs, fn):
     """fn(evaluator) -> results, once per direction, pooled when there are two."""
-    from .vpr.evaluate import pool
+    from ..vpr.evaluate import pool
 
     runs = [fn(ev) for ev in evs]
     return runs[0] if len(runs) == 1 else pool(runs[0], runs[1])
@@ -413,14 +139,14 @@ def _name(evs) -> str:
 
 
 def _write(out: Path, stem: str, results, meta: dict, markdown_text: str) -> None:
-    from .vpr.report import write_results
+    from ..vpr.report import write_results
 
     write_results(out, stem, results, meta, markdown_text)
     click.echo(f"wrote {out / stem}.md, .csv, .json", err=True)
 
 
 def _meta(evs, command: str, kind: str) -> dict:
-    from .vpr.report import metadata
+    from ..vpr.report import metadata
 
     return metadata(evs, command, kind, _name(evs))
 
@@ -464,8 +190,8 @@ def main(debug: bool) -> None:
 @click.option("--pq-bits", default=8, show_default=True, type=click.IntRange(1, 16))
 def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, **kw):
     """Recall@N of one configuration."""
-    from .vpr.evaluate import markdown
-    from .vpr.index import IndexKnobs
+    from ..vpr.evaluate import markdown
+    from ..vpr.index import IndexKnobs
 
     evs = _evaluator(**kw, methods=[method], rs=[r], options=opts)
     ev = evs[0]
@@ -491,7 +217,7 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, **kw):
                    "merging, PAGTM without); on/off: both switched on/off for all methods")
 def table_cmd(methods, rs, attention_rule, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
-    from .vpr.evaluate import ATTENTION_RULES, evidence_markdown, markdown, paired_tests, table
+    from ..vpr.evaluate import ATTENTION_RULES, evidence_markdown, markdown, paired_tests, table
 
     rule = ATTENTION_RULES[attention_rule]
     evs = _evaluator(**kw, methods=methods, rs=rs, options=rule)
@@ -521,7 +247,7 @@ def table_cmd(methods, rs, attention_rule, **kw):
               "attention and sizes, ToMe, and protection alone: Top-K pruning by PAGTM's importance)")
 def ablate_cmd(method, r, readings, **kw):
     """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection."""
-    from .vpr.evaluate import ablation, evidence_markdown, markdown, paired_tests
+    from ..vpr.evaluate import ablation, evidence_markdown, markdown, paired_tests
 
     cls = registry.method_class(method) if method != "none" else None
     if cls is None or not cls.ablation:
@@ -569,9 +295,9 @@ def ablate_cmd(method, r, readings, **kw):
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
               memory, salad_head, threads, keep_freed_memory, out):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
-    from .bench.allocator import choose_allocator
-    from .bench.run import BenchSetup, run
-    from .bench.throughput import keep_kernels_cached
+    from ..bench.allocator import choose_allocator
+    from ..bench.run import BenchSetup, run
+    from ..bench.throughput import keep_kernels_cached
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
     try:
@@ -621,7 +347,7 @@ def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_s
     import torch
 
     from . import merging, models
-    from .bench.runtimes import OPSET, export_onnx, onnxruntime_session
+    from ..bench.runtimes import OPSET, export_onnx, onnxruntime_session
 
     if not output.endswith(".onnx"):
         raise click.BadParameter(f"{output}: name the file *.onnx", param_hint="OUTPUT")
@@ -665,7 +391,7 @@ def plot_group() -> None:
 @click.option("--out", default="runs/curves.png", show_default=True, callback=_figure_path_cb)
 def curves_cmd(table_path, bench_path, metric, convention, out):
     """Recall vs compute, one curve per method, one panel per aggregator (Fig. 1)."""
-    from .viz.curves import axis_label, flops_for, load_table, plot_curves
+    from ..viz.curves import axis_label, flops_for, load_table, plot_curves
 
     table = load_table(table_path)
     bench = load_table(bench_path, kind="bench") if bench_path else None
@@ -696,8 +422,8 @@ def curves_cmd(table_path, bench_path, metric, convention, out):
 def show_cmd(image, methods, r, layers, image_size, square, model_name, weights, opts, out):
     """Merge groups, intact tokens and importance maps of one image (Fig. 4, 5, 6)."""
     from . import models
-    from .viz import show
-    from .viz.merge_map import input_size, open_image
+    from ..viz import show
+    from ..viz.merge_map import input_size, open_image
 
     _check_model(model_name, image_size, 1)
     depth = models.get_config(model_name).depth
@@ -708,7 +434,7 @@ def show_cmd(image, methods, r, layers, image_size, square, model_name, weights,
     pil = open_image(image)
     hw = input_size(pil.size, image_size, square)
     n = (hw[0] // PATCH) * (hw[1] // PATCH)
-    from .merging import MergeConfig, check_feasible
+    from ..merging import MergeConfig, check_feasible
 
     for m in methods:
         check_feasible(MergeConfig.from_options(m, r, **opts), n, depth)
@@ -724,38 +450,16 @@ def show_cmd(image, methods, r, layers, image_size, square, model_name, weights,
 @click.argument("folder", type=click.Path(file_okay=False))
 def download_cmd(name, folder):
     """Fetch a public benchmark into FOLDER, verified by checksum (resumable)."""
-    from .vpr.download import DATASETS, download
+    from ..vpr.download import DATASETS, download
 
     path = download(name, folder)
     click.echo(f"{name} is in {path} (cite: {DATASETS[name].citation}); use --data {path}")
 
 
 def _index_settings(model_name, weights, image_size, method, r, opts, agg, dtype, batch_size, size_weighted):
-    from .vpr.index import IndexSettings
+    from ..vpr.index import IndexSettings
 
     return IndexSettings.make(model_name, weights, image_size, method, r, opts, agg, dtype, batch_size, size_weighted)
-
-
-def _encoding_options(f):
-    opts = [
-        click.option("--model", "model_name", default="dinov2_vits14", show_default=True, help="architecture"),
-        click.option("--weights", default=None, callback=_weights_cb,
-                     help="checkpoint path or 'hub' (default: embedded ViT-S/14 weights)"),
-        click.option("--method", default="pagtm", show_default=True, callback=_method_cb,
-              help="a method of `pagtm methods`, or none (the unreduced model)"),
-        click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb),
-        click.option("--opt", "opts", multiple=True, callback=_opts_cb, help="method option KEY=VALUE, repeatable"),
-        click.option("--agg", default="gem", show_default=True, type=click.Choice(["cls", "mean", "gem"]),
-                     help="aggregator of the index's descriptors"),
-        click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb),
-        click.option("--batch-size", default=8, show_default=True, type=POSITIVE),
-        click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16"])),
-        click.option("--size-weighted", is_flag=True, help="weight tokens by their size when pooling"),
-        click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads (per worker with --engine ray)"),
-    ]
-    for o in reversed(opts):
-        f = o(f)
-    return f
 
 
 @main.command("index")
@@ -782,7 +486,7 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
     from tqdm.auto import tqdm
 
     from . import models
-    from .vpr import index as vi
+    from ..vpr import index as vi
 
     _check_model(model_name, image_size, batch_size)
     if method != "none":
@@ -821,7 +525,7 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
 @click.option("--threads", default=None, type=POSITIVE)
 def localize_cmd(index_dir, query, top_k, out, nprobe, ef_search, rerank, method, r, weights, threads):
     """Localize a query image (or a folder of them) against an index: one CSV row per query and rank."""
-    from .vpr import index as vi
+    from ..vpr import index as vi
 
     vi.check_query_settings(vi.IndexStore.open(index_dir), weights, method, r)  # before any model loads
     _check_writable(Path(out).resolve().parent, "output folder")
@@ -839,9 +543,9 @@ def kernel_cmd():
 
     import torch
 
-    from .bench.machine import cpu_info, emulation_warning
-    from .kernels import availability, build, resolve
-    from .kernels.policy import DTYPES, default_request
+    from ..bench.machine import cpu_info, emulation_warning
+    from ..kernels import availability, build, resolve
+    from ..kernels.policy import DTYPES, default_request
 
     click.echo(f"CPU: {cpu_info().summary()}")
     for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
@@ -872,7 +576,7 @@ def kernel_cmd():
 @main.command("methods")
 def methods_cmd():
     """Every registered method with its options, their types and published defaults."""
-    from .merging.config import SHARED_OPTIONS
+    from ..merging.config import SHARED_OPTIONS
 
     for name in registry.names():
         cls = registry.method_class(name)
@@ -898,8 +602,8 @@ def _mb(n: int) -> str:
 @cache_group.command("info")
 def cache_info_cmd():
     """Where the cache is, what it holds and how big it is."""
-    from .cache import cache_dir, cache_summary
-    from .vpr.cache import CACHE_FORMAT, package_version
+    from ..cache import cache_dir, cache_summary
+    from ..vpr.cache import CACHE_FORMAT, package_version
 
     s = cache_summary(cache_dir())
     state = "" if s["exists"] else " (empty: nothing cached yet)"
@@ -923,12 +627,9 @@ def cache_info_cmd():
 @click.option("--data", "include_data", is_flag=True, help="also delete datasets downloaded into the cache")
 def cache_clear_cmd(include_data):
     """Delete what pagtm cached (recomputed when next needed); nothing pagtm did not write."""
-    from .cache import cache_dir, clear_cache
+    from ..cache import cache_dir, clear_cache
 
     root = cache_dir()
     freed = clear_cache(root, include_data)
     click.echo(f"cleared {root}: freed {_mb(freed)}")
 
-
-if __name__ == "__main__":
-    main()

@@ -1,0 +1,5 @@
+"""``python -m pagtm.cli``: the pagtm command."""
+
+from . import main
+
+main()
