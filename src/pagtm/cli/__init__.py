@@ -70,7 +70,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     """Check everything that can be checked, then build the Evaluator (hashes the images)."""
     import torch
 
-    from . import models
+    from .. import models
     from ..cache import cache_dir
     from ..vpr import Evaluator, Setup, open_dataset
     from ..vpr.download import resolve
@@ -304,7 +304,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
         allocator = choose_allocator(keep_freed_memory)
     except RuntimeError as e:
         raise click.BadParameter(str(e), param_hint="--keep-freed-memory") from None
-    from . import models
+    from .. import models
 
     _check_model(model_name, image_size, batch_size)
     setup = BenchSetup(model=model_name, methods=methods, rs=rs, image_size=image_size, batch_size=batch_size,
@@ -346,7 +346,7 @@ def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_s
     import numpy as np
     import torch
 
-    from . import merging, models
+    from .. import merging, models
     from ..bench.runtimes import OPSET, export_onnx, onnxruntime_session
 
     if not output.endswith(".onnx"):
@@ -421,7 +421,7 @@ def curves_cmd(table_path, bench_path, metric, convention, out):
 @click.option("--out", default="runs/show.png", show_default=True, callback=_figure_path_cb)
 def show_cmd(image, methods, r, layers, image_size, square, model_name, weights, opts, out):
     """Merge groups, intact tokens and importance maps of one image (Fig. 4, 5, 6)."""
-    from . import models
+    from .. import models
     from ..viz import show
     from ..viz.merge_map import input_size, open_image
 
@@ -485,7 +485,7 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
     """Encode a database folder into an index folder (shards + metadata + faiss index); resumable."""
     from tqdm.auto import tqdm
 
-    from . import models
+    from .. import models
     from ..vpr import index as vi
 
     _check_model(model_name, image_size, batch_size)
