@@ -34,8 +34,8 @@ class Config:
     options: dict = field(default_factory=dict)
     fused: bool = True  # False: PAGTM's explicit attention without the fused kernels (to compare)
     padded_keys: bool = True  # False: SDPA on unpadded keys in bf16/fp16 (merging.sdpa; to compare)
-    brgemm: bool = True  # False: PAGTM's attention without the brgemm kernel (PAGTM_BRGEMM_ATTENTION=0, to compare)
-    fused_select: bool = True  # False: PAGTM's pair selection in torch ops (PAGTM_FUSED_SELECT=0, to compare)
+    brgemm: bool = True  # False: PAGTM's attention without the brgemm kernel (to compare; Config.kernels)
+    fused_select: bool = True  # False: PAGTM's pair selection in torch ops (to compare; Config.kernels)
 
     @property
     def label(self) -> str:

@@ -236,7 +236,7 @@ def open_dataset(spec: str, **kwargs) -> VPRDataset:
     if not path.exists():
         raise FileNotFoundError(
             f"dataset folder {path} does not exist; pass an existing folder, or a dataset name "
-            "(--data gardens-point uses $PAGTM_DATA or ../shared/data when present and downloads it otherwise; "
+            "(--data gardens-point uses a copy under $PAGTM_DATA or in the cache when present and downloads it otherwise; "
             "`pagtm download gardens-point DIR` fetches it into DIR)"
         )
     raise ValueError(
