@@ -54,6 +54,15 @@ def dtype_name(dtype: torch.dtype) -> str:
     return _NAMES.get(dtype, str(dtype).replace("torch.", ""))
 
 
+def _cpu_kernels_unavailable(what: str, device: str) -> str | None:
+    """Why a C++ path cannot run on ``device`` at all (not the CPU, or the kernels not built), or None."""
+    if torch.device(device).type != "cpu":
+        return f"{what} is a CPU kernel and this model is on {device}"
+    if build.ops_or_none() is None:
+        return f"pagtm's C++ kernels could not be built here ({build.status()['error']})"
+    return None
+
+
 def attention_unavailable(path: str, dtype: torch.dtype, device: str = "cpu") -> str | None:
     """Why ``path`` cannot run PAGTM's attention for ``dtype`` activations on ``device`` here, or
     None when it can (builds the C++ kernels on the first question that needs them)."""
@@ -61,12 +70,11 @@ def attention_unavailable(path: str, dtype: torch.dtype, device: str = "cpu") ->
         raise ValueError(f"unknown attention path {path!r}; choose one of: {', '.join(ATTENTION_PATHS)}")
     if path == "torch":
         return None
-    if torch.device(device).type != "cpu":
-        return f"{path} is a CPU kernel and this model is on {device}"
     if dtype not in DTYPES:
         return f"{path} takes float32, bf16 or fp16, not {dtype}"
-    if build.ops_or_none() is None:
-        return f"pagtm's C++ kernels could not be built here ({build.status()['error']})"
+    why = _cpu_kernels_unavailable(path, device)
+    if why is not None:
+        return why
     name = dtype_name(dtype)
     if path == "per-head" and dtype != torch.float32:
         return f"per-head runs float32 only ({name} takes fused, brgemm or brgemm-fp32)"
@@ -89,11 +97,7 @@ def select_unavailable(path: str, device: str = "cpu") -> str | None:
         raise ValueError(f"unknown pair-selection path {path!r}; choose one of: {', '.join(SELECT_PATHS)}")
     if path == "torch":
         return None
-    if torch.device(device).type != "cpu":
-        return f"the fused pair selection is a CPU kernel and this model is on {device}"
-    if build.ops_or_none() is None:
-        return f"pagtm's C++ kernels could not be built here ({build.status()['error']})"
-    return None
+    return _cpu_kernels_unavailable("the fused pair selection", device)
 
 
 @dataclass(frozen=True)
