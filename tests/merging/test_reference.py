@@ -80,7 +80,10 @@ def _reference(cfg, layer, m, k, x, extras, state, depth):
                 else:
                     mean = mean / mean.norm() * max(toks[i].norm() for i in members)
             new[j] = mean
-        kept = [new[i] for i in range(n) if i not in chosen]
+        if cfg.token_order == "tome":  # ToMe's cat([unmerged sources, destinations])
+            kept = [new[i] for i in range(n) if i not in chosen and i not in groups] + [new[j] for j in dst]
+        else:
+            kept = [new[i] for i in range(n) if i not in chosen]
         outs.append(torch.cat([x[b, :P], torch.stack(kept)]))
     return torch.stack(outs)
 
@@ -88,6 +91,8 @@ def _reference(cfg, layer, m, k, x, extras, state, depth):
 CASES = [
     ("tome", {}, 0),
     ("tome", {}, 4),
+    ("tome", {"token_order": "original"}, 4),
+    ("pagtm", {"token_order": "tome"}, 5),
     ("tofu", {}, 1),  # prune block
     ("tofu", {}, 9),  # MLERP block
     ("pagtm", {}, 0),  # layer 1: feature + position
@@ -168,9 +173,13 @@ def test_all_pairs_reference_agrees_with_select_pairs():
 
 
 def _pitome_reference(cfg, layer, m, x, extras, state, depth):
-    """PiToMe as the paper states it: energy over the key-cosine graph, the 2m most energetic
-    tokens alternately into sources and destinations, each source into its closest destination."""
+    """PiToMe: energy over the key-cosine graph (the code's: mean of elu(cos - m) over all tokens;
+    the paper's: mean of cos above m over the others). Early blocks (the code's first
+    ceil(bsm_fraction L)): all tokens alternately into sources and destinations by energy, the m
+    sources with the best closest-destination cosine merge; later blocks: the 2m most energetic,
+    each source into its closest destination."""
     margin = cfg.margin * (1 - layer / depth) if cfg.margin_schedule == "linear" else cfg.margin
+    all_tokens = layer < math.ceil(cfg.bsm_fraction * depth)
     outs = []
     for b in range(x.shape[0]):
         n = x.shape[1] - P
@@ -182,14 +191,21 @@ def _pitome_reference(cfg, layer, m, x, extras, state, depth):
             return float(keys[i] @ keys[j] / (keys[i].norm() * keys[j].norm()))
 
         def f(v):
+            if cfg.energy == "code":  # elu(v - margin)
+                return v - margin if v > margin else cfg.alpha * (math.exp(v - margin) - 1)
             return v if v >= margin else cfg.alpha * (math.exp(v - margin) - 1)
 
-        energy = [sum(f(cos(i, j)) for j in range(n) if j != i) / n for i in range(n)]
-        ranked = sorted(range(n), key=lambda i: -energy[i])[: 2 * m]
+        others = (lambda i: range(n)) if cfg.energy == "code" else (lambda i: (j for j in range(n) if j != i))
+        energy = [sum(f(cos(i, j)) for j in others(i)) / n for i in range(n)]
+        ranked = sorted(range(n), key=lambda i: -energy[i])
+        if not all_tokens:
+            ranked = ranked[: 2 * m]
         src, dst = ranked[0::2], ranked[1::2]
+        best = {i: max(dst, key=lambda j: cos(i, j)) for i in src}
+        src = sorted(src, key=lambda i: -cos(i, best[i]))[:m]
         groups = {j: [j] for j in dst}
         for i in src:
-            groups[max(dst, key=lambda j: cos(i, j))].append(i)
+            groups[best[i]].append(i)
         new = list(toks)
         for j, members in groups.items():
             wts = [size[i] for i in members]
@@ -221,7 +237,8 @@ def _topk_reference(cfg, m, x, extras):
 
 NEW_CASES = [
     ("pitome", {}, 0), ("pitome", {}, 6), ("pitome", {"margin_schedule": "constant", "margin": 0.5}, 3),
-    ("pitome", {"alpha": 0.5}, 9),
+    ("pitome", {"alpha": 0.5}, 9), ("pitome", {"energy": "paper", "bsm_fraction": 0.0}, 0),
+    ("pitome", {"energy": "paper"}, 8), ("pitome", {"bsm_fraction": 1.0}, 10),
     ("topk", {}, 2), ("topk", {"fuse": True}, 2), ("topk", {"importance": "mean"}, 7),
     ("topk", {"importance": "mean", "fuse": True}, 7),
 ]

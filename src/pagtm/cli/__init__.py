@@ -576,13 +576,13 @@ def kernel_cmd():
 @main.command("methods")
 def methods_cmd():
     """Every registered method with its options, their types and published defaults."""
-    from ..merging.config import SHARED_OPTIONS
+    from ..merging.config import SHARED, SHARED_OPTIONS
 
     for name in registry.names():
         cls = registry.method_class(name)
         module = cls.__module__
         origin = "" if module.startswith("pagtm.") else f"  (from {module})"
-        shared = ", ".join(f"{k}={cls.defaults.get(k, v)}" for k, v in (("size_weighted", True), ("prop_attn", False)))
+        shared = ", ".join(f"{k}={cls.defaults.get(k, opt.default)}" for k, opt in SHARED.items())
         click.echo(f"{name}: {cls.display_name()}{origin}; {shared}")
         for key, opt in cls.options.items():
             click.echo(f"  --opt {key}=...  {opt.describe()}" + (f"; {opt.doc}" if opt.doc else ""))

@@ -113,13 +113,10 @@ def _layers_cb(ctx, param, value):
     return layers
 
 
-_SHARED_KINDS = {"size_weighted": "bool", "prop_attn": "bool", "record": "bool"}
-
-
 def _opt_value(key: str, text: str):
     """One ``--opt KEY=VALUE`` typed by the ``Option`` the methods declare for KEY (checked when
     only one declaration exists); ``tokens_per_layer`` takes an int or a JSON list of ints."""
-    from ..merging.config import Option
+    from ..merging.config import SHARED, Option
     from ..merging.registry import method_class, names
 
     if key == "tokens_per_layer":
@@ -132,11 +129,13 @@ def _opt_value(key: str, text: str):
         if not ok:
             raise ValueError(f"option tokens_per_layer={text!r} must be an int or a list of ints, e.g. [8,8,8]")
         return value
-    if key in _SHARED_KINDS:
-        return Option(None, _SHARED_KINDS[key], none_ok=True).parse(key, text)
+    if key == "record":
+        return Option(False, "bool").parse(key, text)
+    if key in SHARED:
+        return SHARED[key].parse(key, text)
     decl = [method_class(m).options[key] for m in names() if key in method_class(m).options]
     if not decl:
-        valid = sorted(set(_SHARED_KINDS) | {"tokens_per_layer"} | {k for m in names() for k in method_class(m).options})
+        valid = sorted(set(SHARED) | {"record", "tokens_per_layer"} | {k for m in names() for k in method_class(m).options})
         raise ValueError(f"no method has an option {key!r}; options: {', '.join(valid)} (`pagtm methods` lists "
                          "each method's)")
     if len({(o.kind, o.choices, o.low, o.high, o.none_ok) for o in decl}) == 1:

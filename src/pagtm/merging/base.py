@@ -23,7 +23,7 @@ class ReductionMethod:
 
     name = "base"
     order = 100  # position in tables and listings (registration order breaks ties)
-    defaults: dict = {}  # shared options whose default is this method's own (size_weighted, prop_attn)
+    defaults: dict = {}  # shared options whose default is this method's own (config.SHARED)
     options: dict[str, Option] = {}  # this method's own knobs, with their published defaults
     # What other code needs to know, declared here so that evaluation, figures and caches name no method:
     label = ""  # how legends and figures name it (default: ``name``)
@@ -134,7 +134,8 @@ class ReductionMethod:
             protected = torch.zeros(B, n, dtype=torch.bool, device=x.device).scatter(1, top, True)
         src_idx, dst_idx, recorded = self.candidates(layer, keys, importance, protected, k, m)
         src_pick, dst_pick = self.select(layer, keys, importance, state, src_idx, dst_idx, m)
-        merge = make_merge(src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick), n, prefix=P)
+        merge = make_merge(src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick), n, prefix=P,
+                           dst_set=dst_idx if self.cfg.token_order == "tome" else None)
         x = self.merge_fn(layer)(merge, x, self.merge_weights(layer, state, importance))
         if self.cfg.record:
             state.history.append({

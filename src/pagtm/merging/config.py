@@ -13,8 +13,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-# Options every method reads.
-SHARED_OPTIONS = frozenset({"tokens_per_layer", "size_weighted", "prop_attn", "record"})
 
 
 @dataclass(frozen=True)
@@ -98,6 +96,19 @@ class Option:
             raise ValueError(f"{name} must be <= {self.high:g}, got {value!r}")
 
 
+# Knobs every method reads whose default is the method's own (``ReductionMethod.defaults``);
+# the Option's default applies where a method declares none.
+SHARED = {
+    "size_weighted": Option(True, "bool", "merge as a size-weighted mean (ToMe) instead of a plain one"),
+    "prop_attn": Option(False, "bool", "proportional attention: log(size) added to every key's logit (ToMe)"),
+    "token_order": Option("original", "str", "order of the surviving tokens after a merge: 'original' (their "
+                          "order before it) or 'tome' (ToMe's code: the tokens outside the destination set, "
+                          "then the destination set)", choices=("original", "tome")),
+}
+# Options every method reads.
+SHARED_OPTIONS = frozenset(SHARED) | {"tokens_per_layer", "record"}
+
+
 @dataclass(init=False)
 class MergeConfig:
     """What to merge, how many, and the method's own options.
@@ -105,7 +116,8 @@ class MergeConfig:
     Schedule (paper III-E): ``r`` is the fraction of the N input patch tokens removed in
     total; every one of the L blocks removes floor(floor(N * r) / L). ToMe's own form is
     ``tokens_per_layer``: a constant per block, or a list with one entry per block.
-    ``size_weighted`` / ``prop_attn``: None takes the method's default. Other keyword
+    ``size_weighted`` / ``prop_attn`` / ``token_order`` (:data:`SHARED`): None takes the
+    method's default. Other keyword
     arguments are the method's options (``pagtm.merging.registry.method_class(m).options``),
     read back as attributes (``cfg.lambda_pos``).
     """
@@ -115,12 +127,13 @@ class MergeConfig:
     tokens_per_layer: int | Sequence[int] | None
     size_weighted: bool | None
     prop_attn: bool | None
+    token_order: str | None
     record: bool  # keep per-layer importance and protection for figures (small cost)
     options: dict = field(default_factory=dict)
 
     def __init__(self, method: str = "pagtm", r: float | None = 0.5, tokens_per_layer=None,
-                 size_weighted: bool | None = None, prop_attn: bool | None = None, record: bool = False,
-                 **options: Any):
+                 size_weighted: bool | None = None, prop_attn: bool | None = None,
+                 token_order: str | None = None, record: bool = False, **options: Any):
         from .registry import method_class, names
 
         cls = method_class(method)  # raises for an unknown name
@@ -138,9 +151,13 @@ class MergeConfig:
                 f"{method} does not read option(s) " + ", ".join(f"{k}{owners[k]}" for k in foreign)
                 + f"; {method} takes: {', '.join(sorted(SHARED_OPTIONS | set(own)))}"
             )
-        for name, value in (("size_weighted", size_weighted), ("prop_attn", prop_attn), ("record", record)):
-            if value is not None and not isinstance(value, bool):
-                raise ValueError(f"option {name}={value!r} must be a bool")
+        if not isinstance(record, bool):
+            raise ValueError(f"option record={record!r} must be a bool")
+        shared = {"size_weighted": size_weighted, "prop_attn": prop_attn, "token_order": token_order}
+        for name, value in shared.items():
+            if value is None:
+                shared[name] = cls.defaults.get(name, SHARED[name].default)
+            SHARED[name].check(name, shared[name])
         if tokens_per_layer is not None:
             r = None
             per = [tokens_per_layer] if isinstance(tokens_per_layer, int) else list(tokens_per_layer)
@@ -150,8 +167,8 @@ class MergeConfig:
               or math.isnan(r) or not 0 <= r < 1):
             raise ValueError(f"r must be a fraction in [0, 1) (0.5 removes half the patch tokens), got {r!r}")
         self.method, self.r, self.tokens_per_layer, self.record = method, r, tokens_per_layer, record
-        self.size_weighted = cls.defaults.get("size_weighted", True) if size_weighted is None else size_weighted
-        self.prop_attn = cls.defaults.get("prop_attn", False) if prop_attn is None else prop_attn
+        self.size_weighted, self.prop_attn = shared["size_weighted"], shared["prop_attn"]
+        self.token_order = shared["token_order"]
         self.options = {name: options.get(name, opt.default) for name, opt in own.items()}
         for name, opt in own.items():
             opt.check(name, self.options[name])
@@ -166,7 +183,8 @@ class MergeConfig:
     def with_(self, **changes: Any) -> "MergeConfig":
         """A copy with some values changed (``tokens_per_layer=...`` switches to the per-layer form)."""
         values = dict(method=self.method, r=self.r, tokens_per_layer=self.tokens_per_layer,
-                      size_weighted=self.size_weighted, prop_attn=self.prop_attn, record=self.record, **self.options)
+                      size_weighted=self.size_weighted, prop_attn=self.prop_attn, token_order=self.token_order,
+                      record=self.record, **self.options)
         values.update(changes)
         return MergeConfig(**values)
 

@@ -21,9 +21,17 @@ def unmasked_in_order(mask: Tensor, count: int) -> Tensor:
     mask: [B, n] bool (the same number of True in every row) -> [B, count]. One integer sort
     of ``mask * n + index``, so it does not rely on sort stability and exports to ONNX.
     """
-    n = mask.shape[1]
-    order = torch.arange(n, device=mask.device).unsqueeze(0)
-    return (mask.long() * n + order).sort(dim=1).values[:, :count] % n
+    return ranked_in_order(mask.long(), count)
+
+
+def ranked_in_order(rank: Tensor, count: int) -> Tensor:
+    """Indices of every row sorted by ``rank`` (ties: current order), the first ``count`` of them.
+
+    rank: [B, n] small non-negative integers -> [B, count]. One integer sort of ``rank * n + index``.
+    """
+    n = rank.shape[1]
+    order = torch.arange(n, device=rank.device).unsqueeze(0)
+    return (rank * n + order).sort(dim=1).values[:, :count] % n
 
 
 def split_candidates(
@@ -73,7 +81,7 @@ class Merge:
 
     src: Tensor
     dst: Tensor
-    keep: Tensor  # [B, n - m] surviving patch indices, in their original order
+    keep: Tensor  # [B, n - m] surviving patch indices, in their new order (see make_merge)
     old_to_new: Tensor  # [B, n] new index of every old patch token (a source maps to its destination)
     prefix: int = 0
 
@@ -110,12 +118,19 @@ def batched_take(t: Tensor, idx: Tensor) -> Tensor:
     return t.reshape(b * n, *t.shape[2:]).index_select(0, flat).reshape(b, idx.shape[1], *t.shape[2:])
 
 
-def make_merge(src: Tensor, dst: Tensor, n: int, prefix: int = 0) -> Merge:
-    """Bookkeeping of a merge of patch indices src -> dst among n patch tokens."""
+def make_merge(src: Tensor, dst: Tensor, n: int, prefix: int = 0, dst_set: Tensor | None = None) -> Merge:
+    """Bookkeeping of a merge of patch indices src -> dst [B, m] among n patch tokens.
+
+    The survivors keep their current order, or with ``dst_set`` ([B, nd], every destination
+    candidate of the split) the order ToMe's code leaves them in: the tokens outside that set
+    first, then the set, each in current order (ToMe returns ``cat([unmerged sources, dst])``).
+    """
     b, m = src.shape
     device = src.device
-    removed = torch.zeros(b, n, device=device, dtype=torch.bool).scatter(1, src, True)
-    keep = unmasked_in_order(removed, n - m)
+    rank = torch.zeros(b, n, device=device, dtype=torch.long)
+    if dst_set is not None:
+        rank = rank.scatter(1, dst_set, 1)
+    keep = ranked_in_order(rank.scatter(1, src, 2), n - m)  # the merged sources sort last and drop
     old_to_new = torch.zeros(b, n, device=device, dtype=torch.long)
     new_idx = torch.arange(n - m, device=device).unsqueeze(0).expand(b, n - m)
     old_to_new = old_to_new.scatter(1, keep, new_idx)

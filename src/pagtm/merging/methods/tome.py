@@ -1,5 +1,7 @@
 """ToMe (Bolya et al., ICLR 2023): bipartite soft matching on the cosine of head-averaged keys,
-size-weighted average merge, proportional attention. The base class is exactly this."""
+size-weighted average merge, proportional attention, and the token order its code leaves
+(facebookresearch/ToMe ``tome/merge.py``: ``cat([unmerged sources, destinations])``). The base
+class is exactly this."""
 
 from ..base import ReductionMethod
 from ..registry import register
@@ -11,4 +13,6 @@ class ToMe(ReductionMethod):
     label = "ToMe"
     style = ("tab:blue", "o")
     order = 10
-    defaults = {"size_weighted": True, "prop_attn": True}  # ToMe's size-weighted average, proportional attention
+    # ToMe's size-weighted average, proportional attention and the order its merge leaves tokens in
+    defaults = {"size_weighted": True, "prop_attn": True, "token_order": "tome"}
+    readings = {"original order": {"token_order": "original"}}  # pagtm <= 0.12's choice, for ``ablate --readings``
