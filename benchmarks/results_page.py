@@ -4,12 +4,16 @@ with the command that made each table above it. Commentary lives in docs/reports
     python benchmarks/results_page.py runs/t1_published_both runs/t1_on_both runs/t1_off_both runs/t2_readings_both \
         runs/t1_published runs/t1_on runs/t1_off runs/t2_readings \
         runs/t1_published_rev runs/t1_on_rev runs/t1_off_rev runs/t2_readings_rev runs/gardens_sweep5 runs/vladbuff runs/vladbuff_sw --out docs/results.md
+
+With ``--update`` the page's other tables stay as they are: the given runs replace the tables of
+the same command (or are added after them), so a release can rerun only what it changed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 from _page import write_page
@@ -20,6 +24,7 @@ def main() -> None:
     ap.add_argument("runs", nargs="+", help="output folders of pagtm table / ablate")
     ap.add_argument("--notes", default="docs/reports/results_notes.md")
     ap.add_argument("--out", default="docs/results.md")
+    ap.add_argument("--update", action="store_true", help="keep the tables of --out whose commands are not rerun")
     args = ap.parse_args()
     parts = ["# Results\n", "Every table below was written by the command above it (numbers copied by "
              "`benchmarks/results_page.py`, never by hand). GardensPoint Walking, Recall@N in %, positives "
@@ -28,7 +33,14 @@ def main() -> None:
              "comes first. Tables without PiToMe and Top-K rows were made by pagtm 0.2.0, whose `--methods` "
              "defaulted to the paper's three (add `--methods none,tome,tofu,pagtm` to make exactly them now); "
              "the maths of those methods did not change in 0.3.0: the first table's baseline, ToMe, ToFu and "
-             "PAGTM rows, re-made by 0.3.0, are identical to 0.2.0's to the last digit.\n"]
+             "PAGTM rows, re-made by 0.3.0, are identical to 0.2.0's to the last digit. Each table names the "
+             "release that made it; tables that name none were made by 0.12.0 or earlier, whose ToMe and ToFu kept "
+             "the tokens' original order and whose PiToMe ran the paper's reading (`--opt token_order=original`; "
+             "`--opt energy=paper --opt bsm_fraction=0 --opt margin=0.9 --opt prop_attn=true` make them now; "
+             "docs/methods.md).\n"]
+    tables = {}  # command -> section, in page order
+    if args.update and Path(args.out).is_file():
+        tables = dict(_sections(Path(args.out).read_text()))
     for run in args.runs:
         run = Path(run)
         for stem in ("table", "ablation", "eval"):
@@ -39,10 +51,20 @@ def main() -> None:
                 if cmd.startswith("/"):  # written before the CLI dropped its install path
                     cmd = "pagtm " + cmd.split(" ", 1)[1]
                 seconds = sum(r.get("seconds", 0) for r in meta.get("rows", []))
-                parts.append(f"## `{cmd}`\n\n({meta['queries']} queries, {meta['database']} database images; "
-                             f"{seconds:.0f} s of encoding and retrieval on this machine; rows read from the descriptor cache count only their retrieval)\n\n"
-                             + md.read_text().strip() + "\n")
+                made = f"pagtm {meta['pagtm_version']}; " if meta.get("pagtm_version") else ""
+                tables[cmd] = (f"## `{cmd}`\n\n({made}{meta['queries']} queries, {meta['database']} database images; "
+                               f"{seconds:.0f} s of encoding and retrieval on this machine; rows read from the descriptor cache count only their retrieval)\n\n"
+                               + md.read_text().strip() + "\n")
+    parts += list(tables.values())
     write_page(parts, args.notes, args.out, notes_first=True)  # findings first, then each table
+
+
+def _sections(page: str):
+    """(command, section text) of every generated table of a results page."""
+    chunks = re.split(r"(?m)^(?=## `)", page)
+    for chunk in chunks[1:]:
+        cmd = re.match(r"## `([^`]*)`", chunk).group(1)
+        yield cmd, chunk.rstrip() + "\n"
 
 
 if __name__ == "__main__":

@@ -11,6 +11,6 @@
 from . import kernels, merging, models
 from .merging import MergeConfig, apply, context, last_state, patched, remove, unmerge, unmerge_to_grid
 
-__version__ = "0.12.0"
+__version__ = "0.13.0"
 __all__ = ["MergeConfig", "apply", "context", "kernels", "last_state", "merging", "models", "patched", "remove",
            "unmerge", "unmerge_to_grid"]

@@ -6,6 +6,7 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+from .. import __version__
 from ..cache import atomic_write
 from .index import write_csv
 
@@ -14,7 +15,7 @@ def metadata(evaluators: Sequence, command: str, kind: str, dataset: str) -> dic
     """The JSON header of a run over ``evaluators`` (one per direction, pooled when two)."""
     ev = evaluators[0]
     setup = ev.setup
-    return {"kind": kind, "command": command, "dataset": dataset,
+    return {"kind": kind, "command": command, "dataset": dataset, "pagtm_version": __version__,
             "queries": sum(len(e.dataset.queries) for e in evaluators), "database": len(ev.dataset.database),
             "unmatched_queries_dropped": sum(e.dataset.info.get("unmatched_dropped", 0) for e in evaluators),
             "model": setup.model_id, "image_size": setup.image_size, "aggregators": setup.aggregators,
