@@ -84,6 +84,7 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
                                  param_hint="--dtype")
     depth = models.get_config(model_name).depth
     _check_configs(methods, rs, options, image_size, depth)
+    _check_trained(aggregators, weights)
     _check_writable(Path(out), "output folder --out")
     if not no_cache:
         _check_writable(cache_dir(), "cache folder ($PAGTM_CACHE)")
@@ -104,12 +105,25 @@ def _evaluator(data, model_name, weights, image_size, batch_size, aggregators, v
     _warn_emulated("cpu", dtype)
     setup = Setup(aggregators=aggregators, image_size=image_size, batch_size=batch_size,
                   vlad_clusters=vlad_clusters, size_weighted=size_weighted, model_id=model_id(model_name, weights),
-                  cache_dir=None if no_cache else cache_dir(), dtype=dtype, compile=compiled, kernels=kernels)
+                  cache_dir=None if no_cache else cache_dir(), dtype=dtype, compile=compiled, kernels=kernels,
+                  weights=weights)
     dataset = directions[0]
     click.echo(f"{dataset.name}: {len(dataset.queries)} queries, {len(dataset.database)} database images; "
                f"{model_name} at {image_size}x{image_size}, {dtype}{', compiled' if compiled else ''}"
                + (", and the reverse direction (pooled)" if both_directions else ""), err=True)
     return [Evaluator(model, d, setup) for d in directions]
+
+
+def _check_trained(aggregators, weights) -> None:
+    """A trained aggregator needs the checkpoint its head comes from."""
+    from ..vpr.aggregators import TRAINED
+
+    trained = [a for a in aggregators if a in TRAINED]
+    if trained and (weights is None or weights == "hub"):
+        raise click.BadParameter(f"--agg {trained[0]} is a trained head: pass its checkpoint with --weights PATH (for "
+                                 "VLAD-BuFF the official dnv2_NV_AB_wpca8192_last.ckpt or "
+                                 "dnv2_NV_192PCA_AB_wpca4096_last.ckpt, with --model dinov2_vitb14; the file holds "
+                                 "the backbone too)", param_hint="--agg")
 
 
 def _warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
@@ -493,6 +507,7 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
         _check_configs([method], [r], opts, image_size, models.get_config(model_name).depth)
     if not Path(db_dir).is_dir():
         raise click.BadParameter(f"{db_dir} is not a folder of images", param_hint="DB_DIR")
+    _check_trained([agg], weights)
     _check_writable(Path(out), "index folder --out")
     _warn_emulated("cpu", dtype)
     settings = _index_settings(model_name, weights, image_size, method, r, opts, agg, dtype, batch_size, size_weighted)

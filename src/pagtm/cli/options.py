@@ -59,9 +59,9 @@ METHODS_DEFAULT_HELP = "comma-separated; default: none (the unreduced model) and
 
 
 def _aggs_cb(ctx, param, value):
-    from ..vpr.aggregators import TRAINING_FREE
+    from ..vpr.aggregators import TRAINED, TRAINING_FREE
 
-    return _names("--agg", value, TRAINING_FREE)
+    return _names("--agg", value, TRAINING_FREE + tuple(TRAINED))
 
 
 def _ratio(text: str, option: str) -> float:
@@ -258,7 +258,8 @@ def common_options(f):
                      help="input side in pixels (multiple of 14)"),
         click.option("--batch-size", default=8, show_default=True, type=POSITIVE),
         click.option("--agg", "aggregators", default=DEFAULT_AGGS, show_default=True, callback=_aggs_cb,
-                     help="cls, mean, gem, vlad, vlad-buff"),
+                     help="cls, mean, gem, vlad, vlad-buff (training-free); vlad-buff-trained (VLAD-BuFF's trained "
+                          "head, from the --weights checkpoint)"),
         click.option("--vlad-clusters", default=32, show_default=True, type=POSITIVE),
         click.option("--size-weighted", is_flag=True, help="weight tokens by how many patches they hold when pooling"),
         click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images"),
@@ -297,8 +298,9 @@ def _encoding_options(f):
               help="a method of `pagtm methods`, or none (the unreduced model)"),
         click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb),
         click.option("--opt", "opts", multiple=True, callback=_opts_cb, help="method option KEY=VALUE, repeatable"),
-        click.option("--agg", default="gem", show_default=True, type=click.Choice(["cls", "mean", "gem"]),
-                     help="aggregator of the index's descriptors"),
+        click.option("--agg", default="gem", show_default=True,
+                     type=click.Choice(["cls", "mean", "gem", "vlad-buff-trained"]),
+                     help="aggregator of the index's descriptors (vlad-buff-trained: from the --weights checkpoint)"),
         click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb),
         click.option("--batch-size", default=8, show_default=True, type=POSITIVE),
         click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16"])),

@@ -122,7 +122,7 @@ class Encoder:
         if settings.aggregator in aggs.NEEDS_VOCABULARY:
             raise IndexError_(f"--agg {settings.aggregator} needs a vocabulary fitted on the database, which pagtm "
                               "index does not build yet; use cls, mean or gem")
-        self.aggregator = aggs.build(settings.aggregator, settings.size_weighted)
+        self.aggregator = aggs.build(settings.aggregator, settings.size_weighted, weights=weights)
         self.autocast = DTYPES[settings.dtype]
 
     def __call__(self, root: Path, paths: Sequence[str], strict: bool = False):

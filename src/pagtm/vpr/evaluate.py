@@ -50,6 +50,7 @@ class Setup:
     nprobe: int | None = None
     compile: bool = False  # every backbone pass through torch.compile (the deployed runtime), graphs per configuration
     kernels: Any = None  # pagtm.kernels.resolve's request ("auto", "torch", a path, a dict); None: $PAGTM_KERNELS or auto
+    weights: str | None = None  # the checkpoint the trained aggregators (aggregators.TRAINED) load their head from
 
 
 class NothingMergedWarning(UserWarning):
@@ -109,19 +110,28 @@ class Evaluator:
         self._baseline: dict[str, np.ndarray] | None = None
         self._policies: dict[bool, KernelPolicy] = {}
         self._base_top1: dict[str, np.ndarray] | None = None
+        host = find_host(model)
+        width = int(host.parts(host.blocks()[0], 0).norm1.weight.shape[0])
+        self._trained: dict[str, nn.Module] = {}  # loaded once, before any work: a bad checkpoint is named now
         for name in setup.aggregators:
-            aggs.build(name, vocabulary=np.zeros((1, 1)))  # fail early on an unknown name
+            if name in aggs.TRAINED:
+                self._trained[name] = head = aggs.build(name, weights=setup.weights)
+                if head.aggregator.dim != width:
+                    raise ValueError(f"the {name} head of {setup.weights} takes {head.aggregator.dim}-d tokens but "
+                                     f"the backbone gives {width}-d ones; load the backbone of the same checkpoint "
+                                     "(e.g. --model dinov2_vitb14 for the official VLAD-BuFF models)")
+            else:
+                aggs.build(name, vocabulary=np.zeros((1, 1)))  # fail early on an unknown name
         want, have = weight_dtype(setup.dtype), next(model.parameters()).dtype
         if have != want:  # descriptors would be cached under a precision they were not computed in
             raise ValueError(f"Setup(dtype={setup.dtype!r}) needs the model's weights in {want}, but they are {have}; "
                              + (f"cast it with model.to({want})" if want != torch.float32 else
                                 "load it in float32 (use dtype='bf16-weights' for a bf16-cast model)"))
-        host = find_host(model)
         self.depth = len(host.blocks())
         side = setup.image_size // host.patch_size()
         self.num_patches = side * side
         if set(aggs.NEEDS_VOCABULARY) & set(setup.aggregators):
-            self._check_vocabulary(int(host.parts(host.blocks()[0], 0).norm1.weight.shape[0]))
+            self._check_vocabulary(width)
         # Every image opened and decoded before the first forward: a bad file is named now,
         # not after the database has been encoded.
         check_images(dataset.database, "database")
@@ -192,7 +202,8 @@ class Evaluator:
 
     def _aggregators(self) -> dict[str, nn.Module]:
         vocab = self.vocabulary() if set(aggs.NEEDS_VOCABULARY) & set(self.setup.aggregators) else None
-        return {a: aggs.build(a, self.setup.size_weighted, vocab) for a in self.setup.aggregators}
+        return {a: self._trained[a] if a in self._trained else aggs.build(a, self.setup.size_weighted, vocab)
+                for a in self.setup.aggregators}
 
     def descriptors(self, method: str, r: float, label: str = "", **options) -> tuple[dict[str, np.ndarray], int]:
         """({aggregator: [database + queries, D]}, tokens removed) of one configuration, from the

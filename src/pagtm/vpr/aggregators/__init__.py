@@ -7,14 +7,24 @@ from .pooling import CLS, GeM, MeanPool
 from .salad import SALAD
 from .vlad import VLAD, fit_vocabulary
 from .vlad_buff import BurstVLAD, soft_counts
+from .vlad_buff_trained import VLADBuFF
 
 TRAINING_FREE = ("cls", "mean", "gem", "vlad", "vlad-buff")
 NEEDS_VOCABULARY = ("vlad", "vlad-buff")
-__all__ = ["BoQ", "BurstVLAD", "CLS", "NEEDS_VOCABULARY", "GeM", "MeanPool", "SALAD", "TRAINING_FREE", "VLAD", "build", "fit_vocabulary", "soft_counts"]
+# Trained heads loaded from the checkpoint given as --weights (the backbone comes from the same file).
+TRAINED = {"vlad-buff-trained": VLADBuFF}
+__all__ = ["BoQ", "BurstVLAD", "CLS", "NEEDS_VOCABULARY", "GeM", "MeanPool", "SALAD", "TRAINED", "TRAINING_FREE", "VLAD",
+           "VLADBuFF", "build", "fit_vocabulary", "soft_counts"]
 
 
-def build(name: str, size_weighted: bool = False, vocabulary=None):
-    """A training-free aggregator by name (``vlad`` needs its fitted ``vocabulary``)."""
+def build(name: str, size_weighted: bool = False, vocabulary=None, weights=None):
+    """An aggregator by name: a training-free one (``vlad`` needs its fitted ``vocabulary``), or a
+    trained head (``TRAINED``) from the checkpoint ``weights`` (it always counts token sizes)."""
+    if name in TRAINED:
+        if weights is None:
+            raise ValueError(f"the {name} aggregator is a trained head: pass its checkpoint as weights (--weights "
+                             "PATH, e.g. the official dnv2_NV_AB_wpca8192_last.ckpt, which also holds the backbone)")
+        return TRAINED[name].from_checkpoint(weights)
     if name == "cls":
         return CLS()
     if name == "mean":
@@ -26,6 +36,6 @@ def build(name: str, size_weighted: bool = False, vocabulary=None):
             raise ValueError(f"the {name} aggregator needs a vocabulary (fit_vocabulary on database tokens)")
         return (VLAD if name == "vlad" else BurstVLAD)(vocabulary, size_weighted)
     raise ValueError(
-        f"unknown aggregator {name!r}; training-free ones are {', '.join(TRAINING_FREE)} "
-        "(SALAD and BoQ need their trained checkpoints: pagtm.vpr.aggregators.SALAD / BoQ)"
+        f"unknown aggregator {name!r}; training-free ones are {', '.join(TRAINING_FREE)}, trained ones (with "
+        f"--weights) {', '.join(TRAINED)} (SALAD and BoQ: pagtm.vpr.aggregators.SALAD / BoQ in Python)"
     )
