@@ -4,13 +4,15 @@
     model = pagtm.models.load("dinov2_vits14")     # embedded DINOv2 ViT-S/14, offline
     pagtm.apply(model, method="pagtm", r=0.5)       # or "tome", "tofu", ...; kernels="auto" by default
     feats = model.forward_features(images)          # fewer patch tokens
+    pagtm.warm_up(model, size=322, batch=1)         # every shape of that input, before the first frame
     state = pagtm.last_state(model)                 # sizes, positions, source map
     pagtm.remove(model)
 """
 
 from . import kernels, merging, models
 from .merging import MergeConfig, apply, context, last_state, patched, remove, unmerge, unmerge_to_grid
+from .models.warmup import warm_up
 
 __version__ = "0.13.0"
 __all__ = ["MergeConfig", "apply", "context", "kernels", "last_state", "merging", "models", "patched", "remove",
-           "unmerge", "unmerge_to_grid"]
+           "unmerge", "unmerge_to_grid", "warm_up"]

@@ -35,6 +35,10 @@ class CpuInfo:
             return self.amx_fp16
         return True
 
+    def native_precisions(self) -> list[str]:
+        """The precisions whose matmuls run in hardware here, e.g. ["fp32", "bf16"]."""
+        return ["fp32"] + [n for d, n in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")) if self.native(d)]
+
     def summary(self) -> str:
         """One line for table titles, e.g. "Intel(R) Xeon(R) ... @ 2.00GHz, AVX512, AMX bf16"."""
         if self.amx_bf16:

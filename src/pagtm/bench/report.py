@@ -5,6 +5,7 @@ from __future__ import annotations
 import platform
 import statistics
 
+import numpy as np
 import torch
 
 from .. import merging
@@ -52,8 +53,10 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
         for row, cfg in zip(rows, configs):
             t = timings[cfg.label]
             lo, hi = t.spread
+            p50, p90, p99 = (1000 * float(v) for v in np.percentile(t.seconds, [50, 90, 99]))
             row.update({"cold_ms": 1000 * cold[cfg.label],
-                        "latency_ms": 1000 * t.median, "latency_min_ms": 1000 * lo, "latency_max_ms": 1000 * hi,
+                        "latency_ms": 1000 * t.median, "latency_p50_ms": p50, "latency_p90_ms": p90,
+                        "latency_p99_ms": p99, "latency_min_ms": 1000 * lo, "latency_max_ms": 1000 * hi,
                         "images_per_s": t.images_per_s, "images_per_s_best": t.batch / lo,
                         "latencies_ms": [1000 * x for x in t.seconds], "peak_mem_mb": None,
                         "speedup_adjacent": t.speedup_adjacent,
@@ -119,9 +122,9 @@ def markdown_table(rows: list[dict]) -> str:
     head = "| Method | r | GMACs, paper conv. | GFLOPs, full | Patch tokens, last block |"
     sep = "|---|---|---|---|---|"
     if timed:
-        head += (" Latency ms, median (min-max) | First forward ms | Imgs/s, median | Speed-up, paired | "
+        head += (" Latency ms, median (min-max) | p90 / p99 ms | First forward ms | Imgs/s, median | Speed-up, paired | "
                  "Gain / ideal gain | vs ToMe | Page faults / forward |")
-        sep += "---|---|---|---|---|---|---|"
+        sep += "---|---|---|---|---|---|---|---|"
     lines = [head, sep]
     for r in rows:
         name = r["label"].split("@")[0] + ("".join(" " + o for o in r["label"].split(",")[1:]))
@@ -130,7 +133,7 @@ def markdown_table(rows: list[dict]) -> str:
         if timed:
             g, sp, vt = r.get("gain_vs_ideal_paired"), r.get("speedup_paired"), r.get("vs_tome_paired")
             line += (f" {r['latency_ms']:.0f} ({r['latency_min_ms']:.0f}-{r['latency_max_ms']:.0f}) | "
-                     f"{r['cold_ms']:.0f} | "
+                     f"{r['latency_p90_ms']:.0f} / {r['latency_p99_ms']:.0f} | {r['cold_ms']:.0f} | "
                      f"{r['images_per_s']:.2f} ({_pct(r.get('throughput_change_pct'))}) | "
                      f"{'-' if sp is None or g is None else f'x{sp:.3f}'} | {'-' if g is None else f'{100 * g:.0f}%'} | "
                      f"{'-' if vt is None else f'{100 * vt:.0f}%'} | {_faults(r.get('page_faults'))} |")
@@ -146,6 +149,7 @@ def environment() -> dict:
             "processor": platform.processor() or platform.platform(),
             "cpu": cpu.summary(), "cpu_flags": {"isa": cpu.isa, "amx_bf16": cpu.amx_bf16, "amx_fp16": cpu.amx_fp16,
                                                 "avx512_bf16": cpu.avx512_bf16},
+            "cpu_model": cpu.model, "native_precisions": cpu.native_precisions(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
 
 

@@ -17,6 +17,7 @@ from .config import MODEL_CONFIGS, ViTConfig, get_config
 from .embedded import MissingWeightsError, embedded_state_dict
 from .preprocess import IMAGENET_MEAN, IMAGENET_STD, fit_to_patch, preprocess
 from .vit import DinoVisionTransformer
+from .warmup import warm_up
 
 __all__ = [
     "CheckpointError",
@@ -33,6 +34,7 @@ __all__ = [
     "to_hf",
     "to_hf_model",
     "to_timm",
+    "warm_up",
     "to_timm_model",
     "get_config",
     "infer_config",
