@@ -9,7 +9,7 @@ import torch
 import pagtm
 from pagtm.kernels import build
 from pagtm.kernels.policy import (ATTENTION_PATHS, DTYPES, SELECT_PATHS, KernelPolicy, attention_unavailable,
-                                  availability, resolve, select_unavailable)
+                                  availability, merge_unavailable, resolve, select_unavailable)
 from tests.conftest import KERNEL_PATHS
 
 NAMES = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
@@ -72,7 +72,8 @@ def test_each_attention_path_merges_as_torch(vits14, image, path, dtype):
     ref, ref_assign, _ = _forward(vits14, image, "torch", dtype)
     build._state["ops"] = Spy()
     try:  # only this step changed: the torch pair selection and unpadded keys, as in the reference
-        out, assign, policy = _forward(vits14, image, {"attention": path, "select": "torch", "pad_keys": False}, dtype)
+        out, assign, policy = _forward(vits14, image, {"attention": path, "select": "torch", "merge": "torch",
+                                                       "pad_keys": False}, dtype)
     finally:
         build._state["ops"] = real
     assert policy.attention[dtype] == path and policy.key(dtype)["attention"] == path
@@ -112,12 +113,54 @@ def test_fused_pair_selection_merges_as_torch(vits14, image, dtype):
 
     build._state["ops"] = Spy()
     try:
-        out, assign, policy = _forward(vits14, image, {"attention": "torch", "select": "fused", "pad_keys": False},
-                                       dtype)
+        out, assign, policy = _forward(vits14, image, {"attention": "torch", "select": "fused", "merge": "torch",
+                                                       "pad_keys": False}, dtype)
     finally:
         build._state["ops"] = real
     assert policy.select == "fused" and set(ran) == {"pair_best"}, ran
     _check_against_torch(vits14, image, dtype, out, assign, ref, ref_assign, step)
+
+
+MERGE_CASES = [("tome", {}), ("tome", {"token_order": "original"}), ("tofu", {}), ("pagtm", {}),
+               ("pitome", {}), ("topk", {}), ("topk", {"fuse": True})]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
+def test_fused_merge_step_gives_the_torch_numbers(vits14, image, dtype):
+    """The C++ merge step rounds as the torch ops do: every method's tokens, sizes, positions and
+    source map are bitwise the torch path's (prune and weighted means; ToFu's MLERP blocks stay in
+    torch ops), and it is the only C++ op that ran."""
+    step = f"merge fused ({NAMES[dtype]} activations)"
+    why = merge_unavailable("fused")
+    if why is not None:
+        KERNEL_PATHS[step] = f"skipped: {why}"
+        pytest.skip(why)
+    real = build._state["ops"]
+    ran = []
+
+    class Spy:
+        def __getattr__(self, name):
+            op = getattr(real, name)
+            return lambda *a: ran.append(name) or op(*a)
+
+    for method, kw in MERGE_CASES:
+        out = {}
+        for merge in ("torch", "fused"):
+            build._state["ops"] = Spy() if merge == "fused" else real
+            try:
+                kernels = {"attention": "torch", "select": "torch", "merge": merge, "pad_keys": False}
+                with torch.inference_mode(), pagtm.patched(vits14, method, 0.5, kernels=kernels, **kw):
+                    with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
+                        f = vits14.forward_features(image)
+                    st = pagtm.last_state(vits14)
+                    out[merge] = [f["x_norm_patchtokens"], f["x_norm_clstoken"], st.size, st.pos, st.assign]
+                    assert pagtm.context(vits14).kernels.merge == merge
+            finally:
+                build._state["ops"] = real
+        for a, b in zip(out["torch"], out["fused"]):
+            assert torch.equal(a, b), (method, kw)
+    assert set(ran) == {"merge_apply"}, ran
+    KERNEL_PATHS[step] = f"ran: {len(MERGE_CASES)} method settings bitwise equal to the torch merge"
 
 
 def test_torch_request_runs_no_cpp_kernel(vits14, image):
@@ -134,7 +177,7 @@ def test_torch_request_runs_no_cpp_kernel(vits14, image):
         _, _, policy = _forward(vits14, image, "torch", torch.float32)
     finally:
         build._state["ops"] = real
-    assert not ran and policy.select == "torch" and set(policy.attention.values()) == {"torch"}
+    assert not ran and policy.select == "torch" and policy.merge == "torch" and set(policy.attention.values()) == {"torch"}
     assert not policy.pad_keys
     KERNEL_PATHS["torch (reference)"] = "ran"
 
@@ -145,6 +188,7 @@ def test_auto_takes_the_first_path_that_runs():
         prefs = {torch.float32: ("brgemm", "per-head", "torch")}.get(d, ("brgemm", "brgemm-fp32", "fused", "torch"))
         assert policy.attention[d] == next(p for p in prefs if attention_unavailable(p, d) is None)
     assert policy.select == ("fused" if select_unavailable("fused") is None else "torch")
+    assert policy.merge == ("fused" if merge_unavailable("fused") is None else "torch")
     assert policy.describe().startswith("kernels auto: fp32 attention ")
 
 
@@ -180,9 +224,11 @@ def test_failed_build_auto_is_torch_and_requests_name_why(monkeypatch):
     monkeypatch.setattr(build, "_PACKS", {})
     with pytest.warns(RuntimeWarning, match=r"could not be built \(OSError: c\+\+: not found\).*kernels='torch'"):
         policy = resolve("auto")
-    assert set(policy.attention.values()) == {"torch"} and policy.select == "torch"
+    assert set(policy.attention.values()) == {"torch"} and policy.select == "torch" and policy.merge == "torch"
     with pytest.raises(ValueError, match=r"could not be built here \(OSError: c\+\+: not found\)"):
         resolve("fused")
+    with pytest.raises(ValueError, match=r"the fused merge step is a CPU kernel|could not be built here"):
+        resolve({"merge": "fused"})
     table = availability()
     assert table["fp32 attention"]["torch"] is None and "could not be built" in table["fp32 attention"]["brgemm"]
 
@@ -207,6 +253,6 @@ def test_policy_is_resolved_once_and_reported(vits14, monkeypatch):
 
 def test_every_step_is_listed(kernel):
     table = availability()
-    assert set(table) == {"fp32 attention", "bf16 attention", "fp16 attention", "pair selection"}
-    assert set(table["pair selection"]) == set(SELECT_PATHS)
-    assert all(set(v) == set(ATTENTION_PATHS) for k, v in table.items() if k != "pair selection")
+    assert set(table) == {"fp32 attention", "bf16 attention", "fp16 attention", "pair selection", "merge"}
+    assert set(table["pair selection"]) == set(SELECT_PATHS) and set(table["merge"]) == {"torch", "fused"}
+    assert all(set(v) == set(ATTENTION_PATHS) for k, v in table.items() if k.endswith("attention"))

@@ -580,7 +580,7 @@ def kernel_cmd():
                f"cached under {root}, later processes only load them)")
     policy = resolve(None, "cpu")
     chosen = {f"{name} attention": policy.attention[d] for d, name in zip(DTYPES, ("fp32", "bf16", "fp16"))}
-    chosen["pair selection"] = policy.select
+    chosen["pair selection"], chosen["merge"] = policy.select, policy.merge
     for step, paths in availability("cpu").items():
         cells = [f"{p}{' (chosen)' if chosen.get(step) == p else ''}" if why is None else f"{p}: no, {why}"
                  for p, why in paths.items()]

@@ -1,7 +1,8 @@
 """Building pagtm's C++ kernels (CPU), once per machine and CPU capability, on first use.
 
 The sources (``csrc/softmax_colsum.cpp``: the fused softmax + column sums and the two
-whole-attention kernels; ``csrc/pair_best.cpp``: PAGTM's pair selection) are compiled into one
+whole-attention kernels; ``csrc/pair_best.cpp``: PAGTM's pair selection; ``csrc/merge_apply.cpp``:
+one merge step's bookkeeping and token update) are compiled into one
 extension with ``torch.utils.cpp_extension.load`` (a C++ compiler and ninja; cached under
 ``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``), registered as
 ``torch.ops.pagtm_kernels``. Where they cannot be built, every step runs in torch ops, and the
@@ -11,6 +12,7 @@ Which kernel runs where is :mod:`pagtm.kernels.policy`'s decision, not this modu
 
 from __future__ import annotations
 
+import hashlib
 import sys
 import threading
 import time
@@ -19,7 +21,8 @@ from pathlib import Path
 
 import torch
 
-SOURCES = [Path(__file__).with_name("csrc") / name for name in ("softmax_colsum.cpp", "pair_best.cpp")]
+SOURCES = [Path(__file__).with_name("csrc") / name for name in ("softmax_colsum.cpp", "pair_best.cpp",
+                                                                "merge_apply.cpp")]
 
 # Compiler flags per CPU capability torch reports: ATen's vector types for that instruction set
 # (its CPU_CAPABILITY_* macros) and the -m flags they need. Explicit, not -march=native, so a
@@ -72,7 +75,9 @@ def _build(verbose: bool, cap: str | None = None):
     flags = ["-O3", "-fvisibility=hidden", "-fopenmp"] + _CAPABILITY_FLAGS.get(cap, [])
     # -fopenmp: ATen's parallel_for is OpenMP code inlined from its headers; linking libgomp
     # resolves to the libgomp.so.1 torch has already loaded (one OpenMP runtime, torch's threads).
-    load_extension(name=f"pagtm_softmax_colsum_{cap.lower()}", sources=[str(p) for p in SOURCES], extra_cflags=flags,
+    # the name carries the sources' digest: two pagtm versions on one machine never rebuild each other's
+    digest = hashlib.blake2b(b"".join(p.read_bytes() for p in SOURCES), digest_size=4).hexdigest()
+    load_extension(name=f"pagtm_kernels_{cap.lower()}_{digest}", sources=[str(p) for p in SOURCES], extra_cflags=flags,
                    extra_ldflags=["-fopenmp"], is_python_module=False, verbose=verbose)
     return torch.ops.pagtm_kernels
 

@@ -11,7 +11,9 @@ run is :class:`pagtm.kernels.policy.KernelPolicy`'s decision, made once when a m
   rescaling); in float32 wherever oneDNN's float32 brgemm runs (AVX2, AVX512), in bf16/fp16 where
   the CPU packs them (AMX, AVX512-BF16/FP16); ``upcast`` runs 16-bit q, k, v through the float32
   kernel on exact float32 copies (for CPUs that emulate 16-bit matmuls);
-- :func:`pair_best`: PAGTM's Eq. 5 best destination of every source in one pass.
+- :func:`pair_best`: PAGTM's Eq. 5 best destination of every source in one pass;
+- :func:`merge_apply`: one merge step (new token order, merged tokens, sizes, positions, source
+  map) in one pass, the same numbers as the torch ops of ``pagtm.merging.matching``.
 """
 
 from __future__ import annotations
@@ -62,3 +64,12 @@ def pair_best(cos: Tensor | None, src_pos: Tensor, dst_pos: Tensor, width: int, 
     width + col); dst_bias: [B, nd] float32 or None. -> (best score [B, ns] float32, best
     destination [B, ns] int64, the first where several tie, as ``max``)."""
     return load().pair_best(cos, src_pos, dst_pos, width, dst_bias, alpha, lambda_pos, eps)
+
+
+def merge_apply(x: Tensor, weight: Tensor, size: Tensor, pos: Tensor, assign: Tensor, src: Tensor, dst: Tensor,
+                dst_set: Tensor | None, prefix: int, mode: str) -> tuple[Tensor, ...]:
+    """Sources src [B, m] into destinations dst [B, m] (patch indices) of x [B, prefix + n, C]:
+    mode "mean" (weighted mean with ``weight`` [B, n]) or "prune" (sources dropped). dst_set [B, nd]:
+    the split's destination set for ToMe's token order, None for the original order. -> (x
+    [B, prefix + n - m, C], size, pos [B, n - m], assign [B, N], keep [B, n - m], old_to_new [B, n])."""
+    return tuple(load().merge_apply(x, weight, size, pos, assign, src, dst, dst_set, prefix, mode))

@@ -12,19 +12,24 @@ report cannot name a path other than the one that ran. Three steps have choices:
   runs, bf16/fp16 where the CPU packs them) and ``"brgemm-fp32"`` (bf16/fp16 through the float32
   brgemm kernel on exact float32 copies, for CPUs that emulate 16-bit matmuls);
 - ``select``: PAGTM's pair selection, ``"torch"`` ops or the ``"fused"`` C++ pass (float32 scores);
+- ``merge``: every method's merge step once the pairs are chosen (new token order, the merged
+  tokens, sizes, positions, source map), ``"torch"`` ops or the ``"fused"`` C++ pass (one op
+  instead of about fifty: what a merge costs at batch 1), the same numbers;
 - ``pad_keys``: SDPA's keys padded to a multiple of 16 in bf16/fp16 on the CPU (:mod:`.sdpa`).
 
 ``kernels`` is ``"auto"`` (the fastest path this machine runs, per dtype), the name of one
-attention path (also sets ``select``: "torch" for "torch", else "fused"), a dict of any of
-``attention`` (a name, or {dtype: name}), ``select`` and ``pad_keys`` (the rest as "auto"), or a
+attention path (also sets ``select`` and ``merge``: "torch" for "torch", else "fused"), a dict of
+any of ``attention`` (a name, or {dtype: name}), ``select``, ``merge`` and ``pad_keys`` (the rest as
+"auto"), or a
 ``KernelPolicy``. Asking for a path this machine cannot run for any dtype is a ValueError that
 says why; a path requested for a dtype it cannot run is an error at the forward that would need
 it, naming the dtype and the reason. Compiled graphs run the chosen attention path as one opaque
-op and the torch pair selection; ONNX export always traces the torch paths.
+op and the torch pair selection and merge; ONNX export always traces the torch paths.
 
 Environment variables only set defaults: ``PAGTM_KERNELS`` the request when none is given (e.g.
 ``torch``), and for "auto" ``PAGTM_FUSED_SOFTMAX=0`` (no C++ attention), ``PAGTM_BRGEMM_ATTENTION=0``
-(no brgemm), ``PAGTM_FUSED_SELECT=0`` (torch pair selection), ``PAGTM_PAD_KEYS=0`` (unpadded keys).
+(no brgemm), ``PAGTM_FUSED_SELECT=0`` (torch pair selection), ``PAGTM_FUSED_MERGE=0`` (torch merge
+step), ``PAGTM_PAD_KEYS=0`` (unpadded keys).
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from .switches import env_enabled
 
 ATTENTION_PATHS = ("torch", "fused", "per-head", "brgemm", "brgemm-fp32")
 SELECT_PATHS = ("torch", "fused")
+MERGE_PATHS = ("torch", "fused")
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 REDUCED = (torch.bfloat16, torch.float16)
 # "auto": the first path that runs, per dtype (measured: benchmarks/attention_lengths.py, docs/performance.md)
@@ -111,6 +117,7 @@ class KernelPolicy:
     select: str
     pad_keys: bool
     refused: Mapping[torch.dtype, str] = field(default_factory=dict)
+    merge: str = "torch"
 
     def attention_path(self, dtype: torch.dtype) -> str:
         """The attention path for activations of ``dtype``; a requested path that cannot run it
@@ -125,13 +132,13 @@ class KernelPolicy:
         """Whether merging blocks pad SDPA's keys for activations of ``dtype``."""
         return self.pad_keys and torch.device(self.device).type == "cpu" and dtype in REDUCED
 
-    def key(self, dtype: torch.dtype, attention: bool = True, select: bool = True) -> dict:
+    def key(self, dtype: torch.dtype, attention: bool = True, select: bool = True, merge: bool = True) -> dict:
         """Cache-key parts: what this policy runs for ``dtype`` (``attention``/``select``: whether the
         configuration uses that step at all; unused steps are None, as are keys where padding never
         applies), so results computed along different paths, which round differently, never mix."""
         reduced_cpu = torch.device(self.device).type == "cpu" and dtype in REDUCED
         return {"attention": self.attention.get(dtype, "torch") if attention else None,
-                "select": self.select if select else None,
+                "select": self.select if select else None, "merge": self.merge if merge else None,
                 "pad_keys": ("padded" if self.pad_keys else "unpadded") if reduced_cpu else None}
 
     def describe(self, dtype: torch.dtype | None = None) -> str:
@@ -143,7 +150,8 @@ class KernelPolicy:
             path = self.attention.get(d)
             parts.append(f"{dtype_name(d)} attention {path}" if path else
                          f"{dtype_name(d)} attention refused ({self.refused[d]})")
-        text = f"kernels {self.request}: " + ", ".join(parts) + f", pair selection {self.select}"
+        text = (f"kernels {self.request}: " + ", ".join(parts) + f", pair selection {self.select}"
+                + f", merge {self.merge}")
         if any(self.pads_keys(d) for d in dtypes):
             text += ", SDPA keys padded to a multiple of 16"
         elif torch.device(self.device).type == "cpu" and any(d in REDUCED for d in dtypes):
@@ -159,16 +167,26 @@ def _auto_attention(dtype: torch.dtype, device: str) -> str:
     return next(p for p in allowed if attention_unavailable(p, dtype, device) is None)
 
 
+def merge_unavailable(path: str, device: str = "cpu") -> str | None:
+    """Why the merge step cannot run ``path`` on ``device``, or None when it can."""
+    if path not in MERGE_PATHS:
+        raise ValueError(f"unknown merge path {path!r}; choose one of: {', '.join(MERGE_PATHS)}")
+    if path == "torch":
+        return None
+    return _cpu_kernels_unavailable("the fused merge step", device)
+
+
 def default_request() -> str:
     """``PAGTM_KERNELS`` or "auto"."""
     return os.environ.get(ENV_REQUEST, "").strip() or "auto"
 
 
 def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | torch.device = "cpu",
-            needs_attention: bool = True, needs_select: bool = True) -> KernelPolicy:
+            needs_attention: bool = True, needs_select: bool = True, needs_merge: bool = True) -> KernelPolicy:
     """A :class:`KernelPolicy` for ``device`` (module docstring). ``needs_attention`` /
     ``needs_select``: whether the patched method uses PAGTM's explicit attention / pair selection;
-    where it does not, those steps are "torch" and the C++ kernels are not built for them."""
+    where it does not, those steps are "torch" and the C++ kernels are not built for them
+    (``needs_merge``: whether the model merges at all)."""
     if isinstance(kernels, KernelPolicy):
         return kernels
     device = str(torch.device(device))
@@ -178,17 +196,18 @@ def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | t
         if request == "auto":
             spec: dict = {}
         elif request in ATTENTION_PATHS:
-            spec = {"attention": request, "select": "torch" if request == "torch" else "fused"}
+            fused = "torch" if request == "torch" else "fused"
+            spec = {"attention": request, "select": fused, "merge": fused}
             if request == "torch":
                 spec["pad_keys"] = False
         else:
             raise ValueError(f"kernels={request!r}: choose 'auto' or one of {', '.join(ATTENTION_PATHS)}, or a dict "
                              "of attention, select and pad_keys")
     elif isinstance(request, Mapping):
-        unknown = set(request) - {"attention", "select", "pad_keys"}
+        unknown = set(request) - {"attention", "select", "merge", "pad_keys"}
         if unknown:
             raise ValueError(f"kernels: unknown step(s) {', '.join(sorted(unknown))}; the steps are attention, select, "
-                             "pad_keys")
+                             "merge, pad_keys")
         spec = dict(request)
     else:
         raise TypeError(f"kernels must be a name, a dict or a KernelPolicy, not {type(request).__name__}")
@@ -220,11 +239,21 @@ def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | t
         if why is not None:
             raise ValueError(f"kernels={label!r}: {why}")
         select = want_select
+    want_merge = spec.get("merge")
+    if not needs_merge:
+        merge = "torch"
+    elif want_merge in (None, "auto"):
+        merge = "fused" if env_enabled("PAGTM_FUSED_MERGE") and merge_unavailable("fused", device) is None else "torch"
+    else:
+        why = merge_unavailable(want_merge, device)
+        if why is not None:
+            raise ValueError(f"kernels={label!r}: {why}")
+        merge = want_merge
     pad = spec.get("pad_keys")
     if pad not in (None, "auto", True, False):
         raise ValueError(f"kernels: pad_keys must be True, False or 'auto', got {pad!r}")
     pad_keys = env_enabled("PAGTM_PAD_KEYS") if pad in (None, "auto") else bool(pad)
-    return KernelPolicy(label, device, attention, select, pad_keys, refused)
+    return KernelPolicy(label, device, attention, select, pad_keys, refused, merge)
 
 
 def availability(device: str | torch.device = "cpu") -> dict[str, dict[str, str | None]]:
@@ -235,4 +264,5 @@ def availability(device: str | torch.device = "cpu") -> dict[str, dict[str, str 
     for d in DTYPES:
         out[f"{dtype_name(d)} attention"] = {p: attention_unavailable(p, d, device) for p in ATTENTION_PATHS}
     out["pair selection"] = {p: select_unavailable(p, device) for p in SELECT_PATHS}
+    out["merge"] = {p: merge_unavailable(p, device) for p in MERGE_PATHS}
     return out

@@ -5,9 +5,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .attention import AttentionExtras
+from ..kernels import ops
+from .attention import AttentionExtras, _exporting
 from .config import MergeConfig, Option
-from .matching import MergeFn, batched_take, make_merge, select_pairs, split_candidates, weighted_mean
+from .matching import MergeFn, batched_take, make_merge, prune, select_pairs, split_candidates, weighted_mean
 from .state import TokenState
 
 
@@ -105,6 +106,12 @@ class ReductionMethod:
         return state.size if self.cfg.size_weighted else torch.ones_like(state.size)
 
     # --- shared -----------------------------------------------------------------------
+    def _fused_merge(self, x: Tensor) -> bool:
+        """Whether this step's merge runs the C++ pass: the patch's policy says ``merge="fused"``,
+        eager on the CPU (compiled graphs and exports trace the torch ops)."""
+        return (self.kernels is not None and self.kernels.merge == "fused" and x.device.type == "cpu"
+                and not _exporting() and not (torch.is_grad_enabled() and x.requires_grad))
+
     def attention_request(self, layer: int) -> dict[str, bool]:
         """Side outputs the attention of block ``layer`` must return."""
         imp = self.needs_importance(layer)
@@ -134,9 +141,9 @@ class ReductionMethod:
             protected = torch.zeros(B, n, dtype=torch.bool, device=x.device).scatter(1, top, True)
         src_idx, dst_idx, recorded = self.candidates(layer, keys, importance, protected, k, m)
         src_pick, dst_pick = self.select(layer, keys, importance, state, src_idx, dst_idx, m)
-        merge = make_merge(src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick), n, prefix=P,
-                           dst_set=dst_idx if self.cfg.token_order == "tome" else None)
-        x = self.merge_fn(layer)(merge, x, self.merge_weights(layer, state, importance))
+        src, dst = src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick)
+        dst_set = dst_idx if self.cfg.token_order == "tome" else None
+        fn, weights = self.merge_fn(layer), self.merge_weights(layer, state, importance)
         if self.cfg.record:
             state.history.append({
                 "layer": layer + 1,
@@ -146,11 +153,19 @@ class ReductionMethod:
                 "energy": None,
                 **recorded,
                 "protected": protected,
-                "src": merge.src,
-                "dst": merge.dst,
+                "src": src,
+                "dst": dst,
             })
-        state.size = merge.sum_into_dst(state.size)
-        state.pos = merge.take(state.pos)
-        state.assign = merge.old_to_new.gather(1, state.assign)
+        if fn in (weighted_mean, prune) and self._fused_merge(x):
+            # one C++ pass, the same numbers as the torch ops below (csrc/merge_apply.cpp)
+            x, state.size, state.pos, state.assign, _, _ = ops.merge_apply(
+                x, weights, state.size, state.pos, state.assign, src, dst, dst_set, P,
+                "mean" if fn is weighted_mean else "prune")
+        else:
+            merge = make_merge(src, dst, n, prefix=P, dst_set=dst_set)
+            x = fn(merge, x, weights)
+            state.size = merge.sum_into_dst(state.size)
+            state.pos = merge.take(state.pos)
+            state.assign = merge.old_to_new.gather(1, state.assign)
         state.merged = True
         return x
