@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .attention import _exporting
+
 
 def unmasked_in_order(mask: Tensor, count: int) -> Tensor:
     """Indices of the ``count`` unmasked entries of every row, in their original order.
@@ -114,6 +116,8 @@ def batched_take(t: Tensor, idx: Tensor) -> Tensor:
     rows on the flattened batch, about 3x faster on CPU than gather with an expanded index.
     """
     b, n = t.shape[0], t.shape[1]
+    if b == 1 and not _exporting():  # one frame: no batch offsets to add (4 ops fewer per call)
+        return t[0].index_select(0, idx[0]).unsqueeze(0)
     flat = (idx + torch.arange(b, device=idx.device).unsqueeze(1) * n).reshape(-1)
     return t.reshape(b * n, *t.shape[2:]).index_select(0, flat).reshape(b, idx.shape[1], *t.shape[2:])
 

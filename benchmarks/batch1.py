@@ -1,0 +1,97 @@
+"""One frame at a time: batch-1 (and batch-8) latency of the merging methods against the
+unreduced model and the unreduced model at the input size of equal FLOPs, with the merge step in
+torch ops and in its fused C++ pass, cold (first forward at the size) and warm, paired ratios.
+
+    python benchmarks/batch1.py --batch-sizes 1,8 --rs 0.5 --out runs/batch1.json
+
+Every configuration is patched once on its own copy of the model; each repeat times them back to
+back (after the unreduced model, for the paired ratio) after a warm-up that covers every token
+count. Speed-ups are medians of per-repeat ratios; "ideal" is the FLOP ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import pagtm
+from pagtm.bench.flops import count_flops
+from pagtm.bench.report import environment, machine_label
+from pagtm.bench.throughput import time_callables
+
+
+def equal_flops_size(model, size: int, target_gflops: float, patch: int = 14) -> int:
+    """The input side on the patch grid whose unreduced FLOPs are closest to ``target_gflops``."""
+    best = None
+    for s in range(patch * 4, size + 1, patch):
+        g = count_flops(model, torch.zeros(1, 3, s, s)).gflops()
+        if best is None or abs(g - target_gflops) < abs(best[1] - target_gflops):
+            best = (s, g)
+    return best[0]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--model", default="dinov2_vits14")
+    ap.add_argument("--size", type=int, default=322)
+    ap.add_argument("--batch-sizes", default="1,8")
+    ap.add_argument("--rs", default="0.5")
+    ap.add_argument("--methods", default="tome,pagtm")
+    ap.add_argument("--repeats", type=int, default=12)
+    ap.add_argument("--out", default="runs/batch1.json")
+    args = ap.parse_args()
+    from pagtm.bench.run import load_model
+
+    base = load_model(args.model).eval()
+    env = environment()
+    load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    print(f"{args.model}, {args.size}x{args.size}, fp32 eager, {machine_label(env)}, {env['threads']} threads, "
+          f"torch {env['torch']}; {load}")
+    full = count_flops(base, torch.zeros(1, 3, args.size, args.size)).gflops()
+    out = {"env": env, "uptime": load, "model": args.model, "size": args.size, "command": " ".join(sys.argv),
+           "tables": []}
+    for batch in [int(b) for b in args.batch_sizes.split(",")]:
+        models, sizes, ideal = {"none": base}, {"none": args.size}, {"none": 1.0}
+        for r in [float(v) for v in args.rs.split(",")]:
+            for method in args.methods.split(","):
+                for merge in ("torch", "fused"):
+                    label = f"{method}@{r:g} merge={merge}"
+                    m = copy.deepcopy(base)
+                    pagtm.apply(m, method, r=r, kernels={"merge": merge})
+                    g = count_flops(m, torch.zeros(1, 3, args.size, args.size)).gflops()
+                    models[label], sizes[label], ideal[label] = m, args.size, full / g
+            side = equal_flops_size(base, args.size, g)
+            label = f"none@{side}px (equal FLOPs to r={r:g})"
+            models[label], sizes[label] = base, side
+            ideal[label] = full / count_flops(base, torch.zeros(1, 3, side, side)).gflops()
+        images = {s: torch.randn(batch, 3, s, s) for s in set(sizes.values())}
+        with torch.inference_mode():
+            runners = {k: (lambda m=m, x=images[sizes[k]]: m.forward_features(x)) for k, m in models.items()}
+            timings, cold = time_callables(runners, batch, args.repeats, warmup=3, baseline="none")
+        rows = []
+        print(f"\nbatch {batch}\n\n| configuration | ideal (FLOPs) | first forward ms | p50 ms | p90 ms | p99 ms "
+              "| speed-up, paired | share of ideal gain |\n|---|---|---|---|---|---|---|---|")
+        for label, t in timings.items():
+            p50, p90, p99 = (1000 * float(v) for v in np.percentile(t.seconds, [50, 90, 99]))
+            sp = t.speedup_adjacent or 1.0
+            share = (sp - 1) / (ideal[label] - 1) if ideal[label] > 1 else None
+            rows.append({"label": label, "ideal": ideal[label], "cold_ms": 1000 * cold[label], "p50_ms": p50,
+                         "p90_ms": p90, "p99_ms": p99, "speedup_paired": sp, "share_of_ideal": share})
+            print(f"| {label} | x{ideal[label]:.3f} | {1000 * cold[label]:.0f} | {p50:.1f} | {p90:.1f} | {p99:.1f} | "
+                  f"x{sp:.3f} | {'-' if share is None else f'{share:.0%}'} |")
+        out["tables"].append({"batch": batch, "rows": rows})
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2))
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
