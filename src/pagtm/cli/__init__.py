@@ -254,20 +254,24 @@ def table_cmd(methods, rs, attention_rule, **kw):
 @main.command("ablate")
 @common_options
 @click.option("--method", default="pagtm", show_default=True, callback=_method_cb,
-              help="the method whose declared ablation runs (`pagtm methods`)")
+              help="the method whose declared ablation (and, with --readings, readings) runs (`pagtm methods`)")
 @click.option("--r", "r", default="0.5", show_default=True, callback=_ratio_cb)
-@click.option("--readings", is_flag=True, help="also the method's open readings of its paper and the rows it sets "
-              "beside them (PAGTM: importance=cls, I range over candidates, k_max per block, proportional "
-              "attention and sizes, ToMe, and protection alone: Top-K pruning by PAGTM's importance)")
+@click.option("--readings", is_flag=True, help="also the method's other readings of its paper or code and the rows it "
+              "sets beside them (PAGTM: importance=cls, I range over candidates, k_max per block, proportional "
+              "attention and sizes, ToMe, and protection alone; ToMe, ToFu: the original token order; PiToMe: "
+              "the paper's energy, top-2m in every block, and the paper's whole reading)")
 def ablate_cmd(method, r, readings, **kw):
-    """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection."""
+    """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection;
+    with --readings the method's other readings beside its default."""
     from ..vpr.evaluate import ablation, evidence_markdown, markdown, paired_tests
 
+    from ..vpr.evaluate import ablation_configs
+
     cls = registry.method_class(method) if method != "none" else None
-    if cls is None or not cls.ablation:
-        having = [m for m in registry.names() if registry.method_class(m).ablation]
-        raise click.BadParameter(f"{method} declares no ablation; methods with one: {', '.join(having)}",
-                                 param_hint="--method")
+    try:
+        ablation_configs(method, readings)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--method") from None
     evs = _evaluator(**kw, methods=[method], rs=[r], options={})
     ev = evs[0]
     results = _run_all(evs, lambda e: [e.run("none", 0.0, label="baseline")] + ablation(e, r, readings, method))

@@ -401,19 +401,30 @@ def evidence_markdown(results: list[Result], aggregators: list[str], tests: list
     return "\n".join(lines)
 
 
-def ablation(evaluator: Evaluator, r: float, readings: bool = False, method: str = "pagtm") -> list[Result]:
-    """Table II: the configurations ``method`` declares in its ``ablation`` (PAGTM: four, each
-    adding one component); ``readings`` adds the method under each open reading of its paper
-    (``readings``) and the rows it declares beside them (``reading_references``; PAGTM: ToMe at
-    the same r, and protection alone: Top-K pruning by PAGTM's own importance)."""
-    cls = merging.registry.method_class(method)
-    if not cls.ablation:
-        raise ValueError(f"{method} declares no ablation; methods with one: "
-                         + ", ".join(m for m in merging.registry.names() if merging.registry.method_class(m).ablation))
-    configs = [(method, label, opts) for label, opts in cls.ablation.items()]
+def ablation_configs(method: str, readings: bool = False) -> list[tuple[str, str, dict]]:
+    """(method, label, options) of every row ``ablation`` runs: the method's declared ``ablation``
+    (or, for a method with readings but no ablation, its default), plus with ``readings`` its
+    other readings and the rows it sets beside them. A ValueError names the methods that have some."""
+    cls = merging.registry.method_class(method) if method != "none" else None
+    if cls is None or not (cls.ablation or (readings and cls.readings)):
+        names = merging.registry.names()
+        having = [m for m in names if merging.registry.method_class(m).ablation]
+        read = [m for m in names if merging.registry.method_class(m).readings and m not in having]
+        raise ValueError(f"{method} declares no ablation; methods with one: {', '.join(having)}"
+                         + (f"; with --readings also: {', '.join(read)}" if read else ""))
+    configs = [(method, label, opts) for label, opts in cls.ablation.items()] or [(method, method, {})]
     if readings:
         configs += [(method, f"{method} {label}", opts) for label, opts in cls.readings.items()]
         configs += list(cls.reading_references)
+    return configs
+
+
+def ablation(evaluator: Evaluator, r: float, readings: bool = False, method: str = "pagtm") -> list[Result]:
+    """Table II: the configurations ``method`` declares in its ``ablation`` (PAGTM: four, each
+    adding one component); ``readings`` adds the method under each other reading of its paper or
+    code (``readings``) and the rows it declares beside them (``reading_references``; PAGTM: ToMe
+    at the same r, and protection alone: Top-K pruning by PAGTM's own importance)."""
+    configs = ablation_configs(method, readings)
     for method, _, opts in configs:
         evaluator.plan(method, r, **opts)
     return [evaluator.run(method, r, label=label, fidelity=True, **opts) for method, label, opts in configs]
