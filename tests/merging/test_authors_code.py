@@ -218,3 +218,16 @@ def test_the_order_changes_nothing_within_one_merging_block(vits14, method):
             out[order] = cls, set(_pagtm_groups(pagtm.last_state(vits14).assign[0]))
     assert out["original"][1] == out["tome"][1]
     torch.testing.assert_close(out["original"][0], out["tome"][0], rtol=1e-4, atol=1e-4)
+
+
+def test_ablate_readings_set_the_previous_readings_beside_the_default():
+    from pagtm.vpr.evaluate import ablation_configs
+
+    rows = ablation_configs("pitome", readings=True)
+    assert rows[0] == ("pitome", "pitome", {})
+    paper = dict(energy="paper", bsm_fraction=0.0, margin=0.9, prop_attn=True)  # pagtm 0.12's PiToMe
+    assert ("pitome", "pitome paper (energy, top-2m, margin 0.9, prop. attention)", paper) in rows
+    assert ablation_configs("tome", readings=True) == [("tome", "tome", {}),
+                                                       ("tome", "tome original order", {"token_order": "original"})]
+    with pytest.raises(ValueError, match="pitome declares no ablation; methods with one: pagtm; with --readings also"):
+        ablation_configs("pitome", readings=False)

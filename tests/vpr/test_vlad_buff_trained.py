@@ -208,3 +208,32 @@ def test_cli_evaluates_a_checkpoint_with_the_trained_head(vits14, gardens, tmp_p
     assert res.exit_code == 0, res.output
     rows = json.loads((out / "table.json").read_text())["rows"]
     assert [r["method"] for r in rows] == ["none", "tome"] and all("vlad-buff-trained_R@1" in r for r in rows)
+
+
+def test_index_and_localize_with_the_trained_head(vits14, gardens, tmp_path, monkeypatch):
+    import shutil
+
+    from click.testing import CliRunner
+
+    from pagtm.cli import main
+
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    db = tmp_path / "db"
+    db.mkdir()
+    for f in sorted((gardens / "day_left").glob("*.jpg"))[:3]:
+        shutil.copy(f, db / f.name)
+    g = torch.Generator().manual_seed(6)
+    head = _random_head(g, dim=384, clusters=8, pre_pca=None, post_pca=12)
+    sd = {f"backbone.model.{k}": v for k, v in vits14.state_dict().items()}
+    sd.update({k.replace("WPCA.", "WPCA_12."): v for k, v in head.state_dict().items()})
+    ckpt = tmp_path / "vb.ckpt"
+    torch.save({"state_dict": sd}, ckpt)
+    res = CliRunner().invoke(main, ["index", str(db), "--out", str(tmp_path / "idx"), "--agg", "vlad-buff-trained",
+                                    "--weights", str(ckpt), "--size", "112"])
+    assert res.exit_code == 0, res.output
+    assert "3 descriptors of dimension 12" in res.output, res.output
+    first = sorted(db.iterdir())[0]
+    res = CliRunner().invoke(main, ["localize", str(tmp_path / "idx"), str(first), "--weights", str(ckpt),
+                                    "--top-k", "1", "--out", str(tmp_path / "m.csv")])
+    assert res.exit_code == 0, res.output
+    assert first.name in (tmp_path / "m.csv").read_text().splitlines()[1]  # an indexed image finds itself
