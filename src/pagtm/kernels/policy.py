@@ -181,6 +181,19 @@ def default_request() -> str:
     return os.environ.get(ENV_REQUEST, "").strip() or "auto"
 
 
+def _torch_or_fused(want: str | None, needed: bool, env: str, unavailable, device: str, label: str) -> str:
+    """A step with a torch and a fused path: "torch" where the model does not use it; for "auto"
+    "fused" where it runs and ``env`` does not turn it off; a named path, or a ValueError why not."""
+    if not needed:
+        return "torch"
+    if want in (None, "auto"):
+        return "fused" if env_enabled(env) and unavailable("fused", device) is None else "torch"
+    why = unavailable(want, device)
+    if why is not None:
+        raise ValueError(f"kernels={label!r}: {why}")
+    return want
+
+
 def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | torch.device = "cpu",
             needs_attention: bool = True, needs_select: bool = True, needs_merge: bool = True) -> KernelPolicy:
     """A :class:`KernelPolicy` for ``device`` (module docstring). ``needs_attention`` /
@@ -229,26 +242,8 @@ def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | t
     if needs_attention and asked not in (None, "auto") and all(attention[d] is None for d in DTYPES):
         raise ValueError(f"kernels={label!r}: " + "; ".join(sorted(set(refused.values()))))
 
-    want_select = spec.get("select")
-    if not needs_select:
-        select = "torch"
-    elif want_select in (None, "auto"):
-        select = "fused" if env_enabled("PAGTM_FUSED_SELECT") and select_unavailable("fused", device) is None else "torch"
-    else:
-        why = select_unavailable(want_select, device)
-        if why is not None:
-            raise ValueError(f"kernels={label!r}: {why}")
-        select = want_select
-    want_merge = spec.get("merge")
-    if not needs_merge:
-        merge = "torch"
-    elif want_merge in (None, "auto"):
-        merge = "fused" if env_enabled("PAGTM_FUSED_MERGE") and merge_unavailable("fused", device) is None else "torch"
-    else:
-        why = merge_unavailable(want_merge, device)
-        if why is not None:
-            raise ValueError(f"kernels={label!r}: {why}")
-        merge = want_merge
+    select = _torch_or_fused(spec.get("select"), needs_select, "PAGTM_FUSED_SELECT", select_unavailable, device, label)
+    merge = _torch_or_fused(spec.get("merge"), needs_merge, "PAGTM_FUSED_MERGE", merge_unavailable, device, label)
     pad = spec.get("pad_keys")
     if pad not in (None, "auto", True, False):
         raise ValueError(f"kernels: pad_keys must be True, False or 'auto', got {pad!r}")
