@@ -111,3 +111,38 @@ def test_bf16_weights_evaluation(gardens, tmp_path, monkeypatch):
         Evaluator(pagtm.models.load("dinov2_vits14"), ds, Setup(dtype="bf16-weights"))
     with pytest.raises(ValueError, match="load it in float32"):
         Evaluator(pagtm.models.load("dinov2_vits14").to(torch.bfloat16), ds, Setup(dtype="bf16"))
+
+
+def test_equal_flops_rows_are_the_unreduced_model_at_the_smaller_input(gardens, tmp_path, monkeypatch, vits14):
+    """--equal-flops: at every r the unreduced model at the input of the closest FLOPs, paired-tested
+    against the methods at that r, and drawn as its own curve."""
+    import json
+
+    from click.testing import CliRunner
+
+    import torch
+
+    import pagtm
+    from pagtm.bench.flops import count_flops
+    from pagtm.cli import main
+    from pagtm.vpr.evaluate import equal_flops_size
+
+    side = equal_flops_size(vits14, 112, "tome", 0.5)
+    with pagtm.patched(vits14, "tome", 0.5):
+        target = count_flops(vits14, torch.zeros(1, 3, 112, 112)).gflops()
+    costs = {s: count_flops(vits14, torch.zeros(1, 3, s, s)).gflops() for s in range(14, 113, 14)}
+    assert side < 112 and all(abs(costs[side] - target) <= abs(c - target) for c in costs.values())
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["table", "--data", str(gardens), "--limit", "6", "--size", "112", "--r", "0.5",
+                                    "--methods", "none,tome", "--agg", "cls", "--equal-flops", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads((out / "table.json").read_text())
+    rows = data["rows"]
+    assert [r["method"] for r in rows] == ["none", "tome", "resize"]
+    assert rows[2]["image_size"] == side and rows[2]["r"] == 0.5 and f"unreduced {side}px" in rows[2]["label"]
+    pairs = {(t["a"], t["b"]) for t in data["paired_tests"]}
+    assert ("tome", rows[2]["label"]) in pairs and ("baseline", rows[2]["label"]) in pairs
+    png = tmp_path / "curves.png"
+    res = CliRunner().invoke(main, ["plot", "curves", "--table", str(out / "table.json"), "--out", str(png)])
+    assert res.exit_code == 0 and png.stat().st_size > 0, res.output

@@ -171,7 +171,8 @@ def _command_line() -> str:
 
 
 NOTE = ("R@N: share of queries (%) whose N nearest database images include a true match; bold: the best "
-        "reduction method per column; '(merges nothing)': the schedule removes no token at this size.")
+        "reduction method per column (with --equal-flops the smaller input too); '(merges nothing)': the "
+        "schedule removes no token at this size.")
 
 
 EVIDENCE_NOTE = ("95% CI: percentile bootstrap over queries (10,000 resamples). drift: mean 1 - cosine between "
@@ -229,14 +230,19 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, **kw):
 @click.option("--attention-rule", default="published", show_default=True, type=click.Choice(["published", "on", "off"]),
               help="published: each method's own defaults (ToMe/ToFu with proportional attention and size-weighted "
                    "merging, PAGTM without); on/off: both switched on/off for all methods")
-def table_cmd(methods, rs, attention_rule, **kw):
+@click.option("--equal-flops", is_flag=True,
+              help="also, at every r, the unreduced model at the smaller input of equal FLOPs (the simple alternative "
+                   "to reduction), paired-tested against each method")
+def table_cmd(methods, rs, attention_rule, equal_flops, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
     from ..vpr.evaluate import ATTENTION_RULES, evidence_markdown, markdown, paired_tests, table
 
     rule = ATTENTION_RULES[attention_rule]
     evs = _evaluator(**kw, methods=methods, rs=rs, options=rule)
     ev = evs[0]
-    results = _run_all(evs, lambda e: table(e, methods, rs, rule))
+    if equal_flops and not [m for m in methods if m != "none"]:
+        raise click.BadParameter("needs a reduction method in --methods to match the FLOPs of", param_hint="--equal-flops")
+    results = _run_all(evs, lambda e: table(e, methods, rs, rule, equal_flops))
     tests = paired_tests(results, ev.setup.aggregators)
     parts = []
     base = [x for x in results if x.method == "none"]

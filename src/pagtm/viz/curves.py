@@ -15,7 +15,10 @@ def style_of(method: str, index: int) -> tuple[str, str, str]:
     """(colour, marker, label) of a method as its class declares them (``style``, ``label``);
     a method without a style, or a name no method has, gets one of its own, never none."""
     from ..merging import registry
+    from ..vpr.evaluate import RESIZE
 
+    if method == RESIZE:
+        return "0.35", "s", "unreduced, smaller input"
     try:
         cls = registry.method_class(method)
     except ValueError:
@@ -84,10 +87,12 @@ def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | P
 
 
 def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", convention: str = "paper") -> dict:
-    """GFLOPs per (method, r) from a ``pagtm bench`` JSON, else counted now for ``arch``."""
+    """GFLOPs per (method, r) from a ``pagtm bench`` JSON, the rest counted now for ``arch`` (the
+    equal-FLOPs rows, method "resize", at their own input size)."""
     field = "paper_gmacs" if convention == "paper" else "gflops"
+    out = {}
     if bench is not None:
-        return {(r["method"] if r["r"] else "none", float(r["r"])): r[field] for r in bench["rows"]}
+        out = {(r["method"] if r["r"] else "none", float(r["r"])): r[field] for r in bench["rows"]}
     import torch
 
     from .. import merging, models
@@ -96,14 +101,17 @@ def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", conv
     size = int(table.get("image_size", 322))
     model = models.create_model(arch)
     x = torch.randn(1, 3, size, size)
-    out = {}
     for r in table["rows"]:
         method, ratio = r["method"], float(r["r"])
         if (method, ratio) in out:
             continue
-        with merging.patched(model, method, ratio, **(r.get("options") or {})):
-            f = count_flops(model, x)
-        out[(method if method != "none" else "none", ratio)] = f.paper_gmacs() if convention == "paper" else f.gflops()
+        if method == "resize":  # the unreduced model at a smaller input
+            side = int(r["image_size"])
+            f = count_flops(model, torch.randn(1, 3, side, side))
+        else:
+            with merging.patched(model, method, ratio, **(r.get("options") or {})):
+                f = count_flops(model, x)
+        out[(method, ratio)] = f.paper_gmacs() if convention == "paper" else f.gflops()
     return out
 
 

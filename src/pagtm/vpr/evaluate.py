@@ -33,6 +33,10 @@ ATTENTION_RULES = {"published": {}, "on": {"prop_attn": True, "size_weighted": T
                    "off": {"prop_attn": False, "size_weighted": False}}
 
 
+# The pseudo-method of the equal-compute rows: the unreduced model at a smaller input.
+RESIZE = "resize"
+
+
 @dataclass
 class Setup:
     """What stays fixed across the configurations of one table."""
@@ -59,6 +63,9 @@ class NothingMergedWarning(UserWarning):
 
 @dataclass
 class Result:
+    """One row of a table. ``method`` "none" is the unreduced model, ``RESIZE`` the unreduced model
+    at the smaller input of equal FLOPs to its ``r`` (``image_size``)."""
+
     method: str
     r: float
     options: dict
@@ -72,16 +79,19 @@ class Result:
     top1: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # top-1 database index per query
     drift: dict[str, float] = field(default_factory=dict)  # mean 1 - cos to the unreduced descriptors
     top1_agreement: dict[str, float] = field(default_factory=dict)  # share of queries with the same top-1
+    image_size: int | None = None  # the input side of this row where it is not the setup's
 
     @property
     def merges_nothing(self) -> bool:
         """A reduction row whose schedule removed no token (r too small for the input size)."""
-        return self.method != "none" and self.tokens_removed == 0 and self.r > 0
+        return self.method not in ("none", RESIZE) and self.tokens_removed == 0 and self.r > 0
 
     def row(self) -> dict:
         out = {"label": self.label or self.method, "method": self.method, "r": self.r, "options": self.options,
                "tokens_removed": self.tokens_removed, "num_patches": self.num_patches,
                "merges_nothing": self.merges_nothing, "seconds": round(self.seconds, 2)}
+        if self.image_size is not None:
+            out["image_size"] = self.image_size
         for agg, rec in self.recalls.items():
             for n, v in rec.items():
                 out[f"{agg}_R@{n}"] = round(v, 2)
@@ -205,10 +215,17 @@ class Evaluator:
         return {a: self._trained[a] if a in self._trained else aggs.build(a, self.setup.size_weighted, vocab)
                 for a in self.setup.aggregators}
 
-    def descriptors(self, method: str, r: float, label: str = "", **options) -> tuple[dict[str, np.ndarray], int]:
+    def descriptors(self, method: str, r: float, label: str = "", size: int | None = None,
+                    **options) -> tuple[dict[str, np.ndarray], int]:
         """({aggregator: [database + queries, D]}, tokens removed) of one configuration, from the
-        cache when every key part matches, else computed and cached."""
-        if method == "none" and self._baseline is not None:  # fidelity asks for it once per row
+        cache when every key part matches, else computed and cached. ``size``: the input side of
+        this configuration (the unreduced model only), default the setup's."""
+        if size is not None and method != "none":
+            raise ValueError("size= is for the unreduced model (method 'none') only")
+        if size == self.setup.image_size:
+            size = None
+        side = size or self.setup.image_size
+        if method == "none" and size is None and self._baseline is not None:  # fidelity asks for it once per row
             return self._baseline, 0
         cfg, plan = self.plan(method, r, **options)
         removed = sum(plan)
@@ -223,7 +240,7 @@ class Evaluator:
         aggregators = self._aggregators()
         vocab_id = None if self._vocab is None else array_digest(self._vocab)
         parts = {
-            name: dict(kind="desc", model=self.setup.model_id, size=self.setup.image_size, method=method,
+            name: dict(kind="desc", model=self.setup.model_id, size=side, method=method,
                        cfg=cfg_dict, agg=name, size_weighted=self.setup.size_weighted,
                        batch_size=self.setup.batch_size, dtype=self.setup.dtype, kernels=kernel_key,
                        compiled=self.setup.compile,
@@ -236,12 +253,14 @@ class Evaluator:
         if any(v is None for v in cached.values()):
             with merging.patched(self.model, method, r, kernels=kernels, **options), self._runtime():
                 paths = self.dataset.database + self.dataset.queries
-                desc = encode_images(self.model, paths, aggregators, self.setup.image_size, self.setup.batch_size,
-                                     desc="baseline (unreduced)" if method == "none" else f"{label or method} r={r:g}", autocast_dtype=DTYPES[self.setup.dtype])
+                what = (f"unreduced at {side}px" if size else "baseline (unreduced)") if method == "none" else \
+                    f"{label or method} r={r:g}"
+                desc = encode_images(self.model, paths, aggregators, side, self.setup.batch_size, desc=what,
+                                     autocast_dtype=DTYPES[self.setup.dtype])
             for name, k in keys.items():
                 self.cache.put(k, desc[name], **parts[name])
                 cached[name] = desc[name]
-        if method == "none":
+        if method == "none" and size is None:
             self._baseline = cached
         return cached, removed
 
@@ -300,13 +319,14 @@ class Evaluator:
             self._base_top1 = {name: search(d[:n_db], d[n_db:], 1)[:, 0] for name, d in base.items()}
         return self._base_top1
 
-    def run(self, method: str, r: float, label: str = "", fidelity: bool = False, **options) -> Result:
-        """One configuration: ``method`` "none" is the unreduced model.
+    def run(self, method: str, r: float, label: str = "", fidelity: bool = False, size: int | None = None,
+            **options) -> Result:
+        """One configuration: ``method`` "none" is the unreduced model (``size``: at that input side).
 
         Every Recall@N comes with its 95% bootstrap interval over queries; ``fidelity`` also
         compares the descriptors with the unreduced model's (drift, top-1 agreement)."""
         start = time.perf_counter()
-        desc, removed = self.descriptors(method, r, label, **options)
+        desc, removed = self.descriptors(method, r, label, size=size, **options)
         n_db = len(self.dataset.database)
         res = Result(method, r if method != "none" else 0.0, options, {}, 0.0, label, removed, self.num_patches)
         for name, d in desc.items():
@@ -325,20 +345,52 @@ class Evaluator:
         return res
 
 
-def table(evaluator: Evaluator, methods: list[str], rs: list[float], options: dict | None = None) -> list[Result]:
+def equal_flops_size(model: nn.Module, size: int, method: str, r: float, **options) -> int:
+    """The input side on the patch grid, at most ``size``, at which the unreduced ``model`` costs
+    the FLOPs closest to ``method`` at ``r`` and ``size`` (full count, attention included)."""
+    from ..bench.flops import count_flops
+
+    host = find_host(model)
+    patch = host.patch_size()
+    device = next(model.parameters()).device
+    with merging.patched(model, method, r, **options):
+        target = count_flops(model, torch.zeros(1, 3, size, size, device=device)).gflops()
+    merging.remove(model)
+    sides = range(patch, size + 1, patch)
+    cost = {s: count_flops(model, torch.zeros(1, 3, s, s, device=device)).gflops() for s in sides}
+    return min(sides, key=lambda s: (abs(cost[s] - target), -s))
+
+
+def resize_row(evaluator: Evaluator, r: float, method: str, fidelity: bool = True, **options) -> Result:
+    """The equal-compute alternative to ``method`` at ``r``: the unreduced model at the input of
+    equal FLOPs (:func:`equal_flops_size`), as a row at that r (``method`` RESIZE)."""
+    side = equal_flops_size(evaluator.model, evaluator.setup.image_size, method, r, **options)
+    res = evaluator.run("none", 0.0, label=f"unreduced {side}px (FLOPs of r={r:g})", fidelity=fidelity, size=side)
+    res.method, res.r, res.image_size = RESIZE, r, side
+    res.num_patches = (side // find_host(evaluator.model).patch_size()) ** 2
+    return res
+
+
+def table(evaluator: Evaluator, methods: list[str], rs: list[float], options: dict | None = None,
+          equal_flops: bool = False) -> list[Result]:
     """Table I: the unreduced baseline once, then every method at every r (``options`` for all
-    reduction methods, e.g. one attention rule)."""
+    reduction methods, e.g. one attention rule); ``equal_flops``: after each r's methods, the
+    unreduced model at the input size of equal FLOPs (:func:`resize_row`, sized for the first method)."""
     options = options or {}
     for r in rs:  # every configuration checked before the first one runs
         for m in methods:
             evaluator.plan(m, r, **options)
+    reduced = [m for m in methods if m != "none"]
+    if equal_flops and not reduced:
+        raise ValueError("equal_flops needs a reduction method to match the FLOPs of")
     results = []
     if "none" in methods:
         results.append(evaluator.run("none", 0.0, label="baseline"))
     for r in rs:
-        for m in methods:
-            if m != "none":
-                results.append(evaluator.run(m, r, fidelity="none" in methods, **options))
+        for m in reduced:
+            results.append(evaluator.run(m, r, fidelity="none" in methods, **options))
+        if equal_flops:
+            results.append(resize_row(evaluator, r, reduced[0], fidelity="none" in methods, **options))
     return results
 
 
