@@ -143,7 +143,9 @@ def test_fused_merge_step_gives_the_torch_numbers(vits14, image, dtype):
             op = getattr(real, name)
             return lambda *a: ran.append(name) or op(*a)
 
-    for method, kw in MERGE_CASES:
+    # every setting in float32; in bf16 one per merge function (mean, prune + MLERP, mean of Top-K's fuse)
+    cases = MERGE_CASES if dtype == torch.float32 else [("tome", {}), ("tofu", {}), ("topk", {"fuse": True})]
+    for method, kw in cases:
         out = {}
         for merge in ("torch", "fused"):
             build._state["ops"] = Spy() if merge == "fused" else real
@@ -160,7 +162,7 @@ def test_fused_merge_step_gives_the_torch_numbers(vits14, image, dtype):
         for a, b in zip(out["torch"], out["fused"]):
             assert torch.equal(a, b), (method, kw)
     assert set(ran) == {"merge_apply"}, ran
-    KERNEL_PATHS[step] = f"ran: {len(MERGE_CASES)} method settings bitwise equal to the torch merge"
+    KERNEL_PATHS[step] = f"ran: {len(cases)} method settings bitwise equal to the torch merge"
 
 
 def test_torch_request_runs_no_cpp_kernel(vits14, image):

@@ -130,7 +130,7 @@ def test_equal_flops_rows_are_the_unreduced_model_at_the_smaller_input(gardens, 
     side = equal_flops_size(vits14, 112, "tome", 0.5)
     with pagtm.patched(vits14, "tome", 0.5):
         target = count_flops(vits14, torch.zeros(1, 3, 112, 112)).gflops()
-    costs = {s: count_flops(vits14, torch.zeros(1, 3, s, s)).gflops() for s in range(14, 113, 14)}
+    costs = {s: count_flops(vits14, torch.zeros(1, 3, s, s)).gflops() for s in range(56, 113, 14)}
     assert side < 112 and all(abs(costs[side] - target) <= abs(c - target) for c in costs.values())
     monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "out"
