@@ -26,7 +26,7 @@ def main() -> None:
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--update", action="store_true", help="keep the tables of --out whose commands are not rerun")
     args = ap.parse_args()
-    parts = ["# Results\n", "Every table below was written by the command above it (numbers copied by "
+    parts = ["# Results\n\n" "Every table below was written by the command above it (numbers copied by "
              "`benchmarks/results_page.py`, never by hand). GardensPoint Walking, Recall@N in %, positives "
              "within +-2 frames, 322x322, embedded DINOv2 ViT-S/14 (no VPR training). `--data gardens-point` is "
              "day_right -> day_left (queries -> database), `--reverse` the other direction. What the tables say "
