@@ -25,6 +25,8 @@ def main() -> None:
     ap.add_argument("--notes", default="docs/reports/results_notes.md")
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--update", action="store_true", help="keep the tables of --out whose commands are not rerun")
+    ap.add_argument("--drop", action="append", default=[], help="with --update: a command whose table goes (one "
+                    "a new command replaces), repeatable")
     args = ap.parse_args()
     parts = ["# Results\n\n" "Every table below was written by the command above it (numbers copied by "
              "`benchmarks/results_page.py`, never by hand). GardensPoint Walking, Recall@N in %, positives "
@@ -40,7 +42,7 @@ def main() -> None:
              "docs/methods.md).\n"]
     tables = {}  # command -> section, in page order
     if args.update and Path(args.out).is_file():
-        tables = dict(_sections(Path(args.out).read_text()))
+        tables = {cmd: text for cmd, text in _sections(Path(args.out).read_text()) if cmd not in args.drop}
     for run in args.runs:
         run = Path(run)
         for stem in ("table", "ablation", "eval"):
