@@ -3,7 +3,9 @@ with the command that made each table above it. Commentary lives in docs/reports
 
     python benchmarks/results_page.py runs/t1_published_both runs/t1_on_both runs/t1_off_both runs/t2_readings_both \
         runs/t1_published runs/t1_on runs/t1_off runs/t2_readings \
-        runs/t1_published_rev runs/t1_on_rev runs/t1_off_rev runs/t2_readings_rev runs/gardens_sweep5 runs/vladbuff runs/vladbuff_sw --out docs/results.md
+        runs/t1_published_rev runs/t1_on_rev runs/t1_off_rev runs/t2_readings_rev runs/vladbuff runs/vladbuff_sw \
+        runs/t2_pitome_readings_both runs/t2_tome_readings_both runs/t2_tofu_readings_both runs/t1_equal_flops runs/gardens_sweep6 \
+        --out docs/results.md
 
 With ``--update`` the page's other tables stay as they are: the given runs replace the tables of
 the same command (or are added after them), so a release can rerun only what it changed.
