@@ -26,16 +26,7 @@ import pagtm
 from pagtm.bench.flops import count_flops
 from pagtm.bench.report import environment, machine_label
 from pagtm.bench.throughput import time_callables
-
-
-def equal_flops_size(model, size: int, target_gflops: float, patch: int = 14) -> int:
-    """The input side on the patch grid whose unreduced FLOPs are closest to ``target_gflops``."""
-    best = None
-    for s in range(patch * 4, size + 1, patch):
-        g = count_flops(model, torch.zeros(1, 3, s, s)).gflops()
-        if best is None or abs(g - target_gflops) < abs(best[1] - target_gflops):
-            best = (s, g)
-    return best[0]
+from pagtm.vpr.evaluate import equal_flops_size
 
 
 def main() -> None:
@@ -68,7 +59,7 @@ def main() -> None:
                     pagtm.apply(m, method, r=r, kernels={"merge": merge})
                     g = count_flops(m, torch.zeros(1, 3, args.size, args.size)).gflops()
                     models[label], sizes[label], ideal[label] = m, args.size, full / g
-            side = equal_flops_size(base, args.size, g)
+            side = equal_flops_size(base, args.size, method, r)
             label = f"none@{side}px (equal FLOPs to r={r:g})"
             models[label], sizes[label] = base, side
             ideal[label] = full / count_flops(base, torch.zeros(1, 3, side, side)).gflops()
