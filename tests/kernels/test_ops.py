@@ -226,3 +226,31 @@ def test_builds_and_is_right_for_other_cpu_capabilities(other_capability_builds,
     user on another x86 CPU gets a working kernel (run here, where AVX512 covers both)."""
     out, err = other_capability_builds[cap].communicate()
     assert other_capability_builds[cap].returncode == 0 and out.strip().endswith("ok"), err[-2000:]
+
+
+@pytest.mark.parametrize("batch,n,m", [(1, 529, 22), (3, 64, 31), (2, 9, 1), (1, 2, 1)])
+def test_cosine_pairs_and_head_mean_equal_the_torch_ops(kernel, batch, n, m):
+    """The key-cosine matching and the keys' head mean in C++ give the torch ops' exact pairs and
+    numbers, exact ties (identical keys, as saturated sky patches have) and a NaN row included."""
+    from pagtm.merging.base import cosine_scores
+    from pagtm.merging.matching import select_pairs, split_candidates
+
+    g = torch.Generator().manual_seed(n)
+    qkv = torch.randn(batch, n + 1, 3 * 4 * 16, generator=g)
+    k = qkv.reshape(batch, n + 1, 3, 4, 16).permute(2, 0, 3, 1, 4)[1]  # a strided view, as attention has it
+    assert torch.equal(ops.head_mean(k), k.mean(dim=1))
+    keys = k.mean(dim=1)[:, 1:]
+    if n > 8:
+        keys[:, 3] = keys[:, 5]  # exact ties among destinations and among sources
+        keys[:, 4] = keys[:, 6]
+        keys[-1, 7] = float("nan")
+    src_idx, dst_idx = split_candidates(n, batch, "cpu")
+    src_pick, dst_pick = select_pairs(cosine_scores(keys, src_idx, dst_idx), m)
+    src, dst = ops.cosine_pairs(keys, src_idx, dst_idx, m)
+    assert torch.equal(src, src_idx.gather(1, src_pick)) and torch.equal(dst, dst_idx.gather(1, dst_pick))
+
+
+def test_cosine_pairs_refuses_indices_outside_the_tokens(kernel):
+    keys = torch.randn(1, 6, 8)
+    with pytest.raises(RuntimeError, match="outside 0..5"):
+        ops.cosine_pairs(keys, torch.tensor([[1, 9]]), torch.tensor([[0, 2]]), 1)

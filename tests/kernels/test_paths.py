@@ -117,8 +117,73 @@ def test_fused_pair_selection_merges_as_torch(vits14, image, dtype):
                                                        "pad_keys": False}, dtype)
     finally:
         build._state["ops"] = real
-    assert policy.select == "fused" and set(ran) == {"pair_best"}, ran
+    # float32: the keys' head mean and the whole selection as one op (pair_best inside it); bf16 keys
+    # take the torch head mean and PAGTM.select's torch ops around pair_best
+    want = {"head_mean", "pagtm_pairs"} if dtype == torch.float32 else {"pair_best"}
+    assert policy.select == "fused" and set(ran) == want, ran
     _check_against_torch(vits14, image, dtype, out, assign, ref, ref_assign, step)
+
+
+def test_pagtm_selection_op_equals_its_torch_ops(vits14, image):
+    """PAGTM's one-op selection (pagtm_pairs) gives bitwise the numbers of the fused selection's
+    torch ops around pair_best (PAGTM.select), in every reading and ablation row that changes it."""
+    from pagtm.merging.base import ReductionMethod
+
+    cases = [{}, {"importance_range": "candidates"}, {"use_pos": False}, {"use_feat": False},
+             {"use_att_penalty": False}, {"use_protection": False}, {"importance": "cls"}]
+    for kw in cases:
+        out = {}
+        for one_op in (True, False):
+            with torch.inference_mode(), pagtm.patched(vits14, "pagtm", 0.5, kernels={"select": "fused"}, **kw):
+                method = pagtm.context(vits14).method
+                if not one_op:  # the base class's route: PAGTM.select, then the gathers
+                    method.pairs = lambda *a, method=method: ReductionMethod.pairs(method, *a)
+                f = vits14.forward_features(image)
+                out[one_op] = [f["x_norm_clstoken"], pagtm.last_state(vits14).assign]
+        assert all(torch.equal(a, b) for a, b in zip(out[True], out[False])), kw
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
+def test_fused_cosine_selection_gives_the_torch_numbers(vits14, image, dtype):
+    """ToMe's key-cosine matching in C++ (the keys' head mean, cosine_pairs, and with the fused
+    merge the whole step as bipartite_step) gives bitwise the torch path's tokens and source map
+    for every method that keeps it; bf16 keys stay in torch ops."""
+    step = f"cosine selection fused ({NAMES[dtype]} activations)"
+    why = select_unavailable("fused")
+    if why is not None:
+        KERNEL_PATHS[step] = f"skipped: {why}"
+        pytest.skip(why)
+    real = build._state["ops"]
+    ran = []
+
+    class Spy:
+        def __getattr__(self, name):
+            op = getattr(real, name)
+            return lambda *a: ran.append(name) or op(*a)
+
+    cases = [("tome", {}, "torch"), ("tome", {}, "fused"), ("tome", {"token_order": "original"}, "fused"),
+             ("tofu", {}, "fused"), ("pitome", {}, "torch"), ("topk", {}, "torch")]
+    for method, kw, merge in cases:
+        out = {}
+        for select in ("torch", "fused"):
+            build._state["ops"] = Spy() if select == "fused" else real
+            try:
+                kernels = {"attention": "torch", "select": select, "merge": merge, "pad_keys": False}
+                with torch.inference_mode(), pagtm.patched(vits14, method, 0.5, kernels=kernels, **kw):
+                    with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
+                        f = vits14.forward_features(image)
+                    st = pagtm.last_state(vits14)
+                    out[select] = [f["x_norm_patchtokens"], f["x_norm_clstoken"], st.size, st.pos, st.assign]
+            finally:
+                build._state["ops"] = real
+        for a, b in zip(out["torch"], out["fused"]):
+            assert torch.equal(a, b), (method, kw, merge)
+    if dtype == torch.float32:  # ToMe with the fused merge: one op per block; PiToMe's and Top-K's splits: two
+        assert {"head_mean", "cosine_pairs", "bipartite_step"} <= set(ran), ran
+        assert set(ran) <= {"head_mean", "cosine_pairs", "bipartite_step", "merge_apply"}, ran
+    else:
+        assert set(ran) <= {"merge_apply"}, ran
+    KERNEL_PATHS[step] = f"ran: {len(cases)} method settings bitwise equal to the torch selection"
 
 
 MERGE_CASES = [("tome", {}), ("tome", {"token_order": "original"}), ("tofu", {}), ("pagtm", {}),

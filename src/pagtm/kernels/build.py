@@ -2,7 +2,8 @@
 
 The sources (``csrc/softmax_colsum.cpp``: the fused softmax + column sums and the two
 whole-attention kernels; ``csrc/pair_best.cpp``: PAGTM's pair selection; ``csrc/merge_apply.cpp``:
-one merge step's bookkeeping and token update) are compiled into one
+one merge step's bookkeeping and token update; ``csrc/cosine_pairs.cpp``: the key-cosine bipartite
+matching and the head average of the keys) are compiled into one
 extension with ``torch.utils.cpp_extension.load`` (a C++ compiler and ninja; cached under
 ``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``), registered as
 ``torch.ops.pagtm_kernels``. Where they cannot be built, every step runs in torch ops, and the
@@ -22,7 +23,7 @@ from pathlib import Path
 import torch
 
 SOURCES = [Path(__file__).with_name("csrc") / name for name in ("softmax_colsum.cpp", "pair_best.cpp",
-                                                                "merge_apply.cpp")]
+                                                                "merge_apply.cpp", "cosine_pairs.cpp")]
 
 # Compiler flags per CPU capability torch reports: ATen's vector types for that instruction set
 # (its CPU_CAPABILITY_* macros) and the -m flags they need. Explicit, not -march=native, so a

@@ -12,6 +12,13 @@ run is :class:`pagtm.kernels.policy.KernelPolicy`'s decision, made once when a m
   the CPU packs them (AMX, AVX512-BF16/FP16); ``upcast`` runs 16-bit q, k, v through the float32
   kernel on exact float32 copies (for CPUs that emulate 16-bit matmuls);
 - :func:`pair_best`: PAGTM's Eq. 5 best destination of every source in one pass;
+- :func:`cosine_pairs`: the key-cosine bipartite matching (ToMe's) from the keys to the pairs in
+  one op, ATen's norm, matmul and sort inside, so the pairs are the torch ops';
+- :func:`bipartite_step`: a whole merge step of such a method with nothing protected: ToMe's
+  split, those pairs and :func:`merge_apply`, one op;
+- :func:`head_mean`: the keys averaged over heads, the numbers of ``k.mean(dim=1)``;
+- :func:`pagtm_pairs`: PAGTM's whole pair selection (the attention penalty's terms, the cosine,
+  :func:`pair_best`, the sources' order) in one op, the numbers of its fused path in torch;
 - :func:`merge_apply`: one merge step (new token order, merged tokens, sizes, positions, source
   map) in one pass, the same numbers as the torch ops of ``pagtm.merging.matching``.
 """
@@ -73,3 +80,36 @@ def merge_apply(x: Tensor, weight: Tensor, size: Tensor, pos: Tensor, assign: Te
     the split's destination set for ToMe's token order, None for the original order. -> (x
     [B, prefix + n - m, C], size, pos [B, n - m], assign [B, N], keep [B, n - m], old_to_new [B, n])."""
     return tuple(load().merge_apply(x, weight, size, pos, assign, src, dst, dst_set, prefix, mode))
+
+
+def cosine_pairs(keys: Tensor, src_idx: Tensor, dst_idx: Tensor, m: int) -> tuple[Tensor, Tensor]:
+    """The m merging pairs of ToMe's bipartite soft matching: keys [B, n, D] float32 (rows
+    contiguous), candidate sources src_idx [B, ns] and destinations dst_idx [B, nd] (token indices)
+    -> (src [B, m], dst [B, m]) token indices, those of ``cosine_scores`` + ``select_pairs``."""
+    src, dst = load().cosine_pairs(keys, src_idx, dst_idx, m)
+    return src, dst
+
+
+def head_mean(k: Tensor) -> Tensor:
+    """k: [B, H, N, D] float32 (any strides) -> [B, N, D] contiguous, ``k.mean(dim=1)``'s numbers."""
+    return load().head_mean(k)
+
+
+def bipartite_step(x: Tensor, keys: Tensor, weight: Tensor, size: Tensor, pos: Tensor, assign: Tensor, m: int,
+                   prefix: int, tome_order: bool, mode: str) -> tuple[Tensor, ...]:
+    """ToMe's alternating split of the n patch tokens of x [B, prefix + n, C], :func:`cosine_pairs`
+    on keys [B, prefix + n, D] float32 and :func:`merge_apply` (``tome_order``: ToMe's token order),
+    one op -> (x, size, pos, assign, src [B, m], dst [B, m])."""
+    return tuple(load().bipartite_step(x, keys, weight, size, pos, assign, m, prefix, tome_order, mode))
+
+
+def pagtm_pairs(keys: Tensor, importance: Tensor | None, pos: Tensor, src_idx: Tensor, dst_idx: Tensor, width: int,
+                m: int, use_feat: bool, lambda_feat: float, lambda_pos: float, lambda_att: float,
+                range_candidates: bool, eps: float) -> tuple[Tensor, Tensor]:
+    """PAGTM's m merging pairs (Eq. 5) as token indices (src [B, m], dst [B, m]): keys [B, n, D]
+    float32; importance [B, n] (None: no S_att in this block); pos [B, n]; candidate src_idx [B, ns],
+    dst_idx [B, nd]; lambda_pos 0: no S_pos; range_candidates: Eq. 4's I_min/I_max over the
+    candidates (else all tokens)."""
+    src, dst = load().pagtm_pairs(keys, importance, pos, src_idx, dst_idx, width, m, use_feat, lambda_feat,
+                                  lambda_pos, lambda_att, range_candidates, eps)
+    return src, dst

@@ -11,7 +11,9 @@ report cannot name a path other than the one that ran. Three steps have choices:
   it; float32), ``"brgemm"`` (oneDNN's batch-reduce matmul per (image, head): float32 where it
   runs, bf16/fp16 where the CPU packs them) and ``"brgemm-fp32"`` (bf16/fp16 through the float32
   brgemm kernel on exact float32 copies, for CPUs that emulate 16-bit matmuls);
-- ``select``: PAGTM's pair selection, ``"torch"`` ops or the ``"fused"`` C++ pass (float32 scores);
+- ``select``: the pair selection, ``"torch"`` ops or the ``"fused"`` C++ pass: PAGTM's Eq. 5
+  (float32 scores, rounded as its own kernel does) and, for every method that keeps ToMe's key
+  cosine, the keys' head average and the bipartite matching (the torch ops' numbers and pairs);
 - ``merge``: every method's merge step once the pairs are chosen (new token order, the merged
   tokens, sizes, positions, source map), ``"torch"`` ops or the ``"fused"`` C++ pass (one op
   instead of about fifty: what a merge costs at batch 1), the same numbers;
@@ -98,7 +100,7 @@ def attention_unavailable(path: str, dtype: torch.dtype, device: str = "cpu") ->
 
 
 def select_unavailable(path: str, device: str = "cpu") -> str | None:
-    """Why PAGTM's pair selection cannot run ``path`` on ``device``, or None when it can."""
+    """Why the pair selection cannot run ``path`` on ``device``, or None when it can."""
     if path not in SELECT_PATHS:
         raise ValueError(f"unknown pair-selection path {path!r}; choose one of: {', '.join(SELECT_PATHS)}")
     if path == "torch":

@@ -185,7 +185,9 @@ def attention(
                 logits = logits + mask
             extras.cls_probs = logits.softmax(dim=-1)[:, :, 0]
     if return_keys:
-        extras.keys = k.mean(dim=1)
+        fused_keys = (kernels is not None and kernels.select == "fused" and k.dtype == torch.float32
+                      and k.device.type == "cpu" and not _exporting() and not (torch.is_grad_enabled() and k.requires_grad))
+        extras.keys = ops.head_mean(k) if fused_keys else k.mean(dim=1)  # the same numbers
     return out.transpose(1, 2).reshape(B, N, heads * D), extras
 
 

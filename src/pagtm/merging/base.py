@@ -29,7 +29,9 @@ class ReductionMethod:
     # What other code needs to know, declared here so that evaluation, figures and caches name no method:
     label = ""  # how legends and figures name it (default: ``name``)
     style: tuple[str, str] | None = None  # (matplotlib colour, marker) of its curves; None: one is picked
-    fused_selection = False  # its pair selection can run pagtm's C++ kernel (cache keys record the path)
+    # its pair selection has a C++ pass of its own that rounds differently from its torch ops (cache
+    # keys record the path); the key-cosine matching below has one with the torch ops' numbers
+    fused_selection = False
     ablation: dict[str, dict] = {}  # Table II: label -> options, each row adding one component
     readings: dict[str, dict] = {}  # its paper's open readings (label -> options), for ``ablate --readings``
     reading_references: tuple[tuple[str, str, dict], ...] = ()  # (method, label, options) rows set beside them
@@ -89,6 +91,20 @@ class ReductionMethod:
         each source's best-scoring destination, the m best sources (:func:`select_pairs`)."""
         return select_pairs(self.scores(layer, keys, importance, state, src, dst), m)
 
+    def pairs(self, layer: int, keys: Tensor, importance: Tensor | None, state: TokenState,
+              src_idx: Tensor, dst_idx: Tensor, m: int) -> tuple[Tensor, Tensor]:
+        """The m merging pairs as token indices (src [B, m], dst [B, m]) among the candidates.
+        A method that keeps ToMe's key cosine (``scores`` and ``select`` not overridden) runs it
+        in one C++ op where the patch's policy says ``select="fused"`` (eager float32 on the CPU;
+        the same pairs, :func:`pagtm.kernels.ops.cosine_pairs`)."""
+        cls = type(self)
+        if (cls.scores is ReductionMethod.scores and cls.select is ReductionMethod.select
+                and self.kernels is not None and self.kernels.select == "fused" and keys.dtype == torch.float32
+                and keys.device.type == "cpu" and keys.stride(-1) == 1 and dst_idx.shape[1] > 0 and not _exporting()):
+            return ops.cosine_pairs(keys, src_idx, dst_idx, m)
+        src_pick, dst_pick = self.select(layer, keys, importance, state, src_idx, dst_idx, m)
+        return src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick)
+
     def merge_fn(self, layer: int) -> MergeFn:
         return weighted_mean
 
@@ -112,6 +128,18 @@ class ReductionMethod:
         return (self.kernels is not None and self.kernels.merge == "fused" and x.device.type == "cpu"
                 and not _exporting() and not (torch.is_grad_enabled() and x.requires_grad))
 
+    def _one_op_step(self, layer: int, x: Tensor, keys: Tensor, fn: MergeFn, k: int) -> bool:
+        """Whether this step is ToMe's matching end to end (the default split, scores and selection,
+        nothing protected, a mean or prune merge, no history) on a path the C++ step op takes:
+        the policy's ``select`` and ``merge`` both "fused", eager float32 keys on the CPU."""
+        cls = type(self)
+        base = ReductionMethod
+        return (cls.candidates is base.candidates and cls.scores is base.scores and cls.select is base.select
+                and cls.pairs is base.pairs and not (self.protects(self.cfg, layer) and k > 0) and not self.cfg.record
+                and not self.needs_importance(layer) and fn in (weighted_mean, prune)
+                and self.kernels.select == "fused" and self._fused_merge(x)
+                and keys.dtype == torch.float32 and keys.stride(-1) == 1)
+
     def attention_request(self, layer: int) -> dict[str, bool]:
         """Side outputs the attention of block ``layer`` must return."""
         imp = self.needs_importance(layer)
@@ -133,6 +161,15 @@ class ReductionMethod:
         """
         P = state.num_prefix
         B, n = x.shape[0], x.shape[1] - P
+        fn = self.merge_fn(layer)
+        if self._one_op_step(layer, x, extras.keys, fn, k):
+            # split, pairs and merge in one C++ op: the numbers of the steps below (csrc/cosine_pairs.cpp)
+            weights = self.merge_weights(layer, state, None)
+            x, state.size, state.pos, state.assign, _, _ = ops.bipartite_step(
+                x, extras.keys, weights, state.size, state.pos, state.assign, m, P, self.cfg.token_order == "tome",
+                "mean" if fn is weighted_mean else "prune")
+            state.merged = True
+            return x
         keys = extras.keys[:, P:]
         importance = self.importance(extras, P) if self.needs_importance(layer) else None
         protected = None
@@ -140,10 +177,9 @@ class ReductionMethod:
             top = importance.topk(k, dim=1).indices
             protected = torch.zeros(B, n, dtype=torch.bool, device=x.device).scatter(1, top, True)
         src_idx, dst_idx, recorded = self.candidates(layer, keys, importance, protected, k, m)
-        src_pick, dst_pick = self.select(layer, keys, importance, state, src_idx, dst_idx, m)
-        src, dst = src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick)
+        src, dst = self.pairs(layer, keys, importance, state, src_idx, dst_idx, m)
         dst_set = dst_idx if self.cfg.token_order == "tome" else None
-        fn, weights = self.merge_fn(layer), self.merge_weights(layer, state, importance)
+        weights = self.merge_weights(layer, state, importance)
         if self.cfg.record:
             state.history.append({
                 "layer": layer + 1,

@@ -98,7 +98,9 @@ def _record_grid(ctx: MergeContext):
 
 
 def uses_kernels(cfg: MergeConfig, depth: int) -> tuple[bool, bool]:
-    """(needs PAGTM's explicit attention in some block, has a fused pair selection) for ``cfg``."""
+    """(needs PAGTM's explicit attention in some block, its fused pair selection rounds
+    differently from the torch ops, so cache keys record it) for ``cfg``. Every method's pair
+    selection has a fused pass (the policy's ``select``); only such a one changes numbers."""
     cls = method_class(cfg.method)
     method = cls(cfg, depth)
     attention = any(method.attention_request(layer)["return_importance"] for layer in range(depth))
@@ -115,9 +117,9 @@ def apply_config(model: nn.Module, cfg: MergeConfig, kernels: str | dict | Kerne
     vit = host.vit
     blocks = host.blocks()
     if not isinstance(kernels, KernelPolicy):
-        needs_attention, needs_select = uses_kernels(cfg, len(blocks))
+        needs_attention, _ = uses_kernels(cfg, len(blocks))
         device = next(vit.parameters()).device
-        kernels = resolve_kernels(kernels, device, needs_attention, needs_select)
+        kernels = resolve_kernels(kernels, device, needs_attention, needs_select=True)
     ctx = MergeContext(cfg, host, len(blocks), kernels)
     for i, blk in enumerate(blocks):
         blk._pagtm_ctx = ctx

@@ -188,9 +188,112 @@ std::vector<at::Tensor> pair_best(const std::optional<at::Tensor>& cos_opt, cons
   return {best, arg};
 }
 
+// PAGTM's whole pair selection, from the keys to the pairs, as PAGTM.select's fused path runs it
+// (pagtm/merging/methods/pagtm.py): the attention penalty's per-image coefficient and its source
+// and destination terms, the normalised keys of the candidates, their cosine (ATen's bmm, as
+// there), pair_best above, each source's best plus its own term, ATen's argsort. Each float step
+// rounds as the torch op it replaces (Python's scalar / tensor is reciprocal times the scalar),
+// so the pairs are that path's.
+// keys [B, n, D] float32, rows contiguous; importance [B, n] float32 or undefined (no S_att in
+// this block); pos [B, n]; src_idx [B, ns], dst_idx [B, nd]; use_feat false: no S_feat; lambda_pos
+// 0: no S_pos; range_candidates: I_min/I_max over the candidates, else over all n tokens.
+// -> (src [B, m], dst [B, m]) token indices.
+std::vector<at::Tensor> pagtm_pairs(const at::Tensor& keys, const std::optional<at::Tensor>& importance_opt,
+                                    const at::Tensor& pos_in, const at::Tensor& src_in, const at::Tensor& dst_in,
+                                    int64_t width, int64_t m, bool use_feat, double lambda_feat, double lambda_pos,
+                                    double lambda_att, bool range_candidates, double eps) {
+  TORCH_CHECK(keys.dim() == 3 && keys.scalar_type() == at::kFloat && keys.stride(2) == 1,
+              "pagtm_pairs: keys must be float32 [B, n, D] with contiguous rows, got ", keys.scalar_type(), " ",
+              keys.sizes());
+  const int64_t B = keys.size(0), n = keys.size(1), D = keys.size(2);
+  const at::Tensor src_idx = src_in.contiguous(), dst_idx = dst_in.contiguous(), pos = pos_in.contiguous();
+  const int64_t ns = src_idx.size(1), nd = dst_idx.size(1);
+  TORCH_CHECK(src_idx.size(0) == B && dst_idx.size(0) == B && pos.size(0) == B && pos.size(1) == n,
+              "pagtm_pairs: src_idx, dst_idx and pos must have the keys' batch and tokens");
+  TORCH_CHECK(m >= 0 && m <= ns && nd > 0, "pagtm_pairs: cannot pick ", m, " pairs from ", ns, " sources and ", nd,
+              " destinations");
+  const int64_t* si = src_idx.data_ptr<int64_t>();
+  const int64_t* di = dst_idx.data_ptr<int64_t>();
+  for (int64_t r = 0; r < B * ns; ++r) TORCH_CHECK(si[r] >= 0 && si[r] < n, "pagtm_pairs: source index out of range");
+  for (int64_t r = 0; r < B * nd; ++r) TORCH_CHECK(di[r] >= 0 && di[r] < n, "pagtm_pairs: destination index out of range");
+  const auto fopts = keys.options();
+  at::Tensor dst_bias, src_bias;
+  if (importance_opt.has_value() && importance_opt->defined()) {
+    const at::Tensor imp = importance_opt->to(at::kFloat).contiguous();
+    TORCH_CHECK(imp.dim() == 2 && imp.size(0) == B && imp.size(1) == n, "pagtm_pairs: importance must be [B, n]");
+    dst_bias = at::empty({B, nd}, fopts), src_bias = at::empty({B, ns}, fopts);
+    const float* ip = imp.data_ptr<float>();
+    float* db = dst_bias.data_ptr<float>();
+    float* sbp = src_bias.data_ptr<float>();
+    for (int64_t b = 0; b < B; ++b) {
+      const float* row = ip + b * n;
+      float lo = std::numeric_limits<float>::infinity(), hi = -std::numeric_limits<float>::infinity();
+      auto see = [&](float v) {
+        if (std::isnan(v) || std::isnan(lo)) lo = hi = std::numeric_limits<float>::quiet_NaN();
+        else lo = std::min(lo, v), hi = std::max(hi, v);
+      };
+      if (range_candidates) {
+        for (int64_t i = 0; i < ns; ++i) see(row[si[b * ns + i]]);
+        for (int64_t j = 0; j < nd; ++j) see(row[di[b * nd + j]]);
+      } else {
+        for (int64_t t = 0; t < n; ++t) see(row[t]);
+      }
+      const float span = (hi - lo) + static_cast<float>(eps);
+      const float coef = -((1.f / span) * static_cast<float>(0.5 * lambda_att));
+      for (int64_t j = 0; j < nd; ++j) db[b * nd + j] = coef * row[di[b * nd + j]];
+      for (int64_t i = 0; i < ns; ++i) sbp[b * ns + i] = coef * row[si[b * ns + i]];
+    }
+  }
+  at::Tensor cos;
+  if (use_feat) {
+    const at::Tensor norm = at::linalg_vector_norm(keys, 2, at::IntArrayRef{-1}, true, c10::nullopt);
+    const float* kp = keys.data_ptr<float>();
+    const float* np_ = norm.data_ptr<float>();
+    const int64_t sb = keys.stride(0), sr = keys.stride(1);
+    at::Tensor a = at::empty({B, ns, D}, fopts), d = at::empty({B, nd, D}, fopts);
+    float* ap = a.data_ptr<float>();
+    float* dp = d.data_ptr<float>();
+    at::parallel_for(0, B * (ns + nd), 64, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        const int64_t b = r / (ns + nd), i = r % (ns + nd);
+        const int64_t t = i < ns ? si[b * ns + i] : di[b * nd + (i - ns)];
+        const float* row = kp + b * sb + t * sr;
+        const float den = std::max(np_[b * n + t], 1e-12f);
+        float* out = i < ns ? ap + (b * ns + i) * D : dp + (b * nd + (i - ns)) * D;
+        for (int64_t c = 0; c < D; ++c) out[c] = row[c] / den;
+      }
+    });
+    cos = at::bmm(a, d.transpose(1, 2));
+  }
+  const at::Tensor src_pos = at::gather(pos, 1, src_idx), dst_pos = at::gather(pos, 1, dst_idx);
+  auto best_arg = pair_best(cos.defined() ? std::optional<at::Tensor>(cos) : std::nullopt, src_pos, dst_pos, width,
+                            dst_bias.defined() ? std::optional<at::Tensor>(dst_bias) : std::nullopt, lambda_feat,
+                            lambda_pos, eps);
+  at::Tensor best = best_arg[0];
+  if (src_bias.defined()) best = best + src_bias;
+  const at::Tensor pick = at::argsort(best, -1, true).slice(1, 0, m).contiguous();
+  at::Tensor src = at::empty({B, m}, src_idx.options()), dst = at::empty({B, m}, src_idx.options());
+  const int64_t* pp = pick.data_ptr<int64_t>();
+  const int64_t* ap = best_arg[1].data_ptr<int64_t>();
+  int64_t* so = src.data_ptr<int64_t>();
+  int64_t* dso = dst.data_ptr<int64_t>();
+  for (int64_t b = 0; b < B; ++b) {
+    for (int64_t j = 0; j < m; ++j) {
+      const int64_t i = pp[b * m + j];
+      so[b * m + j] = si[b * ns + i];
+      dso[b * m + j] = di[b * nd + ap[b * ns + i]];
+    }
+  }
+  return {src, dst};
+}
+
 }  // namespace
 
 TORCH_LIBRARY_FRAGMENT(pagtm_kernels, m) {
+  m.def("pagtm_pairs(Tensor keys, Tensor? importance, Tensor pos, Tensor src_idx, Tensor dst_idx, int width, int m, "
+        "bool use_feat, float lambda_feat, float lambda_pos, float lambda_att, bool range_candidates, float eps) "
+        "-> Tensor[]");
+  m.impl("pagtm_pairs", c10::DispatchKey::CPU, &pagtm_pairs);
   m.def("pair_best(Tensor? cos, Tensor src_pos, Tensor dst_pos, int width, Tensor? dst_bias, float alpha, "
         "float lambda_pos, float eps) -> Tensor[]");
   m.impl("pair_best", c10::DispatchKey::CPU, &pair_best);

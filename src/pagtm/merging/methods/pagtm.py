@@ -211,6 +211,21 @@ class PAGTM(ReductionMethod):
                 scores = bias.expand(B, ns, nd)
             return select_pairs(scores, m, src_bias)
 
+    def pairs(self, layer: int, keys: Tensor, importance: Tensor | None, state: TokenState,
+              src_idx: Tensor, dst_idx: Tensor, m: int) -> tuple[Tensor, Tensor]:
+        """:meth:`select`'s pairs as token indices; where its fused path applies (eager float32
+        keys on the CPU, ``select="fused"``), the whole selection as one C++ op with that path's
+        numbers (:func:`pagtm.kernels.ops.pagtm_pairs`)."""
+        cfg = self.cfg
+        fused = self.kernels is not None and self.kernels.select == "fused"
+        if (fused and keys.dtype == torch.float32 and keys.device.type == "cpu" and keys.stride(-1) == 1
+                and dst_idx.shape[1] > 0 and not _exporting() and not torch.is_autocast_enabled("cpu")):
+            att = cfg.use_att_penalty and self._attention_active(layer)
+            return ops.pagtm_pairs(keys, importance if att else None, state.pos, src_idx, dst_idx, state.grid[1], m,
+                                   cfg.use_feat, cfg.lambda_feat, cfg.lambda_pos if cfg.use_pos else 0.0,
+                                   cfg.lambda_att, cfg.importance_range == "candidates", cfg.eps)
+        return super().pairs(layer, keys, importance, state, src_idx, dst_idx, m)
+
     @classmethod
     def check_options(cls, cfg) -> None:
         if not (cfg.use_feat or cfg.use_pos or cfg.use_att_penalty):
