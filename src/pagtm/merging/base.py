@@ -137,7 +137,7 @@ class ReductionMethod:
         return (cls.candidates is base.candidates and cls.scores is base.scores and cls.select is base.select
                 and cls.pairs is base.pairs and not (self.protects(self.cfg, layer) and k > 0) and not self.cfg.record
                 and not self.needs_importance(layer) and fn in (weighted_mean, prune)
-                and self.kernels.select == "fused" and self._fused_merge(x)
+                and self._fused_merge(x) and self.kernels.select == "fused"
                 and keys.dtype == torch.float32 and keys.stride(-1) == 1)
 
     def attention_request(self, layer: int) -> dict[str, bool]:
