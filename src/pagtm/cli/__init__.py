@@ -19,7 +19,7 @@ from ..errors import InputError
 from ..merging import registry  # the method registry, read at call time (imports torch)
 from .options import (METHODS_DEFAULT_HELP, PATCH, POSITIVE, _check_configs, _check_model, _check_writable,
                       _encoding_options, _figure_path_cb, _layers_cb, _method_cb, _method_list_cb, _methods_cb,
-                      _opts_cb, _ratio_cb, _ratios_cb, _size_cb, _weights_cb, common_options)
+                      _kernels_cb, _opts_cb, _ratio_cb, _ratios_cb, _size_cb, _weights_cb, common_options)
 
 
 # -- errors ----------------------------------------------------------------------------------------
@@ -203,10 +203,15 @@ def main(debug: bool) -> None:
 @click.option("--nprobe", default=None, type=POSITIVE, help="IVF cells searched")
 @click.option("--pq-m", default=16, show_default=True, type=POSITIVE)
 @click.option("--pq-bits", default=8, show_default=True, type=click.IntRange(1, 16))
-def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, **kw):
+@click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
+              help="a config.json from `pagtm tune`: its method, r, options, input size and precision")
+def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, config_path, **kw):
     """Recall@N of one configuration."""
     from ..vpr.evaluate import markdown
     from ..vpr.index import IndexKnobs
+
+    if config_path:
+        method, r, opts = _from_config(config_path, kw)
 
     evs = _evaluator(**kw, methods=[method], rs=[r], options=opts)
     ev = evs[0]
@@ -220,6 +225,18 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, **kw):
     text = markdown([res], ev.setup.aggregators, ns=(1, 5, 10, 20))
     click.echo(text)
     _write(Path(kw["out"]), "eval", [res], _meta(evs, _command_line(), "eval"), text)
+
+
+def _from_config(path, kw: dict) -> tuple[str, float, dict]:
+    """(method, r, options) of a `pagtm tune` config; its input size, precision, model and weights
+    replace the command's (each named on stderr)."""
+    from ..vpr.tune import TunedConfig
+
+    cfg = TunedConfig.load(path)
+    kw.update(image_size=cfg.image_size, dtype=cfg.precision, model_name=cfg.model, weights=cfg.weights)
+    click.echo(f"--config {path}: {cfg.method} r={cfg.r:g} {cfg.options or ''} at {cfg.image_size}px, {cfg.precision}, "
+               f"{cfg.model}" + (f" ({cfg.weights})" if cfg.weights else ""), err=True)
+    return cfg.method, cfg.r, dict(cfg.options)
 
 
 @main.command("table")
@@ -596,6 +613,107 @@ def kernel_cmd():
                  for p, why in paths.items()]
         click.echo(f"{step}: " + "; ".join(cells))
     click.echo(f"default ({policy.request}): {policy.describe()}")
+
+
+@main.command("tune")
+@click.option("--data", default=None, help="a dataset with ground truth (as for `pagtm eval`): quality is Recall@1")
+@click.option("--images", "images_dir", default=None, type=click.Path(file_okay=False),
+              help="a folder of your own map images, no labels: quality is top-1 agreement with the unreduced model "
+                   "(leave-one-out retrieval)")
+@click.option("--model", "model_name", default="dinov2_vits14", show_default=True, help="architecture")
+@click.option("--weights", default=None, callback=_weights_cb, help="checkpoint path or 'hub' (default: embedded)")
+@click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb,
+              help="the full input side (the reference; smaller sides are searched)")
+@click.option("--batch-size", default=1, show_default=True, type=POSITIVE, help="the batch latency is measured at")
+@click.option("--budget-ms", default=None, type=float, help="target: the best quality within this many ms per image")
+@click.option("--max-drop", default=None, type=float,
+              help="target: the fastest within this many points of the unreduced model's quality")
+@click.option("--agg", "aggregator", default="gem", show_default=True, help="the aggregator quality is measured with")
+@click.option("--methods", default=None, callback=_methods_cb, help="methods searched (default: every registered one)")
+@click.option("--r", "rs", default="0.3,0.5,0.7", show_default=True, callback=_ratios_cb, help="coarse ratios")
+@click.option("--size-steps", default=2, show_default=True, type=click.IntRange(0, 10),
+              help="the methods also at the input side minus 2k patches, k = 1..N")
+@click.option("--precisions", default=None, help="comma-separated (default: what this CPU runs natively)")
+@click.option("--repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per configuration")
+@click.option("--exhaustive", is_flag=True, help="evaluate the quality of every configuration (no pruning)")
+@click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images")
+@click.option("--out", default="runs/tune", show_default=True, type=click.Path(file_okay=False), help="output folder")
+@click.option("--kernels", default=None, callback=_kernels_cb, help="fast paths (as for `pagtm eval`)")
+def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budget_ms, max_drop, aggregator, methods,
+             rs, size_steps, precisions, repeats, exhaustive, limit, out, kernels):
+    """The best configuration for this machine, model and images: method x r x input size x
+    precision, latency measured here, quality on your images; writes config.json for --config."""
+    from .. import models
+    from ..bench.report import environment, machine_label
+    from ..cache import cache_dir
+    from ..vpr import Setup, open_dataset, tune as T
+    from ..vpr.download import resolve
+    from ..merging.hosts import find_host
+    from ..vpr.evaluate import model_id
+
+    if (data is None) == (images_dir is None):
+        raise click.BadParameter("give --data (with ground truth) or --images (a folder, no labels)", param_hint="--data")
+    if (budget_ms is None) == (max_drop is None):
+        raise click.BadParameter("give one target: --budget-ms or --max-drop", param_hint="--budget-ms")
+    _check_model(model_name, image_size, batch_size)
+    env = environment()
+    native = env.get("native_precisions") or ["fp32"]
+    chosen = [p.strip() for p in precisions.split(",")] if precisions else [p for p in native if p in ("fp32", "bf16")]
+    bad = [p for p in chosen if p not in ("fp32", "bf16")]
+    if bad:
+        raise click.BadParameter(f"{', '.join(bad)}: tune searches fp32 and bf16 on the CPU", param_hint="--precisions")
+    _check_writable(Path(out), "output folder --out")
+    listed = [m for m in (methods or []) if m != "none"]
+    space = T.Space(methods=listed, rs=rs, size_steps=size_steps, precisions=chosen)
+    model = models.load(model_name, weights).eval()
+    patch = find_host(model).patch_size()
+    cands = T.candidates(space, image_size, patch)
+    click.echo(f"{len(cands)} configurations to time at batch {batch_size} on {machine_label(env)} (about "
+               f"{len(cands) * (repeats + 2) * 2 * _seconds_per_forward(model, image_size, batch_size) / 60:.0f} min), "
+               "then quality where it can change the choice", err=True)
+    if data is not None:
+        dataset = open_dataset(resolve(data)).subset(limit).require_matches(False)
+        setup = Setup(aggregators=[aggregator], image_size=image_size, batch_size=8, model_id=model_id(model_name, weights),
+                      cache_dir=cache_dir(), kernels=kernels, weights=weights)
+        quality, kind = T.recall_quality(model, dataset, setup, aggregator), f"Recall@1 ({aggregator})"
+    else:
+        from ..vpr.datasets import list_images
+
+        files = list_images(Path(images_dir))[:limit]
+        quality = T.agreement_quality(model, files, image_size, 8, aggregator, kernels)
+        kind = f"top-1 agreement ({aggregator}, label-free)"
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(cands), desc="timing", unit="config")
+    result = T.tune(model, quality, image_size, batch_size, budget_ms, max_drop, space, repeats, exhaustive, kernels,
+                    Path(out) / "latency.json", machine_label(env), progress=lambda c: bar.update(1), quality_kind=kind)
+    bar.close()
+    click.echo(result.markdown())
+    click.echo(f"\n{result.evaluated} configurations evaluated for quality, the rest pruned. Chosen: "
+               + (result.choice.candidate.label if result.choice else "nothing") + f": {result.why}")
+    config = None
+    if result.choice is not None:
+        c = result.choice.candidate
+        config = T.TunedConfig(c.method, c.r, dict(c.options), c.size, c.precision, model_name, weights, batch_size,
+                               result.why, {**result.choice.row(), "machine": machine_label(env)})
+    meta = {"command": _command_line(), "env": env, "budget_ms": budget_ms, "max_drop": max_drop,
+            "batch_size": batch_size}
+    for path in T.write(result, Path(out), config, meta):
+        click.echo(f"wrote {path}", err=True)
+
+
+def _seconds_per_forward(model, size: int, batch: int) -> float:
+    """One warm forward of the unreduced model here, for the estimate printed up front."""
+    import time
+
+    import torch
+
+    x = torch.zeros(batch, 3, size, size)
+    with torch.inference_mode():
+        model.forward_features(x)
+        start = time.perf_counter()
+        model.forward_features(x)
+    return time.perf_counter() - start
 
 
 @main.command("methods")

@@ -1,0 +1,131 @@
+"""pagtm tune: the search logic on synthetic points (pruning, the front, the choice), the written
+configuration, and one end-to-end run on a few real images with a tiny search space."""
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+import pagtm
+from pagtm.errors import InputError
+from pagtm.vpr import tune as T
+
+
+def P(method, r, size, ms, quality=None, speedup=1.0):
+    return T.Point(T.Candidate(method, r, size), ms, speedup, 1.0, quality)
+
+
+def test_front_keeps_only_points_nothing_beats_on_both():
+    pts = [P("none", 0, 322, 10, 60), P("tome", 0.5, 322, 7, 58), P("pagtm", 0.5, 322, 7.5, 57),
+           P("tome", 0.7, 322, 5, 50), P("none", 0, 266, 6, 45), P("pagtm", 0.7, 322, 4, None)]
+    assert [p.candidate.label for p in T.pareto_front(pts)] == ["tome r=0.7 @322px", "tome r=0.5 @322px",
+                                                                 "unreduced @322px"]
+
+
+def test_budget_evaluates_the_smallest_r_of_each_chain_that_fits():
+    pts = [P("tome", 0.3, 322, 9), P("tome", 0.5, 322, 7), P("tome", 0.7, 322, 5), P("tome", 0.3, 294, 6.5),
+           P("none", 0, 294, 7.5), P("none", 0, 280, 6.9), P("none", 0, 266, 6)]
+    keep = {p.candidate.label for p in T.to_evaluate_for_budget(pts, 7.0)}
+    # tome r=0.7 @322 is dominated by r=0.5 of its chain; the 266px input by the 280px one; 9 ms and 7.5 ms do not fit
+    assert keep == {"tome r=0.5 @322px", "tome r=0.3 @294px", "unreduced @280px"}
+
+
+def test_choice_for_a_budget_and_for_a_maximum_drop():
+    ref = P("none", 0, 322, 10, 60)
+    pts = [P("tome", 0.5, 322, 7, 58), P("pagtm", 0.5, 322, 6.8, 58), P("none", 0, 280, 6.5, 55), P("tome", 0.7, 322, 5, 50)]
+    pick, why = T.choose(pts, ref, budget_ms=7.0)
+    assert pick.candidate.label == "pagtm r=0.5 @322px" and "within 7 ms" in why  # same quality: the faster
+    pick, _ = T.choose(pts, ref, max_drop=5.0)
+    assert pick.candidate.label == "unreduced @280px"  # the fastest within 5 points of 60
+    pick, _ = T.choose(pts + [ref], ref, max_drop=0.0)
+    assert pick is ref
+    assert T.choose(pts, ref, budget_ms=1.0)[0] is None
+
+
+def test_search_for_a_maximum_drop_stops_at_the_first_that_passes():
+    ref = P("none", 0, 322, 10)
+    truth = {"tome r=0.7 @322px": 40, "tome r=0.5 @322px": 57, "tome r=0.3 @322px": 59}
+    pts = [P("tome", 0.3, 322, 9), P("tome", 0.5, 322, 7), P("tome", 0.7, 322, 5)]
+    seen = []
+
+    def evaluate(p):
+        seen.append(p.candidate.label)
+        p.quality = 60.0 if p is ref else truth[p.candidate.label]
+
+    pick, _, _ = T.search(pts, ref, evaluate, max_drop=3.0)
+    assert pick.candidate.label == "tome r=0.5 @322px"
+    assert "tome r=0.3 @322px" not in seen  # slower than a configuration that already passed: never evaluated
+
+
+def test_search_needs_exactly_one_target():
+    ref = P("none", 0, 322, 10, 60)
+    with pytest.raises(ValueError, match="exactly one target"):
+        T.search([], ref, lambda p: None)
+
+
+def test_config_round_trip_and_apply(tmp_path, vits14):
+    cfg = T.TunedConfig("tome", 0.5, {"prop_attn": False}, 294, "fp32")
+    path = cfg.save(tmp_path / "config.json")
+    back = T.TunedConfig.load(path)
+    assert back == cfg
+    pagtm.apply(vits14, config=path)
+    try:
+        ctx = pagtm.context(vits14)
+        assert ctx.cfg.method == "tome" and ctx.cfg.r == 0.5 and ctx.cfg.prop_attn is False
+    finally:
+        pagtm.remove(vits14)
+
+
+@pytest.mark.parametrize("text,match", [("{", "not JSON"), ('{"a": 1}', "not a pagtm configuration"),
+                                        ('{"format": "pagtm-config/1", "method": "tome", "r": 0.5, "colour": 1}',
+                                         "unknown field"),
+                                        ('{"format": "pagtm-config/1", "method": "tome", "r": 0.5, '
+                                         '"options": {"lambda_pos": 1}}', "lambda_pos")])
+def test_a_bad_config_is_refused_naming_why(tmp_path, text, match):
+    path = tmp_path / "config.json"
+    path.write_text(text)
+    with pytest.raises((InputError, ValueError), match=match):
+        T.TunedConfig.load(path)
+
+
+def test_label_free_agreement_is_full_for_the_reference_itself():
+    import numpy as np
+
+    d = np.random.default_rng(0).normal(size=(12, 8))
+    value, ci = T.self_retrieval_agreement(d, d)
+    assert value == 100.0 and ci == (100.0, 100.0)
+    value, _ = T.self_retrieval_agreement(d, np.random.default_rng(1).normal(size=(12, 8)))
+    assert value < 100.0
+
+
+def test_tune_end_to_end_then_eval_with_its_config(gardens, tmp_path, monkeypatch):
+    """A tiny search on six GardensPoint places: the front, the choice and config.json; `pagtm eval
+    --config` with it gives the Recall tune reported; and label-free on a folder of images."""
+    from pagtm.cli import main
+
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "tune"
+    common = ["--size", "112", "--methods", "tome", "--r", "0.5", "--size-steps", "0", "--repeats", "1",
+              "--agg", "cls", "--kernels", "torch"]
+    res = CliRunner().invoke(main, ["tune", "--data", str(gardens), "--limit", "6", "--budget-ms", "100000",
+                                    "--out", str(out), *common])
+    assert res.exit_code == 0, res.output
+    report = json.loads((out / "tune.json").read_text())
+    config = json.loads((out / "config.json").read_text())
+    chosen = report["choice"]
+    assert config["method"] == chosen["method"] and config["image_size"] == chosen["size"]
+    res = CliRunner().invoke(main, ["eval", "--data", str(gardens), "--limit", "6", "--agg", "cls", "--kernels", "torch",
+                                    "--config", str(out / "config.json"), "--out", str(tmp_path / "eval")])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((tmp_path / "eval" / "eval.json").read_text())["rows"]
+    assert rows[0]["cls_R@1"] == chosen["quality"]
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    for p in sorted((gardens / "day_left").glob("*.jpg"))[:5]:
+        (folder / p.name).symlink_to(p)
+    res = CliRunner().invoke(main, ["tune", "--images", str(folder), "--max-drop", "50", "--out", str(tmp_path / "lf"),
+                                    *common])
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "lf" / "tune.json").read_text())
+    assert report["quality"].startswith("top-1 agreement") and report["reference"]["quality"] == 100.0
