@@ -1,6 +1,6 @@
 """One frame at a time: batch-1 (and batch-8) latency of the merging methods against the
 unreduced model and the unreduced model at the input size of equal FLOPs, with the merge step in
-torch ops and in its fused C++ pass, cold (first forward at the size) and warm, paired ratios.
+torch ops and in pagtm's C++ kernels (kernels="torch" against "auto"), cold (first forward at the size) and warm, paired ratios.
 
     python benchmarks/batch1.py --batch-sizes 1,8 --rs 0.5 --out runs/batch1.json
 
@@ -53,10 +53,10 @@ def main() -> None:
         models, sizes, ideal = {"none": base}, {"none": args.size}, {"none": 1.0}
         for r in [float(v) for v in args.rs.split(",")]:
             for method in args.methods.split(","):
-                for merge in ("torch", "fused"):
-                    label = f"{method}@{r:g} merge={merge}"
+                for kernels in ("torch", "auto"):
+                    label = f"{method}@{r:g} kernels={kernels}"
                     m = copy.deepcopy(base)
-                    pagtm.apply(m, method, r=r, kernels={"merge": merge})
+                    pagtm.apply(m, method, r=r, kernels=kernels)
                     g = count_flops(m, torch.zeros(1, 3, args.size, args.size)).gflops()
                     models[label], sizes[label], ideal[label] = m, args.size, full / g
             side = equal_flops_size(base, args.size, method, r)

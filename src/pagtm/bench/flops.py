@@ -96,9 +96,10 @@ def count_flops(model: torch.nn.Module, images: torch.Tensor) -> FlopReport:
     merge = 0
     kernels = None
     if ctx is not None:  # count the reduction steps apart, without a branch in the block forward
-        # the C++ attention kernels are opaque to the counter: count the torch ops of the same maths
+        # the C++ kernels are opaque to the counter: count the torch ops of the same maths
         kernels = ctx.kernels
-        ctx.kernels = replace(kernels, attention={d: "torch" for d in DTYPES})
+        ctx.kernels = ctx.method.kernels = replace(kernels, attention={d: "torch" for d in DTYPES}, select="torch",
+                                                   merge="torch")
         reduce = ctx.method.reduce
 
         def counted(*args):
@@ -115,7 +116,7 @@ def count_flops(model: torch.nn.Module, images: torch.Tensor) -> FlopReport:
     finally:
         if ctx is not None:
             del ctx.method.reduce
-            ctx.kernels = kernels
+            ctx.kernels = ctx.method.kernels = kernels
     by_op: dict[str, int] = {}
     for op, n in counter.get_flop_counts()["Global"].items():
         by_op[_op_name(op)] = by_op.get(_op_name(op), 0) + int(n)

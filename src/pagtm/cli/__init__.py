@@ -521,13 +521,21 @@ def _index_settings(model_name, weights, image_size, method, r, opts, agg, dtype
 @click.option("--engine", default="local", show_default=True, type=click.Choice(["local", "ray"]),
               help="ray: Ray Data actors, one model each (local Ray, or RAY_ADDRESS's cluster)")
 @click.option("--workers", default=2, show_default=True, type=POSITIVE, help="Ray actors (--engine ray)")
+@click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
+              help="a config.json from `pagtm tune`: its method, r, options, input size and precision")
 def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size, batch_size, dtype, size_weighted,
-              threads, kind, nlist, pq_m, pq_bits, hnsw_m, shard_size, positions, append, strict, engine, workers):
+              threads, kind, nlist, pq_m, pq_bits, hnsw_m, shard_size, positions, append, strict, engine, workers,
+              config_path):
     """Encode a database folder into an index folder (shards + metadata + faiss index); resumable."""
     from tqdm.auto import tqdm
 
     from .. import models
     from ..vpr import index as vi
+
+    if config_path:
+        kw = {}
+        method, r, opts = _from_config(config_path, kw)
+        image_size, dtype, model_name, weights = kw["image_size"], kw["dtype"], kw["model_name"], kw["weights"]
 
     _check_model(model_name, image_size, batch_size)
     if method != "none":

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -64,8 +65,8 @@ class Candidate:
 
 @dataclass
 class Point:
-    """A candidate with what was measured: ``ms`` per image at the batch size (median), ``speedup``
-    the paired ratio to the unreduced model at full size, ``quality`` Recall@1 (%) or label-free
+    """A candidate with what was measured: ``ms`` per image at the batch size (the unreduced model's
+    median over the whole search divided by ``speedup``, the paired ratio to it), ``quality`` Recall@1 (%) or label-free
     top-1 agreement (%), with its 95% interval; None where not evaluated (pruned)."""
 
     candidate: Candidate
@@ -210,10 +211,12 @@ def _forward(model: nn.Module, cand: Candidate, batch: int, device) -> Callable[
 
 
 def measure_latency(model: nn.Module, cands: Sequence[Candidate], reference: Candidate, batch: int,
-                    repeats: int = 5, warmup: int = 2, kernels=None, progress=None) -> dict[Candidate, tuple[float, float]]:
-    """{candidate: (ms per image, paired speed-up against ``reference``)}: each candidate's forward
-    timed right after the reference's, ``repeats`` times after ``warmup`` forwards (one forward at
-    a size meets every token count of it), the model patched for each turn."""
+                    repeats: int = 5, warmup: int = 2, kernels=None,
+                    progress=None) -> dict[Candidate, tuple[float, float, float]]:
+    """{candidate: (ms per image, paired speed-up against ``reference``, the reference's ms per
+    image in the same turns)}: each candidate's forward timed right after the reference's,
+    ``repeats`` times after ``warmup`` forwards (one forward at a size meets every token count of
+    it), the model patched for each turn."""
     from ..bench.throughput import time_callables
 
     device = next(model.parameters()).device
@@ -234,7 +237,8 @@ def measure_latency(model: nn.Module, cands: Sequence[Candidate], reference: Can
             prepare = {ref_label: patch(reference), c.label: patch(c)}
             timings, _ = time_callables(runners, batch, repeats, warmup=warmup, prepare=prepare, baseline=ref_label)
             t = timings[c.label]
-            out[c] = (1000 * t.median / batch, t.speedup_adjacent or 1.0)
+            ref_ms = 1000 * statistics.median(t.baseline_seconds or t.seconds) / batch
+            out[c] = (1000 * t.median / batch, t.speedup_adjacent or 1.0, ref_ms)
             if progress is not None:
                 progress(c)
     merging.remove(model)
@@ -400,13 +404,21 @@ def tune(model: nn.Module, quality: Callable[[Candidate], tuple[float, tuple[flo
     cached = _read_latency(latency_cache, machine, batch)
 
     def measure(cs: Sequence[Candidate]) -> list[Point]:
-        todo = [c for c in [reference] + list(cs) if c.label not in cached]
-        if todo:
-            got = measure_latency(model, todo, reference, batch, repeats, kernels=kernels, progress=progress)
-            for c, (ms, sp) in got.items():
-                cached[c.label] = {"ms": ms, "speedup": sp, "gflops": flops(model, c)}
-            _write_latency(latency_cache, machine, batch, cached)
-        return [Point(c, cached[c.label]["ms"], cached[c.label]["speedup"], cached[c.label]["gflops"]) for c in cs]
+        for c in [reference] + list(cs):
+            if c.label in cached:
+                if progress is not None and c != reference:
+                    progress(c)
+                continue
+            (ms, sp, ref_ms), = measure_latency(model, [c], reference, batch, repeats, kernels=kernels).values()
+            cached[c.label] = {"ms": ms, "speedup": sp, "reference_ms": ref_ms, "gflops": flops(model, c)}
+            _write_latency(latency_cache, machine, batch, cached)  # after each: an interrupted search resumes here
+            if progress is not None and c != reference:
+                progress(c)
+        # latency = the reference's median over the whole search / the paired speed-up: on a shared
+        # machine the load drifts within seconds, and a paired ratio is what survives it
+        ref_ms = statistics.median(v["reference_ms"] for v in cached.values())
+        return [Point(c, ref_ms / cached[c.label]["speedup"], cached[c.label]["speedup"], cached[c.label]["gflops"])
+                for c in cs]
 
     ref_point = measure([reference])[0]
     ref_point.speedup = 1.0
@@ -446,7 +458,8 @@ def _read_latency(path: Path | None, machine: str, batch: int) -> dict:
         raw = json.loads(Path(path).read_text())
     except json.JSONDecodeError:
         return {}
-    return dict(raw.get(f"{machine} | batch {batch} | torch {torch.__version__}", {}))
+    table = raw.get(f"{machine} | batch {batch} | torch {torch.__version__}", {})
+    return {k: v for k, v in table.items() if {"speedup", "reference_ms", "gflops"} <= set(v)}
 
 
 def _write_latency(path: Path | None, machine: str, batch: int, table: dict) -> None:
@@ -481,9 +494,10 @@ def recall_quality(model: nn.Module, dataset, setup, aggregator: str = "gem"):
 
     def quality(c: Candidate):
         ev = evaluator(c.size, c.precision)
-        res = ev.run(c.method, c.r, label=c.label, **dict(c.options))
+        label = f"{c.method} @{c.size}px"  # the evaluator adds r
+        res = ev.run(c.method, c.r, label=label, **dict(c.options))
         ref, _ = evaluator(setup.image_size, "fp32").descriptors("none", 0.0, "baseline")
-        desc, _ = ev.descriptors(c.method, c.r, c.label, **dict(c.options))
+        desc, _ = ev.descriptors(c.method, c.r, label, **dict(c.options))
         drift = descriptor_drift(ref[aggregator], desc[aggregator])
         return res.recalls[aggregator][1], res.ci95[aggregator][1], drift
 
