@@ -417,11 +417,11 @@ def tune(model: nn.Module, quality: Callable[[Candidate], tuple[float, tuple[flo
         # latency = the reference's median over the whole search / the paired speed-up: on a shared
         # machine the load drifts within seconds, and a paired ratio is what survives it
         ref_ms = statistics.median(v["reference_ms"] for v in cached.values())
-        return [Point(c, ref_ms / cached[c.label]["speedup"], cached[c.label]["speedup"], cached[c.label]["gflops"])
-                for c in cs]
+        return [Point(c, ref_ms / (1.0 if c == reference else cached[c.label]["speedup"]),
+                      1.0 if c == reference else cached[c.label]["speedup"], cached[c.label]["gflops"]) for c in cs]
 
     ref_point = measure([reference])[0]
-    ref_point.speedup = 1.0
+    ref_point.speedup = 1.0  # by definition; its ms is the median of every pairing's reference
     points = measure(cands)
     evaluated = 0
 
