@@ -421,6 +421,18 @@ def plot_group() -> None:
     """Figures from results."""
 
 
+@plot_group.command("pareto")
+@click.option("--tune", "tune_path", required=True, type=click.Path(exists=True, dir_okay=False),
+              help="tune.json from pagtm tune")
+@click.option("--out", default="runs/pareto.png", show_default=True, callback=_figure_path_cb)
+def pareto_cmd(tune_path, out):
+    """Quality vs measured latency of what `pagtm tune` evaluated: the front, the choice, the budget."""
+    from ..viz.pareto import load_tune, plot_pareto
+
+    _check_writable(Path(out).parent, "output folder of --out")
+    click.echo(f"wrote {plot_pareto(load_tune(tune_path), out)}")
+
+
 @plot_group.command("curves")
 @click.option("--table", "table_path", required=True, type=click.Path(exists=True, dir_okay=False),
               help="table.json from pagtm table")
