@@ -114,6 +114,10 @@ def test_tune_end_to_end_then_eval_with_its_config(gardens, tmp_path, monkeypatc
     config = json.loads((out / "config.json").read_text())
     chosen = report["choice"]
     assert config["method"] == chosen["method"] and config["image_size"] == chosen["size"]
+    res = CliRunner().invoke(main, ["bench", "--config", str(out / "config.json"), "--no-time", "--out",
+                                    str(tmp_path / "bench")])
+    assert res.exit_code == 0, res.output
+    assert f"| {config['method']} | {config['r']:g} |" in res.output
     res = CliRunner().invoke(main, ["plot", "pareto", "--tune", str(out / "tune.json"), "--out", str(tmp_path / "p.png")])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "p.png").stat().st_size > 0 and (tmp_path / "p.svg").is_file()

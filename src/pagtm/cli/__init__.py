@@ -333,12 +333,24 @@ def ablate_cmd(method, r, readings, **kw):
               help="glibc malloc keeps freed memory instead of unmapping it (no page faults per forward; "
                    "what jemalloc/tcmalloc also give). Off: the default allocator, as most users run")
 @click.option("--out", default="runs/bench", show_default=True, type=click.Path(file_okay=False))
+@click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
+              help="a config.json from `pagtm tune`: that configuration (and its input size, precision) against the "
+                   "unreduced model")
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
-              memory, salad_head, threads, keep_freed_memory, out):
+              memory, salad_head, threads, keep_freed_memory, out, config_path):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from ..bench.allocator import choose_allocator
     from ..bench.run import BenchSetup, run
     from ..bench.throughput import keep_kernels_cached
+
+    if config_path:  # the tuned configuration against the unreduced model
+        kw: dict = {}
+        method, r, opts = _from_config(config_path, kw)
+        if opts:
+            raise click.BadParameter("pagtm bench runs each method's published defaults; this config sets options "
+                                     f"{opts}", param_hint="--config")
+        methods, rs = ["none"] + ([method] if method != "none" else []), [r if method != "none" else 0.5]
+        image_size, dtype, model_name = kw["image_size"], kw["dtype"], kw["model_name"]
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
     try:
@@ -380,10 +392,16 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
 @click.option("--batch-size", default=1, show_default=True, type=POSITIVE, help="batch of the exported (static) shape")
 @click.option("--check/--no-check", default=True, show_default=True,
               help="run the file in onnxruntime and compare with torch")
-def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_size, check):
+@click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
+              help="a config.json from `pagtm tune`: its method, r, options and input size")
+def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_size, check, config_path):
     """Write the patched model as ONNX (opset 18: onnxruntime and OpenVINO read it).
 
     Outputs cls [B, C], patch_tokens [B, n, C] and token_size [B, n]."""
+    if config_path:
+        kw: dict = {}
+        method, r, opts = _from_config(config_path, kw)
+        image_size, model_name, weights = kw["image_size"], kw["model_name"], kw["weights"]
     import numpy as np
     import torch
 
