@@ -57,9 +57,9 @@ def test_search_for_a_maximum_drop_stops_at_the_first_that_passes():
     assert "tome r=0.3 @322px" not in seen  # slower than a configuration that already passed: never evaluated
 
 
-def test_search_needs_exactly_one_target():
+def test_search_needs_a_budget_or_a_maximum_drop():
     ref = P("none", 0, 322, 10, 60)
-    with pytest.raises(ValueError, match="exactly one target"):
+    with pytest.raises(ValueError, match="exactly one of budget_ms and max_drop"):
         T.search([], ref, lambda p: None)
 
 

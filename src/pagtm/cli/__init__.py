@@ -663,9 +663,9 @@ def kernel_cmd():
 @click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb,
               help="the full input side (the reference; smaller sides are searched)")
 @click.option("--batch-size", default=1, show_default=True, type=POSITIVE, help="the batch latency is measured at")
-@click.option("--budget-ms", default=None, type=float, help="target: the best quality within this many ms per image")
+@click.option("--budget-ms", default=None, type=float, help="the best quality within this many ms per image")
 @click.option("--max-drop", default=None, type=float,
-              help="target: the fastest within this many points of the unreduced model's quality")
+              help="or: the fastest within this many points of the unreduced model's quality")
 @click.option("--agg", "aggregator", default="gem", show_default=True, help="the aggregator quality is measured with")
 @click.option("--methods", default=None, callback=_methods_cb, help="methods searched (default: every registered one)")
 @click.option("--r", "rs", default="0.3,0.5,0.7", show_default=True, callback=_ratios_cb, help="coarse ratios")
@@ -692,7 +692,7 @@ def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budg
     if (data is None) == (images_dir is None):
         raise click.BadParameter("give --data (with ground truth) or --images (a folder, no labels)", param_hint="--data")
     if (budget_ms is None) == (max_drop is None):
-        raise click.BadParameter("give one target: --budget-ms or --max-drop", param_hint="--budget-ms")
+        raise click.BadParameter("give one of --budget-ms and --max-drop", param_hint="--budget-ms")
     _check_model(model_name, image_size, batch_size)
     env = environment()
     native = env.get("native_precisions") or ["fp32"]

@@ -3,7 +3,7 @@
 A user who wants a faster backbone can also feed a smaller image. :func:`tune` searches method x
 r x input size x precision (the unreduced model at smaller inputs included), measures each
 configuration's latency on this machine (paired against the unreduced model at full size, warm,
-interleaved) and its quality on the user's images, and picks one for a target:
+interleaved) and its quality on the user's images, and picks one for what the user asks:
 
 - ``budget_ms``: the best quality within that many milliseconds per image at the batch size;
 - ``max_drop``: the fastest configuration within that many points of the unreduced model.
@@ -141,8 +141,8 @@ def to_evaluate_for_budget(points: Sequence[Point], budget_ms: float) -> list[Po
 
 def choose(points: Sequence[Point], reference: Point, budget_ms: float | None = None,
            max_drop: float | None = None) -> tuple[Point | None, str]:
-    """The configuration for the target among the evaluated points, and why (one sentence).
-    Ties in quality go to the faster one; None (with the reason) where nothing meets the target."""
+    """The configuration asked for (a budget or a maximum drop) among the evaluated points, and why (one sentence).
+    Ties in quality go to the faster one; None (with the reason) where nothing meets it."""
     done = [reference] + [p for p in points if p.quality is not None and p is not reference]
     if budget_ms is not None:
         fits = [p for p in done if p.ms <= budget_ms]
@@ -167,7 +167,7 @@ def search(points: Sequence[Point], reference: Point, evaluate: Callable[[Point]
     choice. ``evaluate(point)`` fills ``point.quality``; ``refine(choice)`` returns new latency-
     measured points near it (the fine stage). Returns (choice, why, every point)."""
     if (budget_ms is None) == (max_drop is None):
-        raise ValueError("give exactly one target: budget_ms or max_drop")
+        raise ValueError("give exactly one of budget_ms and max_drop")
     points = list(points)
     if reference.quality is None:
         evaluate(reference)
@@ -388,7 +388,7 @@ def tune(model: nn.Module, quality: Callable[[Candidate], tuple[float, tuple[flo
          space: Space | None = None, repeats: int = 5, exhaustive: bool = False, kernels=None,
          latency_cache: Path | None = None, machine: str = "", progress=None,
          quality_kind: str = "Recall@1") -> TuneResult:
-    """Search ``space`` for the target (module docstring). ``quality(candidate)`` returns
+    """Search ``space`` for ``budget_ms`` or ``max_drop`` (module docstring). ``quality(candidate)`` returns
     (quality %, its 95% interval, descriptor drift or None); the unreduced model at ``size`` is
     the reference. ``latency_cache``: a JSON file of measured latencies for ``machine`` (resume)."""
     space = space or Space()
