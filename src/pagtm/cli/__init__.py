@@ -707,7 +707,7 @@ def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budg
     patch = find_host(model).patch_size()
     cands = T.candidates(space, image_size, patch)
     click.echo(f"{len(cands)} configurations to time at batch {batch_size} on {machine_label(env)} (about "
-               f"{len(cands) * (repeats + 2) * 2 * _seconds_per_forward(model, image_size, batch_size) / 60:.0f} min), "
+               f"{T.timing_estimate(model, len(cands), image_size, batch_size, repeats) / 60:.0f} min), "
                "then quality where it can change the choice", err=True)
     if data is not None:
         dataset = open_dataset(resolve(data)).subset(limit).require_matches(False)
@@ -738,20 +738,6 @@ def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budg
             "batch_size": batch_size}
     for path in T.write(result, Path(out), config, meta):
         click.echo(f"wrote {path}", err=True)
-
-
-def _seconds_per_forward(model, size: int, batch: int) -> float:
-    """One warm forward of the unreduced model here, for the estimate printed up front."""
-    import time
-
-    import torch
-
-    x = torch.zeros(batch, 3, size, size)
-    with torch.inference_mode():
-        model.forward_features(x)
-        start = time.perf_counter()
-        model.forward_features(x)
-    return time.perf_counter() - start
 
 
 @main.command("methods")

@@ -245,6 +245,19 @@ def measure_latency(model: nn.Module, cands: Sequence[Candidate], reference: Can
     return out
 
 
+def timing_estimate(model: nn.Module, count: int, size: int, batch: int, repeats: int, warmup: int = 2) -> float:
+    """Seconds :func:`measure_latency` will take for ``count`` configurations, from one warm
+    forward of the unreduced model here (each turn runs it and the configuration, at most as slow)."""
+    import time
+
+    x = torch.zeros(batch, 3, size, size, device=next(model.parameters()).device)
+    with torch.inference_mode():
+        model.forward_features(x)
+        start = time.perf_counter()
+        model.forward_features(x)
+    return count * (repeats + warmup) * 2 * (time.perf_counter() - start)
+
+
 def flops(model: nn.Module, c: Candidate) -> float:
     """GFLOPs per image of ``c`` (the full count, attention included)."""
     from ..bench.flops import count_flops
