@@ -45,6 +45,18 @@ def same_groups(a: torch.Tensor, b: torch.Tensor) -> float:
     return same / total
 
 
+class Spy:
+    """Stands in for the built ops (``build._state["ops"]``): calls them, and lists in ``ran``
+    which C++ op the forward really called."""
+
+    def __init__(self, real, ran: list):
+        self._real, self._ran = real, ran
+
+    def __getattr__(self, name):
+        op = getattr(self._real, name)
+        return lambda *a: self._ran.append(name) or op(*a)
+
+
 def _forward(model, image, kernels, dtype):
     with torch.inference_mode(), pagtm.patched(model, "pagtm", 0.5, kernels=kernels):
         policy = pagtm.context(model).kernels
@@ -64,13 +76,8 @@ def test_each_attention_path_merges_as_torch(vits14, image, path, dtype):
     ran = []
     real = build._state["ops"]
 
-    class Spy:  # which C++ op the forward really called
-        def __getattr__(self, name):
-            op = getattr(real, name)
-            return lambda *a: ran.append(name) or op(*a)
-
     ref, ref_assign, _ = _forward(vits14, image, "torch", dtype)
-    build._state["ops"] = Spy()
+    build._state["ops"] = Spy(real, ran)
     try:  # only this step changed: the torch pair selection and unpadded keys, as in the reference
         out, assign, policy = _forward(vits14, image, {"attention": path, "select": "torch", "merge": "torch",
                                                        "pad_keys": False}, dtype)
@@ -106,12 +113,7 @@ def test_fused_pair_selection_merges_as_torch(vits14, image, dtype):
     ran = []
     real = build._state["ops"]
 
-    class Spy:
-        def __getattr__(self, name):
-            op = getattr(real, name)
-            return lambda *a: ran.append(name) or op(*a)
-
-    build._state["ops"] = Spy()
+    build._state["ops"] = Spy(real, ran)
     try:
         out, assign, policy = _forward(vits14, image, {"attention": "torch", "select": "fused", "merge": "torch",
                                                        "pad_keys": False}, dtype)
@@ -156,17 +158,12 @@ def test_fused_cosine_selection_gives_the_torch_numbers(vits14, image, dtype):
     real = build._state["ops"]
     ran = []
 
-    class Spy:
-        def __getattr__(self, name):
-            op = getattr(real, name)
-            return lambda *a: ran.append(name) or op(*a)
-
     cases = [("tome", {}, "torch"), ("tome", {}, "fused"), ("tome", {"token_order": "original"}, "fused"),
              ("tofu", {}, "fused"), ("pitome", {}, "torch"), ("topk", {}, "torch")]
     for method, kw, merge in cases:
         out = {}
         for select in ("torch", "fused"):
-            build._state["ops"] = Spy() if select == "fused" else real
+            build._state["ops"] = Spy(real, ran) if select == "fused" else real
             try:
                 kernels = {"attention": "torch", "select": select, "merge": merge, "pad_keys": False}
                 with torch.inference_mode(), pagtm.patched(vits14, method, 0.5, kernels=kernels, **kw):
@@ -203,17 +200,12 @@ def test_fused_merge_step_gives_the_torch_numbers(vits14, image, dtype):
     real = build._state["ops"]
     ran = []
 
-    class Spy:
-        def __getattr__(self, name):
-            op = getattr(real, name)
-            return lambda *a: ran.append(name) or op(*a)
-
     # every setting in float32; in bf16 one per merge function (mean, prune + MLERP, mean of Top-K's fuse)
     cases = MERGE_CASES if dtype == torch.float32 else [("tome", {}), ("tofu", {}), ("topk", {"fuse": True})]
     for method, kw in cases:
         out = {}
         for merge in ("torch", "fused"):
-            build._state["ops"] = Spy() if merge == "fused" else real
+            build._state["ops"] = Spy(real, ran) if merge == "fused" else real
             try:
                 kernels = {"attention": "torch", "select": "torch", "merge": merge, "pad_keys": False}
                 with torch.inference_mode(), pagtm.patched(vits14, method, 0.5, kernels=kernels, **kw):
@@ -234,12 +226,12 @@ def test_torch_request_runs_no_cpp_kernel(vits14, image):
     ran = []
     real = build._state["ops"]
 
-    class Spy:
+    class Lookups:  # any op looked up at all
         def __getattr__(self, name):
             ran.append(name)
             return getattr(real, name)
 
-    build._state["ops"] = Spy()
+    build._state["ops"] = Lookups()
     try:
         _, _, policy = _forward(vits14, image, "torch", torch.float32)
     finally:

@@ -24,6 +24,7 @@ import torch
 
 SOURCES = [Path(__file__).with_name("csrc") / name for name in ("softmax_colsum.cpp", "pair_best.cpp",
                                                                 "merge_apply.cpp", "cosine_pairs.cpp")]
+HEADERS = sorted(Path(__file__).with_name("csrc").glob("*.h"))  # included by the sources: in the digest too
 
 # Compiler flags per CPU capability torch reports: ATen's vector types for that instruction set
 # (its CPU_CAPABILITY_* macros) and the -m flags they need. Explicit, not -march=native, so a
@@ -77,7 +78,7 @@ def _build(verbose: bool, cap: str | None = None):
     # -fopenmp: ATen's parallel_for is OpenMP code inlined from its headers; linking libgomp
     # resolves to the libgomp.so.1 torch has already loaded (one OpenMP runtime, torch's threads).
     # the name carries the sources' digest: two pagtm versions on one machine never rebuild each other's
-    digest = hashlib.blake2b(b"".join(p.read_bytes() for p in SOURCES), digest_size=4).hexdigest()
+    digest = hashlib.blake2b(b"".join(p.read_bytes() for p in SOURCES + HEADERS), digest_size=4).hexdigest()
     load_extension(name=f"pagtm_kernels_{cap.lower()}_{digest}", sources=[str(p) for p in SOURCES], extra_cflags=flags,
                    extra_ldflags=["-fopenmp"], is_python_module=False, verbose=verbose)
     return torch.ops.pagtm_kernels

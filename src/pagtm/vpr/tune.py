@@ -263,7 +263,7 @@ def flops(model: nn.Module, c: Candidate) -> float:
     from ..bench.flops import count_flops
 
     device = next(model.parameters()).device
-    with merging.patched(model, c.method if c.method != "none" else "none", c.r, **dict(c.options)):
+    with merging.patched(model, c.method, c.r, **dict(c.options)):
         return count_flops(model, torch.zeros(1, 3, c.size, c.size, device=device)).gflops()
 
 

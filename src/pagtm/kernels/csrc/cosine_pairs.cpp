@@ -29,6 +29,8 @@
 #include <cmath>
 #include <vector>
 
+#include "candidates.h"
+
 namespace {
 
 // The first index of the largest of x[0:n] (n > 0), a NaN's if there is one (as torch.max).
@@ -59,28 +61,10 @@ std::vector<at::Tensor> cosine_pairs(const at::Tensor& keys, const at::Tensor& s
               "cosine_pairs: src_idx [B, ns] and dst_idx [B, nd] with B = ", B);
   TORCH_CHECK(m >= 0 && m <= ns && nd > 0, "cosine_pairs: cannot pick ", m, " pairs from ", ns, " sources and ", nd,
               " destinations");
-  const at::Tensor norm = at::linalg_vector_norm(keys, 2, at::IntArrayRef{-1}, true, c10::nullopt);
-  const float* kp = keys.data_ptr<float>();
-  const float* np_ = norm.data_ptr<float>();
-  const int64_t sb = keys.stride(0), sr = keys.stride(1);
+  pagtm_candidates::check_indices("cosine_pairs", src_idx, dst_idx, n);
   const int64_t* si = src_idx.data_ptr<int64_t>();
   const int64_t* di = dst_idx.data_ptr<int64_t>();
-  at::Tensor a = at::empty({B, ns, D}, keys.options()), d = at::empty({B, nd, D}, keys.options());
-  float* ap = a.data_ptr<float>();
-  float* dp = d.data_ptr<float>();
-  // normalised rows of the sources and of the destinations (IEEE division: torch's numbers)
-  for (int64_t r = 0; r < B * ns; ++r) TORCH_CHECK(si[r] >= 0 && si[r] < n, "cosine_pairs: source index ", si[r], " outside 0..", n - 1);
-  for (int64_t r = 0; r < B * nd; ++r) TORCH_CHECK(di[r] >= 0 && di[r] < n, "cosine_pairs: destination index ", di[r], " outside 0..", n - 1);
-  at::parallel_for(0, B * (ns + nd), 64, [&](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      const int64_t b = r / (ns + nd), i = r % (ns + nd);
-      const int64_t t = i < ns ? si[b * ns + i] : di[b * nd + (i - ns)];
-      const float* row = kp + b * sb + t * sr;
-      const float den = std::max(np_[b * n + t], 1e-12f);
-      float* out = i < ns ? ap + (b * ns + i) * D : dp + (b * nd + (i - ns)) * D;
-      for (int64_t c = 0; c < D; ++c) out[c] = row[c] / den;
-    }
-  });
+  const auto [a, d] = pagtm_candidates::normalized_rows(keys, src_idx, dst_idx);
   const at::Tensor s = at::matmul(a, d.transpose(1, 2));  // [B, ns, nd], contiguous
   const at::Tensor best = at::amax(s, -1);
   const at::Tensor pick = at::argsort(best, -1, true).slice(1, 0, m).contiguous();

@@ -20,6 +20,8 @@
 #include <limits>
 #include <vector>
 
+#include "candidates.h"
+
 namespace {
 using Vec = at::vec::Vectorized<float>;
 constexpr int64_t V = Vec::size();
@@ -212,10 +214,9 @@ std::vector<at::Tensor> pagtm_pairs(const at::Tensor& keys, const std::optional<
               "pagtm_pairs: src_idx, dst_idx and pos must have the keys' batch and tokens");
   TORCH_CHECK(m >= 0 && m <= ns && nd > 0, "pagtm_pairs: cannot pick ", m, " pairs from ", ns, " sources and ", nd,
               " destinations");
+  pagtm_candidates::check_indices("pagtm_pairs", src_idx, dst_idx, n);
   const int64_t* si = src_idx.data_ptr<int64_t>();
   const int64_t* di = dst_idx.data_ptr<int64_t>();
-  for (int64_t r = 0; r < B * ns; ++r) TORCH_CHECK(si[r] >= 0 && si[r] < n, "pagtm_pairs: source index out of range");
-  for (int64_t r = 0; r < B * nd; ++r) TORCH_CHECK(di[r] >= 0 && di[r] < n, "pagtm_pairs: destination index out of range");
   const auto fopts = keys.options();
   at::Tensor dst_bias, src_bias;
   if (importance_opt.has_value() && importance_opt->defined()) {
@@ -246,23 +247,7 @@ std::vector<at::Tensor> pagtm_pairs(const at::Tensor& keys, const std::optional<
   }
   at::Tensor cos;
   if (use_feat) {
-    const at::Tensor norm = at::linalg_vector_norm(keys, 2, at::IntArrayRef{-1}, true, c10::nullopt);
-    const float* kp = keys.data_ptr<float>();
-    const float* np_ = norm.data_ptr<float>();
-    const int64_t sb = keys.stride(0), sr = keys.stride(1);
-    at::Tensor a = at::empty({B, ns, D}, fopts), d = at::empty({B, nd, D}, fopts);
-    float* ap = a.data_ptr<float>();
-    float* dp = d.data_ptr<float>();
-    at::parallel_for(0, B * (ns + nd), 64, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t b = r / (ns + nd), i = r % (ns + nd);
-        const int64_t t = i < ns ? si[b * ns + i] : di[b * nd + (i - ns)];
-        const float* row = kp + b * sb + t * sr;
-        const float den = std::max(np_[b * n + t], 1e-12f);
-        float* out = i < ns ? ap + (b * ns + i) * D : dp + (b * nd + (i - ns)) * D;
-        for (int64_t c = 0; c < D; ++c) out[c] = row[c] / den;
-      }
-    });
+    const auto [a, d] = pagtm_candidates::normalized_rows(keys, src_idx, dst_idx);
     cos = at::bmm(a, d.transpose(1, 2));
   }
   const at::Tensor src_pos = at::gather(pos, 1, src_idx), dst_pos = at::gather(pos, 1, dst_idx);
