@@ -88,6 +88,27 @@ def test_both_directions_pool_their_queries(gardens, tmp_path, monkeypatch):
     assert bad.exit_code == 2 and "exclude each other" in bad.output
 
 
+def test_python_experiment_gives_the_commands_rows(gardens, tmp_path, monkeypatch):
+    """`pagtm table` is parsing and printing over pagtm.vpr.experiment: the same rows from Python."""
+    from pagtm.vpr.experiment import open_experiment
+
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["table", "--data", str(gardens), "--limit", "6", "--size", "112", "--agg", "cls",
+                                    "--methods", "none,tome", "--both-directions", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    cli_rows = json.loads((out / "table.json").read_text())["rows"]
+    exp = open_experiment(str(gardens), setup=Setup(aggregators=["cls"], image_size=112), both_directions=True,
+                          limit=6)
+    rows = exp.run(lambda ev: table(ev, ["none", "tome"], [0.5]))
+    assert [r.row()["cls_R@1"] for r in rows] == [r["cls_R@1"] for r in cli_rows]
+    assert exp.name == json.loads((out / "table.json").read_text())["dataset"]
+    text, tests = exp.report(rows, [("heading", rows)])
+    assert text.startswith("heading\n\n|") and "Evidence" in text and len(tests) == 1
+    with pytest.raises(ValueError, match="exclude each other"):
+        open_experiment(str(gardens), reverse=True, both_directions=True)
+
+
 def test_bf16_weights_evaluation(gardens, tmp_path, monkeypatch):
     """``--dtype bf16-weights`` evaluates the model cast with model.to(torch.bfloat16), cached apart
     from fp32; an Evaluator whose Setup says otherwise than its model's weights refuses."""

@@ -55,6 +55,20 @@ def export_onnx(model: nn.Module, out: str | Path, image_size: int, batch_size: 
     return out
 
 
+EXPORT_TOLERANCE = 1e-4  # max abs difference of an exported file's outputs from torch's
+
+
+def check_export(model: nn.Module, path: str | Path, image_size: int, batch_size: int = 1) -> float:
+    """The largest absolute difference between ``path`` run in ONNX Runtime and ``model`` in
+    torch (CLS and patch tokens), on one seeded noise batch [batch_size, 3, image_size, image_size]."""
+    x = torch.randn(batch_size, 3, image_size, image_size, generator=torch.Generator().manual_seed(0))
+    got = onnxruntime_session(path)(x.numpy())
+    with torch.no_grad():
+        ref = model.forward_features(x)
+    return max(float(np.abs(got[0] - ref["x_norm_clstoken"].numpy()).max()),
+               float(np.abs(got[1] - ref["x_norm_patchtokens"].numpy()).max()))
+
+
 def _need(module: str, extra: str):
     import importlib
 

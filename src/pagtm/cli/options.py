@@ -312,3 +312,15 @@ def _encoding_options(f):
     return f
 
 
+
+
+def _check_trained(aggregators, weights) -> None:
+    """A trained aggregator needs the checkpoint its head comes from."""
+    from ..vpr.aggregators import TRAINED
+
+    trained = [a for a in aggregators if a in TRAINED]
+    if trained and (weights is None or weights == "hub"):
+        raise click.BadParameter(f"--agg {trained[0]} is a trained head: pass its checkpoint with --weights PATH (for "
+                                 "VLAD-BuFF the official dnv2_NV_AB_wpca8192_last.ckpt or "
+                                 "dnv2_NV_192PCA_AB_wpca4096_last.ckpt, with --model dinov2_vitb14; the file holds "
+                                 "the backbone too)", param_hint="--agg")

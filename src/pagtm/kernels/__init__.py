@@ -9,7 +9,7 @@ SDPA, and the :class:`KernelPolicy` that chooses among them once per patched mod
 from .build import capability, status
 from .policy import (ATTENTION_PATHS, SELECT_PATHS, KernelPolicy, attention_unavailable, availability, resolve,
                      select_unavailable)
+from .report import machine_report
 
 __all__ = ["ATTENTION_PATHS", "KernelPolicy", "SELECT_PATHS", "attention_unavailable", "availability", "capability",
-           "resolve",
-           "select_unavailable", "status"]
+           "machine_report", "resolve", "select_unavailable", "status"]

@@ -549,3 +549,67 @@ def agreement_quality(model: nn.Module, images: Sequence[Path], size: int, batch
         return value, ci, descriptor_drift(ref, desc)
 
     return quality
+
+
+# -- from names to written files: what `pagtm tune` runs ----------------------------------------
+
+TUNE_PRECISIONS = ("fp32", "bf16")  # what the CPU search runs (autocast bf16 where the CPU has it)
+
+
+def default_precisions(env: dict) -> list[str]:
+    """The precisions this CPU runs natively (``pagtm.bench.report.environment``) that tune searches."""
+    return [p for p in env.get("native_precisions") or ["fp32"] if p in TUNE_PRECISIONS]
+
+
+def run(model_name: str, weights: str | None, size: int, batch: int, *, data: str | None = None,
+        images: str | Path | None = None, budget_ms: float | None = None, max_drop: float | None = None,
+        space: Space | None = None, aggregator: str = "gem", repeats: int = 5, exhaustive: bool = False,
+        limit: int | None = None, kernels=None, out: str | Path = "runs/tune", command: str = "",
+        on_plan: Callable[[int, float, str], None] | None = None, progress=None
+        ) -> tuple[TuneResult, TunedConfig | None, list[Path]]:
+    """Load the model, measure quality on ``data`` (ground truth: Recall@1) or ``images`` (a folder,
+    label-free), :func:`tune` and :func:`write` into ``out``. ``on_plan(configurations, estimated
+    seconds of timing, machine)`` is called once before the timing starts; ``progress`` per
+    configuration. Returns the result, the config written (None when nothing fits) and the paths."""
+    from .. import models
+    from ..bench.report import environment, machine_label
+    from ..cache import cache_dir
+
+    if (data is None) == (images is None):
+        raise InputError("give --data (with ground truth) or --images (a folder, no labels)")
+    if (budget_ms is None) == (max_drop is None):
+        raise InputError("give one of --budget-ms and --max-drop")
+    env = environment()
+    space = space or Space(precisions=default_precisions(env))
+    bad = [p for p in space.precisions if p not in TUNE_PRECISIONS]
+    if bad:
+        raise InputError(f"--precisions {', '.join(bad)}: tune searches {' and '.join(TUNE_PRECISIONS)} on the CPU")
+    machine = machine_label(env)
+    model = models.load(model_name, weights).eval()
+    if on_plan is not None:
+        count = len(candidates(space, size, find_host(model).patch_size()))
+        on_plan(count, timing_estimate(model, count, size, batch, repeats), machine)
+    if data is not None:
+        from .datasets import open_dataset
+        from .download import resolve
+        from .evaluate import Setup, model_id
+
+        dataset = open_dataset(resolve(data)).subset(limit).require_matches(False)
+        setup = Setup(aggregators=[aggregator], image_size=size, batch_size=8, model_id=model_id(model_name, weights),
+                      cache_dir=cache_dir(), kernels=kernels, weights=weights)
+        quality, kind = recall_quality(model, dataset, setup, aggregator), f"Recall@1 ({aggregator})"
+    else:
+        from .datasets import list_images
+
+        files = list_images(Path(images))[:limit]
+        quality = agreement_quality(model, files, size, 8, aggregator, kernels)
+        kind = f"top-1 agreement ({aggregator}, label-free)"
+    result = tune(model, quality, size, batch, budget_ms, max_drop, space, repeats, exhaustive, kernels,
+                  Path(out) / "latency.json", machine, progress=progress, quality_kind=kind)
+    config = None
+    if result.choice is not None:
+        c = result.choice.candidate
+        config = TunedConfig(c.method, c.r, dict(c.options), c.size, c.precision, model_name, weights, batch,
+                             result.why, {**result.choice.row(), "machine": machine})
+    meta = {"command": command, "env": env, "budget_ms": budget_ms, "max_drop": max_drop, "batch_size": batch}
+    return result, config, write(result, Path(out), config, meta)

@@ -1,0 +1,75 @@
+"""``pagtm tune``: the best configuration for this machine, model and images, over
+:mod:`pagtm.vpr.tune`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .common import command_line, echo_written
+from .options import (POSITIVE, _check_model, _check_writable, _kernels_cb, _methods_cb, _ratios_cb, _size_cb, _split,
+                      _weights_cb)
+
+
+@click.command("tune")
+@click.option("--data", default=None, help="a dataset with ground truth (as for `pagtm eval`): quality is Recall@1")
+@click.option("--images", "images_dir", default=None, type=click.Path(file_okay=False),
+              help="a folder of your own map images, no labels: quality is top-1 agreement with the unreduced model "
+                   "(leave-one-out retrieval)")
+@click.option("--model", "model_name", default="dinov2_vits14", show_default=True, help="architecture")
+@click.option("--weights", default=None, callback=_weights_cb, help="checkpoint path or 'hub' (default: embedded)")
+@click.option("--size", "image_size", default=322, show_default=True, type=int, callback=_size_cb,
+              help="the full input side (the reference; smaller sides are searched)")
+@click.option("--batch-size", default=1, show_default=True, type=POSITIVE, help="the batch latency is measured at")
+@click.option("--budget-ms", default=None, type=float, help="the best quality within this many ms per image")
+@click.option("--max-drop", default=None, type=float,
+              help="or: the fastest within this many points of the unreduced model's quality")
+@click.option("--agg", "aggregator", default="gem", show_default=True, help="the aggregator quality is measured with")
+@click.option("--methods", default=None, callback=_methods_cb, help="methods searched (default: every registered one)")
+@click.option("--r", "rs", default="0.3,0.5,0.7", show_default=True, callback=_ratios_cb, help="coarse ratios")
+@click.option("--size-steps", default=2, show_default=True, type=click.IntRange(0, 10),
+              help="the methods also at the input side minus 2k patches, k = 1..N")
+@click.option("--precisions", default=None, help="comma-separated (default: what this CPU runs natively)")
+@click.option("--repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per configuration")
+@click.option("--exhaustive", is_flag=True, help="evaluate the quality of every configuration (no pruning)")
+@click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images")
+@click.option("--out", default="runs/tune", show_default=True, type=click.Path(file_okay=False), help="output folder")
+@click.option("--kernels", default=None, callback=_kernels_cb, help="fast paths (as for `pagtm eval`)")
+def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budget_ms, max_drop, aggregator, methods,
+             rs, size_steps, precisions, repeats, exhaustive, limit, out, kernels):
+    """The best configuration for this machine, model and images: method x r x input size x
+    precision, latency measured here, quality on your images; writes config.json for --config."""
+    from tqdm.auto import tqdm
+
+    from ..bench.report import environment
+    from ..vpr import tune as T
+
+    if (data is None) == (images_dir is None):
+        raise click.BadParameter("give --data (with ground truth) or --images (a folder, no labels)", param_hint="--data")
+    if (budget_ms is None) == (max_drop is None):
+        raise click.BadParameter("give one of --budget-ms and --max-drop", param_hint="--budget-ms")
+    _check_model(model_name, image_size, batch_size)
+    _check_writable(Path(out), "output folder --out")
+    space = T.Space(methods=[m for m in (methods or []) if m != "none"], rs=rs, size_steps=size_steps,
+                    precisions=_split(precisions) if precisions else T.default_precisions(environment()))
+    bar = None
+
+    def plan(count: int, seconds: float, machine: str) -> None:
+        nonlocal bar
+        click.echo(f"{count} configurations to time at batch {batch_size} on {machine} (about {seconds / 60:.0f} min), "
+                   "then quality where it can change the choice", err=True)
+        bar = tqdm(total=count, desc="timing", unit="config")
+
+    result, config, paths = T.run(model_name, weights, image_size, batch_size, data=data, images=images_dir,
+                                  budget_ms=budget_ms, max_drop=max_drop, space=space, aggregator=aggregator,
+                                  repeats=repeats, exhaustive=exhaustive, limit=limit, kernels=kernels, out=out,
+                                  command=command_line(), on_plan=plan, progress=lambda c: bar.update(1))
+    bar.close()
+    click.echo(result.markdown())
+    click.echo(f"\n{result.evaluated} configurations evaluated for quality, the rest pruned. Chosen: "
+               + (result.choice.candidate.label if result.choice else "nothing") + f": {result.why}")
+    echo_written(paths)
+
+
+COMMANDS = [tune_cmd]

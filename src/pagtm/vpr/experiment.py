@@ -1,0 +1,90 @@
+"""One experiment of ``pagtm eval``, ``table`` or ``ablate``: a dataset in one or both directions,
+one :class:`~pagtm.vpr.evaluate.Evaluator` per direction, its results pooled, and the text and
+files it reports.
+
+>>> exp = open_experiment("gardens-point", setup=Setup(aggregators=["gem"]))
+>>> rows = exp.run(lambda ev: [ev.run("pagtm", 0.5)])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch.nn as nn
+
+from .evaluate import Evaluator, Result, Setup, evidence_markdown, markdown, paired_tests, pool
+from .report import metadata, write_results
+
+NOTE = ("R@N: share of queries (%) whose N nearest database images include a true match; bold: the best "
+        "reduction method per column (with --equal-flops the smaller input too); '(merges nothing)': the "
+        "schedule removes no token at this size.")
+
+EVIDENCE_NOTE = ("95% CI: percentile bootstrap over queries (10,000 resamples). drift: mean 1 - cosine between "
+                 "each image's descriptor and the unreduced model's; top-1 agr.: share of queries whose top-1 "
+                 "database match is the unreduced model's (neither needs ground truth). Paired tests: exact "
+                 "McNemar on per-query hits, every pair at the same r and each against the baseline, no "
+                 "multiple-test correction.")
+
+
+@dataclass
+class Experiment:
+    """``evaluators``: one per direction of the dataset (two with ``both_directions``)."""
+
+    evaluators: list[Evaluator]
+
+    @property
+    def setup(self) -> Setup:
+        return self.evaluators[0].setup
+
+    @property
+    def name(self) -> str:
+        first = self.evaluators[0].dataset.name
+        return first if len(self.evaluators) == 1 else f"{first} and reversed (queries pooled)"
+
+    def run(self, fn: Callable[[Evaluator], list[Result]]) -> list[Result]:
+        """``fn(evaluator)`` once per direction; two directions pooled query by query."""
+        runs = [fn(ev) for ev in self.evaluators]
+        return runs[0] if len(runs) == 1 else pool(runs[0], runs[1])
+
+    def metadata(self, command: str, kind: str) -> dict:
+        return metadata(self.evaluators, command, kind, self.name)
+
+    def report(self, results: Sequence[Result], groups: Sequence[tuple[str, Sequence[Result]]]) -> tuple[str, list[dict]]:
+        """The printed text of a table or an ablation: one Recall table per ``(heading, rows)``
+        group, the note, then the evidence with every paired test; and the tests."""
+        aggs = self.setup.aggregators
+        tests = paired_tests(list(results), aggs)
+        tables = "\n\n".join(f"{heading}\n\n{markdown(list(rows), aggs)}" for heading, rows in groups)
+        text = (f"{tables}\n\n{NOTE}\n\nEvidence\n\n{evidence_markdown(list(results), aggs, tests)}"
+                f"\n\n{EVIDENCE_NOTE}")
+        return text, tests
+
+    def write(self, out: str | Path, stem: str, results: Sequence[Result], meta: dict, text: str) -> list[Path]:
+        return write_results(out, stem, results, meta, text)
+
+
+def open_experiment(data: str, model: nn.Module | None = None, setup: Setup | None = None, *, model_name: str = "dinov2_vits14",
+                    reverse: bool = False, both_directions: bool = False, allow_unmatched: bool = False,
+                    limit: int | None = None) -> Experiment:
+    """``data``: a folder or a named dataset (``pagtm.vpr.download.resolve``: a local copy under
+    ``$PAGTM_DATA`` or the cache, else downloaded). ``model``: loaded from ``model_name`` and
+    ``setup.weights`` when None, cast to ``setup.dtype``'s weight dtype. Queries without a true
+    match raise unless ``allow_unmatched`` (then they leave Recall, counted in the dataset's info)."""
+    from .. import models
+    from .datasets import open_dataset
+    from .download import resolve
+    from .encode import weight_dtype
+
+    if reverse and both_directions:
+        raise ValueError("reverse and both_directions exclude each other")
+    setup = setup or Setup()
+    dataset = open_dataset(resolve(data))
+    dataset = (dataset.reversed() if reverse else dataset).subset(limit)
+    directions = [dataset, dataset.reversed()] if both_directions else [dataset]
+    directions = [d.require_matches(allow_unmatched) for d in directions]
+    if model is None:
+        model = models.load(model_name, setup.weights, cache=setup.cache_dir is not None)
+    model = model.to(weight_dtype(setup.dtype))
+    return Experiment([Evaluator(model, d, setup) for d in directions])
