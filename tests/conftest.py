@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -13,10 +14,23 @@ DATA = Path(os.environ.get("PAGTM_DATA") or REPO.parent / "shared" / "data")
 os.environ["PAGTM_DATA"] = str(DATA)
 GARDENS = DATA / "gardens_point_walking"
 
-torch.set_num_threads(max(1, os.cpu_count() or 1))
+# pytest-xdist runs the suite in several workers: the cores are shared among them, never
+# oversubscribed (OpenMP threads spinning against each other make every test several times slower).
+torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
 
 # Filled by tests/kernels/test_paths.py: kernel path -> "ran: ..." or "skipped: why", printed at the end.
 KERNEL_PATHS: dict[str, str] = {}
+
+
+def pytest_sessionfinish(session):
+    workeroutput = getattr(session.config, "workeroutput", None)  # an xdist worker: to the controller
+    if workeroutput is not None:
+        workeroutput["kernel_paths"] = json.dumps(KERNEL_PATHS)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    KERNEL_PATHS.update(json.loads(getattr(node, "workeroutput", {}).get("kernel_paths", "{}")))
 
 
 def pytest_terminal_summary(terminalreporter):

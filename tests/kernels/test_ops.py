@@ -219,7 +219,7 @@ def other_capability_builds(kernel, tmp_path_factory):
         proc.kill()
 
 
-@pytest.mark.slow
+@pytest.mark.build
 @pytest.mark.parametrize("cap", _OTHER_CAPS)
 def test_builds_and_is_right_for_other_cpu_capabilities(other_capability_builds, cap):
     """The AVX2 and the portable (no vector flags) builds compile and give the same numbers, so a
