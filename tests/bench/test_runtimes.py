@@ -32,13 +32,13 @@ def tolerance(reference):
 def exported(tmp_path_factory, vits14_4blocks, tolerance):
     """``pagtm export`` of PAGTM at r = 0.5, the command as users run it, with the first 4 blocks
     of the embedded model in place of all 12 (``vits14_4blocks`` in tests/conftest.py says why)."""
-    import pagtm.cli as cli
+    import pagtm.bench.runtimes as runtimes
 
     pytest.importorskip("onnxscript", reason="torch.onnx.export(dynamo=True) needs onnxscript")
     path = tmp_path_factory.mktemp("onnx") / "pagtm.onnx"
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(pagtm.models, "load", lambda name, weights=None: vits14_4blocks)
-        mp.setattr(cli, "EXPORT_TOLERANCE", tolerance)
+        mp.setattr(runtimes, "EXPORT_TOLERANCE", tolerance)
         res = CliRunner().invoke(main, ["export", str(path), "--method", "pagtm", "--r", "0.5", "--size", "112",
                                         "--batch-size", "2"])
     pagtm.remove(vits14_4blocks)  # the command patched the (shared) model in place
