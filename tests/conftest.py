@@ -17,6 +17,10 @@ GARDENS = DATA / "gardens_point_walking"
 # pytest-xdist runs the suite in several workers: the cores are shared among them, never
 # oversubscribed (OpenMP threads spinning against each other make every test several times slower).
 torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
+if "PYTEST_XDIST_WORKER" in os.environ:
+    # inductor's pool of compile processes, started from an xdist worker, made each torch.compile
+    # test 10x slower (115 s against 5 s); the workers already use every core
+    os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
 
 # Filled by tests/kernels/test_paths.py: kernel path -> "ran: ..." or "skipped: why", printed at the end.
 KERNEL_PATHS: dict[str, str] = {}
