@@ -2,6 +2,7 @@ import pytest
 import torch
 
 import pagtm
+from pagtm.errors import InputError
 from pagtm.bench import Config, bench, count_flops, markdown_table, time_configs
 
 
@@ -83,6 +84,29 @@ def test_bench_rows_and_table():
     assert [len(t.seconds) for t in timings.values()] == [3, 3]
     assert timings["none"].baseline_seconds is None and len(timings["tome@0.5"].baseline_seconds) == 3
     assert "forward" not in model.blocks[0].__dict__
+
+
+def test_bench_equal_flops_rows_run_the_unreduced_model_at_their_own_input(tmp_path):
+    """--equal-flops: the unreduced model at the input of r's FLOPs is a row of its own, counted and
+    timed at that input (not the benchmark's), paired against the unreduced model at full size."""
+    from pagtm.bench.run import BenchSetup, run
+    from pagtm.vpr.evaluate import equal_flops_size
+
+    model = pagtm.models.create_model("dinov2_vits14")
+    report = run(BenchSetup(methods=["none", "tome"], rs=[0.5], image_size=112, batch_size=1, repeats=2,
+                            equal_flops=True, out=str(tmp_path)), model=model)
+    rows = {r["label"]: r for r in report.rows}
+    side = equal_flops_size(model, 112, "tome", 0.5)
+    resize = rows[f"resize@0.5,{side}px"]
+    assert side < 112 and resize["image_size"] == side and rows["none"]["image_size"] == 112
+    assert resize["tokens_per_layer"] == [(side // 14) ** 2] * 12
+    plain = count_flops(model, torch.zeros(1, 3, side, side)).gflops()
+    assert resize["gflops"] == pytest.approx(plain) and abs(resize["gflops"] - rows["tome@0.5"]["gflops"]) < 0.1 * plain
+    assert len(resize["baseline_latencies_ms"]) == 2 and resize["speedup_paired"] > 0
+    assert f"| resize {side}px | 0.5 |" in report.text
+    assert not report.warnings or all("resize" not in w for w in report.warnings)
+    with pytest.raises(InputError, match="needs a reduction method"):
+        run(BenchSetup(methods=["none"], equal_flops=True, out=str(tmp_path)), model=model)
 
 
 def test_paper_salad_row_exactly(vitb):

@@ -167,3 +167,34 @@ def test_equal_flops_rows_are_the_unreduced_model_at_the_smaller_input(gardens, 
     png = tmp_path / "curves.png"
     res = CliRunner().invoke(main, ["plot", "curves", "--table", str(out / "table.json"), "--out", str(png)])
     assert res.exit_code == 0 and png.stat().st_size > 0, res.output
+
+
+def test_timed_table_times_every_row_and_curves_take_it_as_x(gardens, tmp_path, monkeypatch):
+    """--timed: each row's ms per image at batch 1 and at --batch-size, paired against the unreduced
+    model (the reference row is x1 by definition), in the table, its JSON and as the curves' x axis."""
+    from pagtm.viz.curves import latency_for
+
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["table", "--data", str(gardens), "--limit", "6", "--size", "112", "--r", "0.3,0.5",
+                                    "--methods", "none,tome", "--agg", "cls", "--equal-flops", "--batch-size", "3",
+                                    "--timed", "--timed-repeats", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads((out / "table.json").read_text())
+    assert data["timing"]["batch_sizes"] == [1, 3] and data["timing"]["machine"]
+    for row in data["rows"]:
+        assert row["ms_b1"] > 0 and row["ms_b3"] > 0 and row["speedup_b1"] > 0, row
+    base = data["rows"][0]
+    assert base["method"] == "none" and base["speedup_b1"] == base["speedup_b3"] == 1.0
+    assert "| ms/img b1 | speed-up b1 | ms/img b3 | speed-up b3 |" in res.output
+    xs = latency_for(data, 1)
+    assert xs[("resize", 0.5)] == [r for r in data["rows"] if r["method"] == "resize" and r["r"] == 0.5][0]["ms_b1"]
+    png = tmp_path / "timed.png"
+    ok = CliRunner().invoke(main, ["plot", "curves", "--table", str(out / "table.json"), "--latency-batch", "1",
+                                   "--out", str(png)])
+    assert ok.exit_code == 0 and png.stat().st_size > 0, ok.output
+    bad = CliRunner().invoke(main, ["plot", "curves", "--table", str(out / "table.json"), "--latency-batch", "8",
+                                    "--out", str(png)])
+    assert bad.exit_code == 2 and "no measured latency at batch 8" in bad.output and "batch 1, 3" in bad.output
+    refused = CliRunner().invoke(main, ["table", "--data", str(gardens), "--timed", "--dtype", "bf16-weights"])
+    assert refused.exit_code == 2 and "--timed times float32 or bf16" in refused.output

@@ -18,7 +18,7 @@ from .throughput import Config, peak_memory, time_configs
 def tokens_per_layer(model: torch.nn.Module, cfg: Config, images: torch.Tensor) -> list[int]:
     """Patch tokens after every block for ``cfg`` (N in every block for no reduction)."""
     with cfg.patched(model), torch.inference_mode():
-        feats = model.forward_features(images[:1])
+        feats = model.forward_features(cfg.inputs(images)[:1])
         ctx = merging.context(model)
         counts = list(ctx.state.tokens_per_layer) if ctx is not None and ctx.state is not None else None
     if counts is None:
@@ -34,9 +34,10 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
     rows = []
     for cfg in configs:
         with cfg.patched(model):
-            f = count_flops(model, images[:1])  # FLOPs do not depend on the dtype
+            f = count_flops(model, cfg.inputs(images)[:1])  # FLOPs do not depend on the dtype
         rows.append({
             "method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options, "fused": cfg.fused,
+            "image_size": cfg.size or images.shape[-1],
             "padded_keys": cfg.padded_keys, "brgemm": cfg.brgemm, "variant": cfg.variant,
             "gflops": f.gflops(), "paper_gmacs": f.paper_gmacs(),
             "attention_gflops": f.attention / 1e9, "merge_gflops": f.merge / 1e9,
@@ -63,7 +64,7 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
                         "page_faults": statistics.median(t.page_faults) if t.page_faults else None,
                         "system_ms": 1000 * statistics.median(t.system_seconds) if t.system_seconds else None,
                         "baseline_latencies_ms": [1000 * x for x in t.baseline_seconds or []]})
-            mem = peak_memory(model, cfg, images)
+            mem = peak_memory(model, cfg, cfg.inputs(images))
             row["peak_mem_mb"] = None if mem is None else mem / 2**20
     base = next((r for r in rows if r["method"] == "none" or r["r"] == 0), None)
     if base is not None:

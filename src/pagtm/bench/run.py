@@ -41,6 +41,7 @@ class BenchSetup:
     measure_time: bool = True
     memory: bool = False
     salad_head: bool = False
+    equal_flops: bool = False  # also the unreduced model at the input of each r's FLOPs (for the first method)
     out: str = "runs/bench"  # exported ONNX graphs go under it (--runtime onnxruntime/openvino)
 
     def normalized(self) -> "BenchSetup":
@@ -81,6 +82,8 @@ class BenchSetup:
             from .runtimes import _need
 
             _need(self.runtime, "onnx" if self.runtime == "onnxruntime" else "openvino")
+        if self.equal_flops and not [m for m in self.methods if m != "none"]:
+            raise InputError("--equal-flops needs a reduction method in --methods to match the FLOPs of")
 
     @property
     def autocast_dtype(self) -> torch.dtype | None:
@@ -120,20 +123,23 @@ def _runners(model, configs, images, setup: BenchSetup) -> dict:
         if setup.compile:  # a compiled graph keeps its model: one patched copy per configuration
             m = copy.deepcopy(model)
             cfg.apply(m)
-            runners[cfg.label] = torch_runner(m, images, None if setup.cast else setup.autocast_dtype, compiled=True,
-                                              freezing=True)
+            runners[cfg.label] = torch_runner(m, cfg.inputs(images), None if setup.cast else setup.autocast_dtype,
+                                              compiled=True, freezing=True)
         else:
+            x = cfg.inputs(images)
             with cfg.patched(model):
                 path = export_onnx(model, Path(setup.out) / "onnx" / f"{cfg.label.replace(',', '_')}.onnx",
-                                   images.shape[-1], images.shape[0])
-            runners[cfg.label] = exported_runner(path, setup.runtime, images, setup.dtype)
+                                   x.shape[-1], x.shape[0])
+            runners[cfg.label] = exported_runner(path, setup.runtime, x, setup.dtype)
     return runners
 
 
 def slower_rows(rows: list[dict]) -> list[dict]:
     """Reduced rows that remove tokens yet ran slower than the unreduced model (paired ratio)."""
+    from .throughput import RESIZE
+
     base_tokens = rows[0]["tokens_per_layer"][-1] if rows else 0
-    return [r for r in rows if r["method"] != "none" and r["tokens_per_layer"][-1] < base_tokens
+    return [r for r in rows if r["method"] not in ("none", RESIZE) and r["tokens_per_layer"][-1] < base_tokens
             and (r.get("speedup_paired") or 2) < SLOWER_THAN_UNREDUCED]
 
 
@@ -144,13 +150,19 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
     from ..kernels import build
     from ..kernels.policy import resolve as resolve_kernels
     from .report import bench, environment, machine_label, markdown_table
-    from .throughput import Config
+    from .throughput import RESIZE, Config
 
     setup = setup.normalized()
     dev = torch.device(setup.device)
     model = (model if model is not None else load_model(setup.model)).to(dev)
     configs = [Config("none", 0.0)] if "none" in setup.methods else []
-    configs += [Config(m, r) for r in setup.rs for m in setup.methods if m != "none"]
+    reduced = [m for m in setup.methods if m != "none"]
+    for r in setup.rs:
+        configs += [Config(m, r) for m in reduced]
+        if setup.equal_flops:
+            from ..vpr.evaluate import equal_flops_size
+
+            configs.append(Config(RESIZE, r, size=equal_flops_size(model, setup.image_size, reduced[0], r)))
     torch_dtype = setup.autocast_dtype
     images = torch.randn(setup.batch_size, 3, setup.image_size, setup.image_size, device=dev)
     if setup.cast:

@@ -27,20 +27,27 @@ def keep_kernels_cached() -> None:
     os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", ONEDNN_CACHE_CAPACITY)
 
 
+# The equal-compute rows: the unreduced model at the smaller input (``size``) of r's FLOPs.
+RESIZE = "resize"
+
+
 @dataclass
 class Config:
-    method: str  # "none", "tome", "tofu", "pagtm"
+    method: str  # "none", a registered method, or RESIZE
     r: float
     options: dict = field(default_factory=dict)
     fused: bool = True  # False: PAGTM's explicit attention without the fused kernels (to compare)
     padded_keys: bool = True  # False: SDPA on unpadded keys in bf16/fp16 (merging.sdpa; to compare)
     brgemm: bool = True  # False: PAGTM's attention without the brgemm kernel (to compare; Config.kernels)
     fused_select: bool = True  # False: PAGTM's pair selection in torch ops (to compare; Config.kernels)
+    size: int | None = None  # the input side where it is not the benchmark's (RESIZE rows)
 
     @property
     def label(self) -> str:
         if self.method == "none":
             return "none"
+        if self.method == RESIZE:
+            return f"resize@{self.r:g},{self.size}px"
         extra = "".join(f",{k}={v}" for k, v in sorted(self.options.items()))
         return (f"{self.method}@{self.r:g}{extra}" + ("" if self.fused else ",unfused")
                 + ("" if self.padded_keys else ",unpadded") + ("" if self.brgemm else ",batched")
@@ -72,14 +79,23 @@ class Config:
             spec["pad_keys"] = False
         return spec
 
+    def inputs(self, images: torch.Tensor) -> torch.Tensor:
+        """``images`` [B, 3, H, W], or seeded noise of this config's ``size`` [B, 3, size, size]."""
+        if self.size is None or self.size == images.shape[-1]:
+            return images
+        g = torch.Generator().manual_seed(self.size)
+        x = torch.randn(images.shape[0], 3, self.size, self.size, generator=g)
+        return x.to(device=images.device, dtype=images.dtype)
+
     def patched(self, model: torch.nn.Module):
         """``with cfg.patched(model):`` this configuration, restored afterwards."""
         device = next(model.parameters()).device
-        return merging.patched(model, "none" if self.r == 0 else self.method, self.r, kernels=self.kernels(device),
+        unreduced = self.r == 0 or self.method == RESIZE
+        return merging.patched(model, "none" if unreduced else self.method, self.r, kernels=self.kernels(device),
                                **self.options)
 
     def apply(self, model: torch.nn.Module) -> None:
-        if self.method == "none" or self.r == 0:
+        if self.method in ("none", RESIZE) or self.r == 0:
             merging.remove(model)
         else:
             merging.apply(model, self.method, self.r, kernels=self.kernels(next(model.parameters()).device),
@@ -137,12 +153,15 @@ def time_configs(model: torch.nn.Module, configs: list[Config], images: torch.Te
     """
     device = images.device
 
-    def forward():
-        with torch.autocast(device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
-            return model.forward_features(images)
+    def forward(x: torch.Tensor):
+        def run():
+            with torch.autocast(device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
+                return model.forward_features(x)
+        return run
 
     runners = runners or {}
-    calls = {c.label: runners.get(c.label, forward) for c in configs}  # each config's kernels are in its patch
+    # each config's kernels are in its patch; a config with its own input size runs on its own images
+    calls = {c.label: runners.get(c.label) or forward(c.inputs(images)) for c in configs}
     # the shared model is patched for each config right before its (untimed) turn
     prepare = {c.label: (lambda c=c: c.apply(model)) for c in configs if c.label not in runners}
     baseline = configs[0].label if paired and configs else None

@@ -33,6 +33,8 @@ from .options import (POSITIVE, _check_configs, _check_model, _check_writable, _
               help="torch.compile each configuration (torch runtime; inductor freezing, as deployed for inference)")
 @click.option("--no-time", is_flag=True, help="FLOPs and tokens only")
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
+@click.option("--equal-flops", is_flag=True,
+              help="also, at every r, the unreduced model at the smaller input of the first method's FLOPs")
 @click.option("--salad-head", is_flag=True, help="also count SALAD's head on the kept tokens (the paper's SALAD row)")
 @click.option("--threads", default=None, type=POSITIVE)
 @click.option("--keep-freed-memory", is_flag=True,
@@ -43,7 +45,7 @@ from .options import (POSITIVE, _check_configs, _check_model, _check_writable, _
               help="a config.json from `pagtm tune`: that configuration (and its input size, precision) against the "
                    "unreduced model")
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
-              memory, salad_head, threads, keep_freed_memory, out, config_path):
+              memory, equal_flops, salad_head, threads, keep_freed_memory, out, config_path):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from ..bench.allocator import choose_allocator
     from ..bench.run import BenchSetup, run
@@ -68,7 +70,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     _check_model(model_name, image_size, batch_size)
     setup = BenchSetup(model=model_name, methods=methods, rs=rs, image_size=image_size, batch_size=batch_size,
                        repeats=repeats, device=device, dtype=dtype, cast=cast, runtime=runtime, compile=compiled,
-                       measure_time=not no_time, memory=memory, salad_head=salad_head, out=out).normalized()
+                       measure_time=not no_time, memory=memory, salad_head=salad_head, equal_flops=equal_flops,
+                       out=out).normalized()
     _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
     warn_emulated(setup.device, setup.dtype, runtime)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .options import (PATCH, _check_model, _check_writable, _figure_path_cb, _layers_cb, _method_list_cb, _opts_cb,
+from .options import (PATCH, POSITIVE, _check_model, _check_writable, _figure_path_cb, _layers_cb, _method_list_cb, _opts_cb,
                       _ratio_cb, _size_cb, _weights_cb)
 
 
@@ -36,20 +36,34 @@ def pareto_cmd(tune_path, out):
 @click.option("--metric", default="R@1", show_default=True, type=click.Choice(["R@1", "R@5", "R@10", "R@20"]))
 @click.option("--flops", "convention", default="paper", show_default=True, type=click.Choice(["paper", "full"]),
               help="x axis: paper-convention GMACs or full GFLOPs")
+@click.option("--latency-batch", default=None, type=POSITIVE,
+              help="x axis: the measured ms per image at this batch of a `pagtm table --timed` JSON, not FLOPs")
 @click.option("--out", default="runs/curves.png", show_default=True, callback=_figure_path_cb)
-def curves_cmd(table_path, bench_path, metric, convention, out):
-    """Recall vs compute, one curve per method, one panel per aggregator (Fig. 1)."""
-    from ..viz.curves import axis_label, flops_for, load_table, plot_curves
+def curves_cmd(table_path, bench_path, metric, convention, latency_batch, out):
+    """Recall vs compute (or measured latency), one curve per method, the unreduced model at smaller
+    inputs as its own curve, one panel per aggregator (Fig. 1)."""
+    from ..viz.curves import axis_label, flops_for, latency_for, latency_label, load_table, plot_curves
 
     table = load_table(table_path)
-    bench = load_table(bench_path, kind="bench") if bench_path else None
-    arch = str(table.get("model", "dinov2_vits14")).split(":")[0]
     _check_writable(Path(out).parent, "output folder of --out")
-    try:
-        flops = flops_for(table, bench, arch, convention)
-    except KeyError as exc:
-        raise click.ClickException(f"no FLOPs for {exc} in {bench_path}: run pagtm bench with the same methods and r") from None
-    path = plot_curves(table, flops, out, metric, axis_label(convention))
+    if latency_batch is not None:
+        if bench_path:
+            raise click.BadParameter("give --bench (FLOPs) or --latency-batch (measured time), not both",
+                                     param_hint="--latency-batch")
+        try:
+            xs, label = latency_for(table, latency_batch), latency_label(table, latency_batch)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--latency-batch") from None
+    else:
+        bench = load_table(bench_path, kind="bench") if bench_path else None
+        arch = str(table.get("model", "dinov2_vits14")).split(":")[0]
+        try:
+            xs = flops_for(table, bench, arch, convention)
+        except KeyError as exc:
+            raise click.ClickException(f"no FLOPs for {exc} in {bench_path}: run pagtm bench with the same methods and "
+                                       "r") from None
+        label = axis_label(convention)
+    path = plot_curves(table, xs, out, metric, label)
     click.echo(f"wrote {path}")
 
 

@@ -107,22 +107,55 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, config_p
 @click.option("--equal-flops", is_flag=True,
               help="also, at every r, the unreduced model at the smaller input of equal FLOPs (the simple alternative "
                    "to reduction), paired-tested against each method")
-def table_cmd(methods, rs, attention_rule, equal_flops, **kw):
+@click.option("--timed", is_flag=True,
+              help="also time every row on this machine: ms per image at batch 1 and at --batch-size, paired against "
+                   "the unreduced model (warm, interleaved)")
+@click.option("--timed-repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per row and batch")
+def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
     from ..vpr.evaluate import ATTENTION_RULES, table
 
     if equal_flops and not [m for m in methods if m != "none"]:
         raise click.BadParameter("needs a reduction method in --methods to match the FLOPs of", param_hint="--equal-flops")
+    if timed and kw["dtype"] not in ("fp32", "bf16"):
+        raise click.BadParameter("--timed times float32 or bf16 autocast rows; use --dtype fp32 or bf16",
+                                 param_hint="--timed")
     rule = ATTENTION_RULES[attention_rule]
     exp = _experiment(**kw, methods=methods, rs=rs, options=rule)
     results = exp.run(lambda e: table(e, methods, rs, rule, equal_flops))
+    timing = _time_rows(exp, results, kw, timed_repeats) if timed else None
     base = [x for x in results if x.method == "none"]
     groups = [(f"Recall@1 / Recall@5 (%), r = {r:g}, {exp.name}, attention rule: {attention_rule}",
                base + [x for x in results if x.method != "none" and x.r == r]) for r in rs]
     text, tests = exp.report(results, groups)
     click.echo(text)
-    _write(exp, kw["out"], "table", results, {**exp.metadata(command_line(), "table"), "attention_rule": attention_rule,
-                                              "paired_tests": tests}, text)
+    meta = {**exp.metadata(command_line(), "table"), "attention_rule": attention_rule, "paired_tests": tests}
+    _write(exp, kw["out"], "table", results, {**meta, "timing": timing} if timing else meta, text)
+
+
+def _time_rows(exp, results, kw: dict, repeats: int) -> dict:
+    """Every row's ms per image at batch 1 and --batch-size on this machine (pagtm.vpr.timing)."""
+    import subprocess
+
+    from tqdm.auto import tqdm
+
+    from ..bench.report import environment, machine_label
+    from ..vpr.timing import time_results
+
+    batches = sorted({1, kw["batch_size"]})
+    env = environment()
+    click.echo(f"timing {len(results)} rows at batch {' and '.join(map(str, batches))} on {machine_label(env)}",
+               err=True)
+    with tqdm(total=len(batches) * max(1, len({(r.method, r.r, r.image_size) for r in results}) - 1), desc="timing",
+              unit="config") as bar:
+        time_results(exp.evaluators[0].model, results, kw["image_size"], batches, repeats, kw["dtype"],
+                     exp.setup.kernels, progress=lambda c: bar.update(1))
+    try:
+        uptime = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        uptime = ""
+    return {"batch_sizes": batches, "repeats": repeats, "machine": machine_label(env), "env": env, "uptime": uptime,
+            "reference": f"unreduced at {kw['image_size']}px", "how": "paired against the reference, warm, interleaved"}
 
 
 @click.command("ablate")

@@ -44,7 +44,8 @@ def _y_limits(values: list[float]) -> tuple[float, float]:
 
 def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | Path, metric: str = "R@1",
                 flops_label: str = "GMACs per image") -> Path:
-    """table: ``pagtm table`` JSON; flops: (method, r) -> compute per image (r = 0 for the baseline).
+    """table: ``pagtm table`` JSON; flops: (method, r) -> compute (or measured ms) per image (r = 0
+    for the baseline).
 
     One shared y-axis of at least ``MIN_SPAN`` points, so panels compare at a glance."""
     from matplotlib.figure import Figure
@@ -81,7 +82,8 @@ def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | P
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=9, frameon=False)
     model = str(table.get("model", "")).split(":")[0]
-    fig.suptitle(f"{table.get('dataset', '')}: {metric} vs compute ({model}, {table.get('image_size', '')} px)", fontsize=11)
+    what = "measured latency" if flops_label.startswith("ms") else "compute"
+    fig.suptitle(f"{table.get('dataset', '')}: {metric} vs {what} ({model}, {table.get('image_size', '')} px)", fontsize=11)
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     return save_figure(fig, out, dpi=120)
 
@@ -113,6 +115,22 @@ def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", conv
                 f = count_flops(model, x)
         out[(method, ratio)] = f.paper_gmacs() if convention == "paper" else f.gflops()
     return out
+
+
+def latency_for(table: dict, batch: int) -> dict[tuple[str, float], float]:
+    """Measured ms per image at ``batch`` per (method, r) of a ``pagtm table --timed`` JSON."""
+    key = f"ms_b{batch}"
+    missing = [r.get("label") or r["method"] for r in table["rows"] if key not in r]
+    if missing:
+        timed = sorted({int(k[4:]) for r in table["rows"] for k in r if k.startswith("ms_b")})
+        have = f"it was timed at batch {', '.join(map(str, timed))}" if timed else "run pagtm table --timed"
+        raise ValueError(f"no measured latency at batch {batch} for {', '.join(missing)}: {have}")
+    return {(r["method"], float(r["r"])): float(r[key]) for r in table["rows"]}
+
+
+def latency_label(table: dict, batch: int) -> str:
+    machine = (table.get("timing") or {}).get("machine", "")
+    return f"ms per image at batch {batch}, measured" + (f" ({machine})" if machine else "")
 
 
 def load_json(path: str | Path) -> dict:

@@ -80,6 +80,7 @@ class Result:
     drift: dict[str, float] = field(default_factory=dict)  # mean 1 - cos to the unreduced descriptors
     top1_agreement: dict[str, float] = field(default_factory=dict)  # share of queries with the same top-1
     image_size: int | None = None  # the input side of this row where it is not the setup's
+    timing: dict[int, dict[str, float]] = field(default_factory=dict)  # batch -> ms per image, paired speed-up
 
     @property
     def merges_nothing(self) -> bool:
@@ -97,6 +98,8 @@ class Result:
                 out[f"{agg}_R@{n}"] = round(v, 2)
                 if agg in self.ci95:
                     out[f"{agg}_R@{n}_ci95"] = [round(x, 2) for x in self.ci95[agg][n]]
+        for batch, t in sorted(self.timing.items()):
+            out[f"ms_b{batch}"], out[f"speedup_b{batch}"] = round(t["ms"], 2), round(t["speedup"], 3)
         if self.drift:
             out["drift"] = {a: round(v, 6) for a, v in self.drift.items()}
             out["top1_agreement"] = {a: round(v, 4) for a, v in self.top1_agreement.items()}
@@ -483,9 +486,12 @@ def ablation(evaluator: Evaluator, r: float, readings: bool = False, method: str
 
 
 def markdown(results: list[Result], aggregators: list[str], ns=(1, 5)) -> str:
-    """A Markdown table shaped like the paper's Table I (R@1 / R@5 per aggregator)."""
-    head = "| Method | r | " + " | ".join(f"{a.upper()} R@{n}" for a in aggregators for n in ns) + " |"
-    sep = "|---|---|" + "---|" * (len(aggregators) * len(ns))
+    """A Markdown table shaped like the paper's Table I (R@1 / R@5 per aggregator), with each
+    row's measured ms per image and paired speed-up per batch size where it was timed."""
+    batches = sorted({b for res in results for b in res.timing})
+    head = ("| Method | r | " + " | ".join(f"{a.upper()} R@{n}" for a in aggregators for n in ns)
+            + "".join(f" | ms/img b{b} | speed-up b{b}" for b in batches) + " |")
+    sep = "|---|---|" + "---|" * (len(aggregators) * len(ns) + 2 * len(batches))
     lines = [head, sep]
     reduced = [res for res in results if res.method != "none" and not res.merges_nothing]
     best = {(a, n): max(res.recalls[a][n] for res in reduced) for a in aggregators for n in ns} if reduced else {}
@@ -496,6 +502,9 @@ def markdown(results: list[Result], aggregators: list[str], ns=(1, 5)) -> str:
                 v = res.recalls[a][n]
                 bold = res in reduced and abs(v - best.get((a, n), -1)) < 1e-9
                 cells.append(f"**{v:.2f}**" if bold else f"{v:.2f}")
+        for b in batches:
+            t = res.timing.get(b)
+            cells += [f"{t['ms']:.1f}", f"x{t['speedup']:.2f}"] if t else ["", ""]
         mark = " (merges nothing)" if res.merges_nothing else ""
         lines.append(f"| {res.label or res.method}{mark} | {res.r:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
