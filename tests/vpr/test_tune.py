@@ -2,6 +2,7 @@
 configuration, and one end-to-end run on a few real images with a tiny search space."""
 
 import json
+from dataclasses import replace
 
 import pytest
 from click.testing import CliRunner
@@ -138,3 +139,40 @@ def test_tune_end_to_end_then_eval_with_its_config(gardens, tmp_path, monkeypatc
     assert res.exit_code == 0, res.output
     report = json.loads((tmp_path / "lf" / "tune.json").read_text())
     assert report["quality"].startswith("top-1 agreement") and report["reference"]["quality"] == 100.0
+
+
+def test_runtimes_are_searched_and_a_compiled_configuration_has_its_eager_twins_quality(vits14_4blocks, monkeypatch):
+    """--runtimes eager,compile: every configuration also as a torch.compile graph, timed apart
+    (its own label, chain and latency) with the quality measured once for its eager twin."""
+    space = T.Space(methods=["tome"], rs=[0.5], size_steps=0, runtimes=("eager", "compile"))
+    cands = T.candidates(space, 56, 14)
+    assert len(cands) == 2 * len(T.candidates(T.Space(methods=["tome"], rs=[0.5], size_steps=0), 56, 14))
+    compiled = [c for c in cands if c.runtime == "compile"]
+    assert compiled and all(c.label.endswith(" compile") for c in compiled)
+    assert T.Candidate("tome", 0.5, 56).chain != T.Candidate("tome", 0.5, 56, runtime="compile").chain
+    with pytest.raises(InputError, match="--runtimes onnx"):
+        T.candidates(T.Space(runtimes=("onnx",)), 56, 14)
+
+    # one real compiled graph, timed against the eager unreduced model
+    (ms, speedup, ref_ms), = T.measure_latency(vits14_4blocks, [T.Candidate("tome", 0.5, 56, runtime="compile")],
+                                               T.Candidate("none", 0.0, 56), 1, repeats=1).values()
+    assert ms > 0 and speedup > 0 and ref_ms > 0
+
+    # the search: latency per label (faked here), quality once per eager twin
+    def fake_latency(model, cs, reference, batch, repeats=5, **kw):
+        return {c: (0.0, 1.0 + 0.5 * (c.runtime == "compile") + c.r, 10.0) for c in cs}  # tune uses the ratio
+
+    monkeypatch.setattr(T, "measure_latency", fake_latency)
+    asked = []
+
+    def quality(c):
+        asked.append(c)
+        return {"none": 60.0, "tome": 55.0}[c.method] - (56 - c.size), (0.0, 100.0), 0.0
+
+    result = T.tune(vits14_4blocks, quality, 56, 1, max_drop=100.0, space=space, repeats=1, exhaustive=True)
+    assert all(c.runtime == "eager" for c in asked) and len(asked) == len(set(asked))  # once per eager twin
+    assert set(asked) == {replace(p.candidate, runtime="eager") for p in result.points + [result.reference]}
+    by_label = {p.candidate.label: p for p in result.points + [result.reference]}
+    for c in compiled:
+        assert by_label[c.label].quality == by_label[c.label.removesuffix(" compile")].quality
+    assert result.choice.candidate.runtime == "compile"  # faster at the same quality

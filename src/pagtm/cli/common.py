@@ -16,14 +16,22 @@ def command_line() -> str:
 
 def from_config(path, kw: dict) -> tuple[str, float, dict]:
     """(method, r, options) of a `pagtm tune` config; its input size, precision, model and weights
-    are put in ``kw`` (each named on stderr), replacing the command's."""
+    are put in ``kw`` (each named on stderr), replacing the command's. Its quality was measured in
+    eager torch whatever its runtime, so only ``pagtm bench`` follows the runtime (:func:`tuned_runtime`)."""
     from ..vpr.tune import TunedConfig
 
     cfg = TunedConfig.load(path)
     kw.update(image_size=cfg.image_size, dtype=cfg.precision, model_name=cfg.model, weights=cfg.weights)
     click.echo(f"--config {path}: {cfg.method} r={cfg.r:g} {cfg.options or ''} at {cfg.image_size}px, {cfg.precision}, "
-               f"{cfg.model}" + (f" ({cfg.weights})" if cfg.weights else ""), err=True)
+               f"{cfg.runtime}, {cfg.model}" + (f" ({cfg.weights})" if cfg.weights else ""), err=True)
     return cfg.method, cfg.r, dict(cfg.options)
+
+
+def tuned_runtime(path) -> str:
+    """The runtime a `pagtm tune` config's latency was measured in: "eager" or "compile"."""
+    from ..vpr.tune import TunedConfig
+
+    return TunedConfig.load(path).runtime
 
 
 def warn_emulated(device, dtype: str, runtime: str = "torch") -> None:

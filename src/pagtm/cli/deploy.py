@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from .common import command_line, from_config, warn_emulated
+from .common import command_line, from_config, tuned_runtime, warn_emulated
 from .options import (POSITIVE, _check_configs, _check_model, _check_writable, _method_cb, _methods_cb, _opts_cb,
                       _ratio_cb, _ratios_cb, _size_cb, _weights_cb, METHODS_DEFAULT_HELP)
 
@@ -59,6 +59,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                                      f"{opts}", param_hint="--config")
         methods, rs = ["none"] + ([method] if method != "none" else []), [r if method != "none" else 0.5]
         image_size, dtype, model_name = kw["image_size"], kw["dtype"], kw["model_name"]
+        compiled = compiled or tuned_runtime(config_path) == "compile"
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
     try:

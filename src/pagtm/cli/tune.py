@@ -31,13 +31,16 @@ from .options import (POSITIVE, _check_model, _check_writable, _kernels_cb, _met
 @click.option("--size-steps", default=2, show_default=True, type=click.IntRange(0, 10),
               help="the methods also at the input side minus 2k patches, k = 1..N")
 @click.option("--precisions", default=None, help="comma-separated (default: what this CPU runs natively)")
+@click.option("--runtimes", default="eager", show_default=True,
+              help="comma-separated: eager, compile (also torch.compile each configuration, with inductor freezing; "
+                   "about a minute each to build on a 2-core CPU; its quality is the eager configuration's)")
 @click.option("--repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per configuration")
 @click.option("--exhaustive", is_flag=True, help="evaluate the quality of every configuration (no pruning)")
 @click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images")
 @click.option("--out", default="runs/tune", show_default=True, type=click.Path(file_okay=False), help="output folder")
 @click.option("--kernels", default=None, callback=_kernels_cb, help="fast paths (as for `pagtm eval`)")
 def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budget_ms, max_drop, aggregator, methods,
-             rs, size_steps, precisions, repeats, exhaustive, limit, out, kernels):
+             rs, size_steps, precisions, runtimes, repeats, exhaustive, limit, out, kernels):
     """The best configuration for this machine, model and images: method x r x input size x
     precision, latency measured here, quality on your images; writes config.json for --config."""
     from tqdm.auto import tqdm
@@ -52,13 +55,15 @@ def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budg
     _check_model(model_name, image_size, batch_size)
     _check_writable(Path(out), "output folder --out")
     space = T.Space(methods=[m for m in (methods or []) if m != "none"], rs=rs, size_steps=size_steps,
-                    precisions=_split(precisions) if precisions else T.default_precisions(environment()))
+                    precisions=_split(precisions) if precisions else T.default_precisions(environment()),
+                    runtimes=_split(runtimes))
     bar = None
 
     def plan(count: int, seconds: float, machine: str) -> None:
         nonlocal bar
-        click.echo(f"{count} configurations to time at batch {batch_size} on {machine} (about {seconds / 60:.0f} min), "
-                   "then quality where it can change the choice", err=True)
+        compiled = " plus building the compiled graphs" if "compile" in space.runtimes else ""
+        click.echo(f"{count} configurations to time at batch {batch_size} on {machine} (about {seconds / 60:.0f} min"
+                   f"{compiled}), then quality where it can change the choice", err=True)
         bar = tqdm(total=count, desc="timing", unit="config")
 
     result, config, paths = T.run(model_name, weights, image_size, batch_size, data=data, images=images_dir,

@@ -38,6 +38,10 @@ from ..errors import InputError
 from ..merging.hosts import find_host
 
 CONFIG_FORMAT = "pagtm-config/1"
+# How a configuration runs: eager torch, or torch.compile (dynamic=False, inductor freezing: weights
+# pre-packed, inference only). A compiled graph merges exactly the tokens eager merges (tested), so
+# its quality is the eager configuration's; only its latency is measured apart.
+RUNTIMES = ("eager", "compile")
 RESIZE_MIN_FRACTION = 0.6  # the unreduced model is tried down to this fraction of the input side
 
 
@@ -50,17 +54,19 @@ class Candidate:
     size: int
     precision: str = "fp32"
     options: tuple[tuple[str, object], ...] = ()
+    runtime: str = "eager"  # or "compile": torch.compile with inductor freezing (RUNTIMES)
 
     @property
     def label(self) -> str:
         head = "unreduced" if self.method == "none" else f"{self.method} r={self.r:g}"
         opts = "".join(f" {k}={v}" for k, v in self.options)
-        return f"{head}{opts} @{self.size}px" + ("" if self.precision == "fp32" else f" {self.precision}")
+        return (f"{head}{opts} @{self.size}px" + ("" if self.precision == "fp32" else f" {self.precision}")
+                + ("" if self.runtime == "eager" else f" {self.runtime}"))
 
     @property
     def chain(self) -> tuple:
         """Configurations that differ only in r."""
-        return (self.method, self.size, self.precision, self.options)
+        return (self.method, self.size, self.precision, self.options, self.runtime)
 
 
 @dataclass
@@ -94,6 +100,7 @@ class Space:
     size_steps: int = 2  # the reduced methods also at the input side minus 2k patches, k = 1..size_steps
     precisions: Sequence[str] = ("fp32",)
     fine_step: float = 0.1
+    runtimes: Sequence[str] = ("eager",)  # RUNTIMES; "compile" costs about a minute per configuration to build
 
 
 def candidates(space: Space, size: int, patch: int) -> list[Candidate]:
@@ -103,14 +110,19 @@ def candidates(space: Space, size: int, patch: int) -> list[Candidate]:
     methods = list(space.methods) or list(merging.METHODS)
     out: list[Candidate] = []
     smallest = max(patch, math.ceil(RESIZE_MIN_FRACTION * size / patch) * patch)
-    for precision in space.precisions:
-        for side in range(size, smallest - 1, -patch):
-            out.append(Candidate("none", 0.0, side, precision))
-        for k in range(space.size_steps + 1):
-            side = size - 2 * k * patch
-            if side < patch:
-                break
-            out.extend(Candidate(m, float(r), side, precision) for m in methods if m != "none" for r in space.rs)
+    bad = [r for r in space.runtimes if r not in RUNTIMES]
+    if bad:
+        raise InputError(f"--runtimes {', '.join(bad)}: choose from {', '.join(RUNTIMES)}")
+    for runtime in space.runtimes:
+        for precision in space.precisions:
+            for side in range(size, smallest - 1, -patch):
+                out.append(Candidate("none", 0.0, side, precision, runtime=runtime))
+            for k in range(space.size_steps + 1):
+                side = size - 2 * k * patch
+                if side < patch:
+                    break
+                out.extend(Candidate(m, float(r), side, precision, runtime=runtime)
+                           for m in methods if m != "none" for r in space.rs)
     return out
 
 
@@ -133,7 +145,7 @@ def to_evaluate_for_budget(points: Sequence[Point], budget_ms: float) -> list[Po
         if p.ms > budget_ms:
             continue
         c = p.candidate
-        chain, rank = (("none", c.precision), c.size) if c.method == "none" else (c.chain, -c.r)
+        chain, rank = (("none", c.precision, c.runtime), c.size) if c.method == "none" else (c.chain, -c.r)
         if chain not in best or rank > best[chain][0]:
             best[chain] = (rank, p)
     return sorted((p for _, p in best.values()), key=lambda p: -p.ms)
@@ -197,11 +209,23 @@ def search(points: Sequence[Point], reference: Point, evaluate: Callable[[Point]
 
 # -- measuring on this machine -------------------------------------------------------------
 
-def _forward(model: nn.Module, cand: Candidate, batch: int, device) -> Callable[[], object]:
+def _forward(model: nn.Module, cand: Candidate, batch: int, device, kernels=None) -> Callable[[], object]:
+    """One forward of ``cand`` on seeded noise; a compiled candidate gets its own patched copy of
+    ``model`` and graph (built here, so it is not timed)."""
     from .encode import DTYPES
 
     x = torch.randn(batch, 3, cand.size, cand.size, generator=torch.Generator().manual_seed(0)).to(device)
     amp = DTYPES[cand.precision]
+    if cand.runtime == "compile":
+        import copy
+
+        from ..bench.runtimes import torch_runner
+
+        m = copy.deepcopy(model)
+        merging.remove(m)
+        if cand.method != "none":
+            merging.apply(m, cand.method, cand.r, kernels=kernels, **dict(cand.options))
+        return torch_runner(m, x, amp, compiled=True, freezing=True)
 
     def run():
         with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
@@ -231,10 +255,12 @@ def measure_latency(model: nn.Module, cands: Sequence[Candidate], reference: Can
                 merging.apply(model, c.method, c.r, kernels=kernels, **dict(c.options))
         return go
 
-    with torch.inference_mode():
-        for c in cands:
-            runners = {ref_label: ref_run, c.label: _forward(model, c, batch, device)}
-            prepare = {ref_label: patch(reference), c.label: patch(c)}
+    for c in cands:
+        runners = {ref_label: ref_run, c.label: _forward(model, c, batch, device, kernels)}  # a graph is built here
+        prepare = {ref_label: patch(reference)}
+        if c.runtime == "eager":  # a compiled candidate runs its own patched copy
+            prepare[c.label] = patch(c)
+        with torch.inference_mode():
             timings, _ = time_callables(runners, batch, repeats, warmup=warmup, prepare=prepare, baseline=ref_label)
             t = timings[c.label]
             ref_ms = 1000 * statistics.median(t.baseline_seconds or t.seconds) / batch
@@ -304,6 +330,7 @@ class TunedConfig:
     batch_size: int = 1
     chosen_because: str = ""
     measured: dict = field(default_factory=dict)  # ms per image, speed-up, quality, machine
+    runtime: str = "eager"  # how its latency was measured: eager, or "compile" (compile the patched model to match)
 
     def save(self, path: Path) -> Path:
         path = Path(path)
@@ -438,10 +465,15 @@ def tune(model: nn.Module, quality: Callable[[Candidate], tuple[float, tuple[flo
     points = measure(cands)
     evaluated = 0
 
-    def evaluate(p: Point) -> None:
+    measured: dict[Candidate, tuple] = {}
+
+    def evaluate(p: Point) -> None:  # a compiled configuration has its eager twin's quality
         nonlocal evaluated
-        p.quality, p.ci95, p.drift = quality(p.candidate)
-        evaluated += 1
+        twin = replace(p.candidate, runtime="eager")
+        if twin not in measured:
+            measured[twin] = quality(twin)
+            evaluated += 1
+        p.quality, p.ci95, p.drift = measured[twin]
 
     def refine(pick: Point) -> list[Point]:
         c = pick.candidate
@@ -610,6 +642,6 @@ def run(model_name: str, weights: str | None, size: int, batch: int, *, data: st
     if result.choice is not None:
         c = result.choice.candidate
         config = TunedConfig(c.method, c.r, dict(c.options), c.size, c.precision, model_name, weights, batch,
-                             result.why, {**result.choice.row(), "machine": machine})
+                             result.why, {**result.choice.row(), "machine": machine}, runtime=c.runtime)
     meta = {"command": command, "env": env, "budget_ms": budget_ms, "max_drop": max_drop, "batch_size": batch}
     return result, config, write(result, Path(out), config, meta)
