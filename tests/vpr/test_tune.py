@@ -153,8 +153,10 @@ def test_runtimes_are_searched_and_a_compiled_configuration_has_its_eager_twins_
     with pytest.raises(InputError, match="--runtimes onnx"):
         T.candidates(T.Space(runtimes=("onnx",)), 56, 14)
 
-    # one real compiled graph, timed against the eager unreduced model
-    (ms, speedup, ref_ms), = T.measure_latency(vits14_4blocks, [T.Candidate("tome", 0.5, 56, runtime="compile")],
+    # one real compiled graph (of a 1-block ViT-S/14: the graph's build time grows with its blocks),
+    # timed against the eager unreduced model
+    tiny = pagtm.models.DinoVisionTransformer(vits14_4blocks.cfg.with_(depth=1)).eval()
+    (ms, speedup, ref_ms), = T.measure_latency(tiny, [T.Candidate("tome", 0.5, 56, runtime="compile")],
                                                T.Candidate("none", 0.0, 56), 1, repeats=1).values()
     assert ms > 0 and speedup > 0 and ref_ms > 0
 
