@@ -74,7 +74,11 @@ def test_table_reports_intervals_paired_tests_and_fidelity(gardens, vits14, tmp_
     assert "Paired exact McNemar tests on R@1" in evidence_markdown(results, ["cls", "mean"], tests)
 
 
-def test_both_directions_pool_their_queries(gardens, tmp_path, monkeypatch):
+def test_both_directions_pool_their_queries_in_the_command_and_in_python(gardens, tmp_path, monkeypatch):
+    """`pagtm table --both-directions` pools both directions' queries; the command is parsing and
+    printing over pagtm.vpr.experiment, which gives the same rows from Python."""
+    from pagtm.vpr.experiment import open_experiment
+
     monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "out"
     res = CliRunner().invoke(main, ["table", "--data", str(gardens), "--limit", "6", "--size", "112", "--agg", "cls",
@@ -87,22 +91,11 @@ def test_both_directions_pool_their_queries(gardens, tmp_path, monkeypatch):
     bad = CliRunner().invoke(main, ["table", "--data", str(gardens), "--reverse", "--both-directions"])
     assert bad.exit_code == 2 and "exclude each other" in bad.output
 
-
-def test_python_experiment_gives_the_commands_rows(gardens, tmp_path, monkeypatch):
-    """`pagtm table` is parsing and printing over pagtm.vpr.experiment: the same rows from Python."""
-    from pagtm.vpr.experiment import open_experiment
-
-    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
-    out = tmp_path / "out"
-    res = CliRunner().invoke(main, ["table", "--data", str(gardens), "--limit", "6", "--size", "112", "--agg", "cls",
-                                    "--methods", "none,tome", "--both-directions", "--out", str(out)])
-    assert res.exit_code == 0, res.output
-    cli_rows = json.loads((out / "table.json").read_text())["rows"]
     exp = open_experiment(str(gardens), setup=Setup(aggregators=["cls"], image_size=112), both_directions=True,
                           limit=6)
     rows = exp.run(lambda ev: table(ev, ["none", "tome"], [0.5]))
-    assert [r.row()["cls_R@1"] for r in rows] == [r["cls_R@1"] for r in cli_rows]
-    assert exp.name == json.loads((out / "table.json").read_text())["dataset"]
+    assert [r.row()["cls_R@1"] for r in rows] == [r["cls_R@1"] for r in data["rows"]]
+    assert exp.name == data["dataset"]
     text, tests = exp.report(rows, [("heading", rows)])
     assert text.startswith("heading\n\n|") and "Evidence" in text and len(tests) == 1
     with pytest.raises(ValueError, match="exclude each other"):

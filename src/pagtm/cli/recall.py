@@ -135,27 +135,18 @@ def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, **
 
 def _time_rows(exp, results, kw: dict, repeats: int) -> dict:
     """Every row's ms per image at batch 1 and --batch-size on this machine (pagtm.vpr.timing)."""
-    import subprocess
-
     from tqdm.auto import tqdm
 
     from ..bench.report import environment, machine_label
-    from ..vpr.timing import time_results
+    from ..vpr.timing import time_results, timed_configurations
 
     batches = sorted({1, kw["batch_size"]})
-    env = environment()
-    click.echo(f"timing {len(results)} rows at batch {' and '.join(map(str, batches))} on {machine_label(env)}",
-               err=True)
-    with tqdm(total=len(batches) * max(1, len({(r.method, r.r, r.image_size) for r in results}) - 1), desc="timing",
-              unit="config") as bar:
-        time_results(exp.evaluators[0].model, results, kw["image_size"], batches, repeats, kw["dtype"],
-                     exp.setup.kernels, progress=lambda c: bar.update(1))
-    try:
-        uptime = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        uptime = ""
-    return {"batch_sizes": batches, "repeats": repeats, "machine": machine_label(env), "env": env, "uptime": uptime,
-            "reference": f"unreduced at {kw['image_size']}px", "how": "paired against the reference, warm, interleaved"}
+    click.echo(f"timing {len(results)} rows at batch {' and '.join(map(str, batches))} on "
+               f"{machine_label(environment())}", err=True)
+    count = len(batches) * len(timed_configurations(results, kw["image_size"], kw["dtype"]))
+    with tqdm(total=count, desc="timing", unit="config") as bar:
+        return time_results(exp.evaluators[0].model, results, kw["image_size"], batches, repeats, kw["dtype"],
+                            exp.setup.kernels, progress=lambda c: bar.update(1))
 
 
 @click.command("ablate")

@@ -48,10 +48,6 @@ def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budg
     from ..bench.report import environment
     from ..vpr import tune as T
 
-    if (data is None) == (images_dir is None):
-        raise click.BadParameter("give --data (with ground truth) or --images (a folder, no labels)", param_hint="--data")
-    if (budget_ms is None) == (max_drop is None):
-        raise click.BadParameter("give one of --budget-ms and --max-drop", param_hint="--budget-ms")
     _check_model(model_name, image_size, batch_size)
     _check_writable(Path(out), "output folder --out")
     space = T.Space(methods=[m for m in (methods or []) if m != "none"], rs=rs, size_steps=size_steps,
