@@ -87,15 +87,19 @@ class Config:
         x = torch.randn(images.shape[0], 3, self.size, self.size, generator=g)
         return x.to(device=images.device, dtype=images.dtype)
 
+    @property
+    def unreduced(self) -> bool:
+        """The model runs unpatched: no method, r = 0, or the unreduced model at a smaller input."""
+        return self.method in ("none", RESIZE) or self.r == 0
+
     def patched(self, model: torch.nn.Module):
         """``with cfg.patched(model):`` this configuration, restored afterwards."""
         device = next(model.parameters()).device
-        unreduced = self.r == 0 or self.method == RESIZE
-        return merging.patched(model, "none" if unreduced else self.method, self.r, kernels=self.kernels(device),
+        return merging.patched(model, "none" if self.unreduced else self.method, self.r, kernels=self.kernels(device),
                                **self.options)
 
     def apply(self, model: torch.nn.Module) -> None:
-        if self.method in ("none", RESIZE) or self.r == 0:
+        if self.unreduced:
             merging.remove(model)
         else:
             merging.apply(model, self.method, self.r, kernels=self.kernels(next(model.parameters()).device),

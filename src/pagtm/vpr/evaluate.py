@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from .. import merging
+from ..bench.throughput import RESIZE  # the equal-compute rows: the unreduced model at a smaller input
 from ..kernels.policy import KernelPolicy, resolve as resolve_kernels
 from ..merging import MergeConfig
 from ..merging.patch import uses_kernels
@@ -33,8 +34,6 @@ ATTENTION_RULES = {"published": {}, "on": {"prop_attn": True, "size_weighted": T
                    "off": {"prop_attn": False, "size_weighted": False}}
 
 
-# The pseudo-method of the equal-compute rows: the unreduced model at a smaller input.
-RESIZE = "resize"
 
 
 @dataclass
