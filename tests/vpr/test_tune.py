@@ -178,3 +178,44 @@ def test_runtimes_are_searched_and_a_compiled_configuration_has_its_eager_twins_
     for c in compiled:
         assert by_label[c.label].quality == by_label[c.label.removesuffix(" compile")].quality
     assert result.choice.candidate.runtime == "compile"  # faster at the same quality
+
+
+def test_exported_runtimes_are_searched_in_fp32_checked_against_eager(vits14_4blocks, monkeypatch, tmp_path):
+    """--runtimes onnxruntime,openvino: each configuration also exported to ONNX (float32 only),
+    checked against eager before it is timed; a runtime that is not installed, or an export that
+    computes something else, is refused naming why."""
+    pytest.importorskip("onnxruntime")
+    from pagtm.bench import runtimes as R
+
+    space = T.Space(methods=["tome"], rs=[0.5], size_steps=0, precisions=("fp32", "bf16"),
+                    runtimes=("eager", "onnxruntime"))
+    cands = T.candidates(space, 56, 14)
+    exported = [c for c in cands if c.runtime == "onnxruntime"]
+    assert exported and all(c.precision == "fp32" and c.label.endswith(" onnxruntime") for c in exported)
+    assert {c.precision for c in cands if c.runtime == "eager"} == {"fp32", "bf16"}
+
+    # one real export of a 1-block ViT-S/14, in ONNX Runtime, timed against the eager unreduced model
+    tiny = pagtm.models.DinoVisionTransformer(vits14_4blocks.cfg.with_(depth=1)).eval()
+    cand = T.Candidate("tome", 0.5, 56, runtime="onnxruntime")
+    (ms, speedup, ref_ms), = T.measure_latency(tiny, [cand], T.Candidate("none", 0.0, 56), 1, repeats=1).values()
+    assert ms > 0 and speedup > 0 and ref_ms > 0
+    assert pagtm.merging.context(tiny) is None  # the export patched and unpatched it
+
+    monkeypatch.setattr(R, "exported_difference", lambda *a, **k: 1.0)
+    with pytest.raises(RuntimeError, match="differs from eager by 1.00e\\+00"):
+        T.measure_latency(tiny, [cand], T.Candidate("none", 0.0, 56), 1, repeats=1)
+
+    import importlib.util
+
+    find = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "openvino" else find(name, *a))
+    with pytest.raises(InputError, match=r"--runtimes openvino: .*pip install 'pagtm\[openvino\]'"):
+        T.candidates(T.Space(runtimes=("eager", "openvino")), 56, 14)
+
+    # a configuration tuned in an exported runtime is benchmarked in it
+    from pagtm.cli import main
+
+    path = T.TunedConfig("tome", 0.5, image_size=56, runtime="onnxruntime").save(tmp_path / "config.json")
+    res = CliRunner().invoke(main, ["bench", "--config", str(path), "--no-time", "--out", str(tmp_path / "bench")])
+    assert res.exit_code == 0, res.output
+    assert "fp32, onnxruntime" in res.output

@@ -7,8 +7,8 @@ and ``token_size`` [B, n] (patches per token, for size-aware pooling).
 
 from __future__ import annotations
 
+import logging
 import time
-
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -48,10 +48,18 @@ def export_onnx(model: nn.Module, out: str | Path, image_size: int, batch_size: 
     out.parent.mkdir(parents=True, exist_ok=True)
     x = torch.zeros(batch_size, 3, image_size, image_size)
     wrapper = _Exported(model).eval()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the exporter's notes on its own internals
-        torch.onnx.export(wrapper, (x,), str(out), dynamo=True, opset_version=OPSET, input_names=["images"],
-                          output_names=OUTPUT_NAMES, external_data=False)
+    # the exporter's notes on its own internals (warnings, and its constant folder's log of shape
+    # evaluations it skips) are not the user's business: errors still raise
+    folding = logging.getLogger("onnxscript.optimizer._constant_folding")
+    level = folding.level
+    folding.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(wrapper, (x,), str(out), dynamo=True, opset_version=OPSET, input_names=["images"],
+                              output_names=OUTPUT_NAMES, external_data=False, verbose=False)
+    finally:
+        folding.setLevel(level)
     return out
 
 
@@ -62,11 +70,31 @@ def check_export(model: nn.Module, path: str | Path, image_size: int, batch_size
     """The largest absolute difference between ``path`` run in ONNX Runtime and ``model`` in
     torch (CLS and patch tokens), on one seeded noise batch [batch_size, 3, image_size, image_size]."""
     x = torch.randn(batch_size, 3, image_size, image_size, generator=torch.Generator().manual_seed(0))
-    got = onnxruntime_session(path)(x.numpy())
-    with torch.no_grad():
-        ref = model.forward_features(x)
-    return max(float(np.abs(got[0] - ref["x_norm_clstoken"].numpy()).max()),
-               float(np.abs(got[1] - ref["x_norm_patchtokens"].numpy()).max()))
+    return exported_difference(model, onnxruntime_session(path), x)
+
+
+EXTRAS = {"onnxruntime": "onnx", "openvino": "openvino"}  # the pip extra that installs each runtime
+
+
+def runtime_unavailable(runtime: str) -> str | None:
+    """Why the exported ``runtime`` (onnxruntime, openvino) cannot run here, or None when it can."""
+    import importlib.util
+
+    if importlib.util.find_spec(runtime) is None:
+        return f"the {runtime} runtime is not installed; pip install 'pagtm[{EXTRAS[runtime]}]'"
+    return None
+
+
+def exported_difference(model: nn.Module, run: Callable[[np.ndarray], list[np.ndarray]], images: Tensor,
+                        autocast_dtype: torch.dtype | None = None) -> float:
+    """The largest absolute difference between an exported graph's ``run`` and ``model`` in torch
+    (CLS and patch tokens) on ``images``."""
+    got = run(images.float().numpy())
+    with torch.inference_mode(), torch.autocast("cpu", dtype=autocast_dtype or torch.float32,
+                                                enabled=autocast_dtype is not None):
+        ref = model.forward_features(images)
+    return max(float(np.abs(got[0] - ref["x_norm_clstoken"].float().numpy()).max()),
+               float(np.abs(got[1] - ref["x_norm_patchtokens"].float().numpy()).max()))
 
 
 def _need(module: str, extra: str):

@@ -28,7 +28,8 @@ def from_config(path, kw: dict) -> tuple[str, float, dict]:
 
 
 def tuned_runtime(path) -> str:
-    """The runtime a `pagtm tune` config's latency was measured in: "eager" or "compile"."""
+    """The runtime a `pagtm tune` config's latency was measured in: "eager", "compile",
+    "onnxruntime" or "openvino"."""
     from ..vpr.tune import TunedConfig
 
     return TunedConfig.load(path).runtime

@@ -59,7 +59,10 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                                      f"{opts}", param_hint="--config")
         methods, rs = ["none"] + ([method] if method != "none" else []), [r if method != "none" else 0.5]
         image_size, dtype, model_name = kw["image_size"], kw["dtype"], kw["model_name"]
-        compiled = compiled or tuned_runtime(config_path) == "compile"
+        tuned = tuned_runtime(config_path)  # timed as tune timed it: compiled, or exported to that runtime
+        compiled = compiled or tuned == "compile"
+        if tuned in ("onnxruntime", "openvino") and runtime == "torch":
+            runtime = tuned
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave
     try:

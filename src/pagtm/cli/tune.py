@@ -33,7 +33,9 @@ from .options import (POSITIVE, _check_model, _check_writable, _kernels_cb, _met
 @click.option("--precisions", default=None, help="comma-separated (default: what this CPU runs natively)")
 @click.option("--runtimes", default="eager", show_default=True,
               help="comma-separated: eager, compile (also torch.compile each configuration, with inductor freezing; "
-                   "about a minute each to build on a 2-core CPU; its quality is the eager configuration's)")
+                   "about a minute each to build on a 2-core CPU), onnxruntime, openvino (also each configuration "
+                   "exported to ONNX, fp32, checked against eager; 1-2 min each to export); the quality of every "
+                   "runtime is the eager configuration's")
 @click.option("--repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per configuration")
 @click.option("--exhaustive", is_flag=True, help="evaluate the quality of every configuration (no pruning)")
 @click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images")
@@ -57,7 +59,10 @@ def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budg
 
     def plan(count: int, seconds: float, machine: str) -> None:
         nonlocal bar
-        compiled = " plus building the compiled graphs" if "compile" in space.runtimes else ""
+        extra = [what for rt, what in (("compile", "building the compiled graphs"),
+                                       ("onnxruntime", "exporting to ONNX"), ("openvino", "exporting to ONNX"))
+                 if rt in space.runtimes]
+        compiled = (" plus " + " and ".join(dict.fromkeys(extra))) if extra else ""
         click.echo(f"{count} configurations to time at batch {batch_size} on {machine} (about {seconds / 60:.0f} min"
                    f"{compiled}), then quality where it can change the choice", err=True)
         bar = tqdm(total=count, desc="timing", unit="config")

@@ -38,10 +38,16 @@ from ..errors import InputError
 from ..merging.hosts import find_host
 
 CONFIG_FORMAT = "pagtm-config/1"
-# How a configuration runs: eager torch, or torch.compile (dynamic=False, inductor freezing: weights
-# pre-packed, inference only). A compiled graph merges exactly the tokens eager merges (tested), so
-# its quality is the eager configuration's; only its latency is measured apart.
-RUNTIMES = ("eager", "compile")
+# How a configuration runs: eager torch, torch.compile (dynamic=False, inductor freezing: weights
+# pre-packed, inference only), or exported to ONNX and run by ONNX Runtime or OpenVINO. A compiled
+# graph merges exactly the tokens eager merges (tested), and an exported one is checked against
+# eager before it is timed (bench.runtimes.EXPORT_TOLERANCE), so the quality of every runtime is
+# the eager configuration's; only its latency is measured apart.
+RUNTIMES = ("eager", "compile", "onnxruntime", "openvino")
+EXPORTED = ("onnxruntime", "openvino")
+# Exported graphs are searched in float32 only: their quality is the eager twin's, and only a
+# float32 export can be checked to compute what eager computes.
+EXPORTED_PRECISIONS = ("fp32",)
 RESIZE_MIN_FRACTION = 0.6  # the unreduced model is tried down to this fraction of the input side
 
 
@@ -54,7 +60,7 @@ class Candidate:
     size: int
     precision: str = "fp32"
     options: tuple[tuple[str, object], ...] = ()
-    runtime: str = "eager"  # or "compile": torch.compile with inductor freezing (RUNTIMES)
+    runtime: str = "eager"  # or "compile" (torch.compile, inductor freezing), "onnxruntime", "openvino" (RUNTIMES)
 
     @property
     def label(self) -> str:
@@ -100,21 +106,30 @@ class Space:
     size_steps: int = 2  # the reduced methods also at the input side minus 2k patches, k = 1..size_steps
     precisions: Sequence[str] = ("fp32",)
     fine_step: float = 0.1
-    runtimes: Sequence[str] = ("eager",)  # RUNTIMES; "compile" costs about a minute per configuration to build
+    runtimes: Sequence[str] = ("eager",)  # RUNTIMES; "compile" costs about a minute per configuration to build,
+    # an exported runtime an ONNX export (1-2 min for ViT-S/14 on a 2-core CPU) and one check against eager
 
 
 def candidates(space: Space, size: int, patch: int) -> list[Candidate]:
     """Every configuration of ``space`` at input side ``size``: the unreduced model at each patch
     multiple from RESIZE_MIN_FRACTION of it up to it, each method at each r at ``size`` and
-    ``size_steps`` smaller sides."""
+    ``size_steps`` smaller sides, in every runtime (exported ones in EXPORTED_PRECISIONS only).
+    A runtime that is unknown or not installed is an InputError before anything runs."""
     methods = list(space.methods) or list(merging.METHODS)
     out: list[Candidate] = []
     smallest = max(patch, math.ceil(RESIZE_MIN_FRACTION * size / patch) * patch)
     bad = [r for r in space.runtimes if r not in RUNTIMES]
     if bad:
         raise InputError(f"--runtimes {', '.join(bad)}: choose from {', '.join(RUNTIMES)}")
+    from ..bench.runtimes import runtime_unavailable
+
     for runtime in space.runtimes:
+        why = runtime_unavailable(runtime) if runtime in EXPORTED else None
+        if why is not None:
+            raise InputError(f"--runtimes {runtime}: {why}")
         for precision in space.precisions:
+            if runtime in EXPORTED and precision not in EXPORTED_PRECISIONS:
+                continue
             for side in range(size, smallest - 1, -patch):
                 out.append(Candidate("none", 0.0, side, precision, runtime=runtime))
             for k in range(space.size_steps + 1):
@@ -211,11 +226,14 @@ def search(points: Sequence[Point], reference: Point, evaluate: Callable[[Point]
 
 def _forward(model: nn.Module, cand: Candidate, batch: int, device, kernels=None) -> Callable[[], object]:
     """One forward of ``cand`` on seeded noise; a compiled candidate gets its own patched copy of
-    ``model`` and graph (built here, so it is not timed)."""
+    ``model`` and graph, an exported one its checked ONNX session (:func:`_exported_forward`),
+    both built here, so that is not timed."""
     from .encode import DTYPES
 
     x = torch.randn(batch, 3, cand.size, cand.size, generator=torch.Generator().manual_seed(0)).to(device)
     amp = DTYPES[cand.precision]
+    if cand.runtime in EXPORTED:
+        return _exported_forward(model, cand, x, kernels)
     if cand.runtime == "compile":
         import copy
 
@@ -232,6 +250,29 @@ def _forward(model: nn.Module, cand: Candidate, batch: int, device, kernels=None
             return model.forward_features(x)
 
     return run
+
+
+def _exported_forward(model: nn.Module, cand: Candidate, x: torch.Tensor, kernels=None) -> Callable[[], object]:
+    """``cand`` exported to ONNX (a temporary file) and loaded in its runtime, after checking that
+    its outputs on ``x`` are eager's within ``EXPORT_TOLERANCE``: its quality is taken from the
+    eager twin, so an export that computes something else is an error, not a data point."""
+    import tempfile
+
+    from ..bench.runtimes import EXPORT_TOLERANCE, export_onnx, exported_difference, session
+
+    if x.device.type != "cpu":
+        raise InputError(f"--runtimes {cand.runtime} runs on the CPU, and this model is on {x.device}")
+    with merging.patched(model, cand.method, cand.r, kernels=kernels, **dict(cand.options)):
+        with tempfile.TemporaryDirectory() as tmp:
+            path = export_onnx(model, Path(tmp) / "model.onnx", cand.size, x.shape[0])
+            call = session(cand.runtime, path, cand.precision)  # the graph is in memory from here on
+        diff = exported_difference(model, call, x)
+    if not diff <= EXPORT_TOLERANCE:
+        raise RuntimeError(f"{cand.label}: the exported graph differs from eager by {diff:.2e} (tolerance "
+                           f"{EXPORT_TOLERANCE:g}), so eager's quality would not be its quality; search it without "
+                           f"--runtimes {cand.runtime}")
+    images = x.float().numpy()
+    return lambda: call(images)
 
 
 def measure_latency(model: nn.Module, cands: Sequence[Candidate], reference: Candidate, batch: int,
@@ -258,7 +299,7 @@ def measure_latency(model: nn.Module, cands: Sequence[Candidate], reference: Can
     for c in cands:
         runners = {ref_label: ref_run, c.label: _forward(model, c, batch, device, kernels)}  # a graph is built here
         prepare = {ref_label: patch(reference)}
-        if c.runtime == "eager":  # a compiled candidate runs its own patched copy
+        if c.runtime == "eager":  # compiled and exported candidates run their own patched copy or graph
             prepare[c.label] = patch(c)
         with torch.inference_mode():
             timings, _ = time_callables(runners, batch, repeats, warmup=warmup, prepare=prepare, baseline=ref_label)
@@ -330,7 +371,9 @@ class TunedConfig:
     batch_size: int = 1
     chosen_because: str = ""
     measured: dict = field(default_factory=dict)  # ms per image, speed-up, quality, machine
-    runtime: str = "eager"  # how its latency was measured: eager, or "compile" (compile the patched model to match)
+    # how its latency was measured: eager, "compile" (compile the patched model to match), or
+    # "onnxruntime" / "openvino" (export it: `pagtm export --config`)
+    runtime: str = "eager"
 
     def save(self, path: Path) -> Path:
         path = Path(path)
@@ -467,7 +510,7 @@ def tune(model: nn.Module, quality: Callable[[Candidate], tuple[float, tuple[flo
 
     measured: dict[Candidate, tuple] = {}
 
-    def evaluate(p: Point) -> None:  # a compiled configuration has its eager twin's quality
+    def evaluate(p: Point) -> None:  # a compiled or exported configuration has its eager twin's quality
         nonlocal evaluated
         twin = replace(p.candidate, runtime="eager")
         if twin not in measured:
