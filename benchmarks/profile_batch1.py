@@ -4,8 +4,16 @@ of each (self time per op, summed over the profiled forwards).
 
     python benchmarks/profile_batch1.py --repeats 10 --out runs/profile_batch1.json
 
-Top-K's step is a CLS-attention row and a top-k, so the gap between it and the equal-FLOPs input
-is what the merged blocks cost beyond their FLOPs without any matching.
+Two more measurements split a merged forward into the blocks and the merge steps:
+
+- "schedule only": the first method's schedule (the same token count in every block) with each
+  merge step replaced by dropping the last m patch tokens, so no side outputs of the attention,
+  no proportional attention, no matching and no merge. Its speed-up is what the merged blocks
+  themselves reach; the gap from it to a method is what that method's steps cost.
+- the wall time inside each method's ``reduce`` (the whole merge step after the attention: the
+  selection and the merge), summed per forward over a few instrumented forwards apart from the
+  timed ones. The profiler's self time of the step's ops undercounts it (it leaves out their
+  Python, their dispatch and the ATen calls they make), which is why both are printed.
 """
 
 from __future__ import annotations
@@ -15,6 +23,7 @@ import copy
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -24,6 +33,48 @@ from pagtm.bench.report import environment, machine_label
 from pagtm.bench.run import load_model
 from pagtm.bench.throughput import time_callables
 from pagtm.vpr.evaluate import equal_flops_size
+
+
+def schedule_only(model: torch.nn.Module, method: str, r: float) -> torch.nn.Module:
+    """A copy of ``model`` patched with ``method``'s schedule at ``r`` whose merge steps only drop
+    the last m patch tokens: every block sees the method's token count, and nothing of the step
+    runs (no attention side outputs, no proportional attention, no matching, no merge)."""
+    m = copy.deepcopy(model)
+    pagtm.apply(m, method, r=r, prop_attn=False)
+    step = pagtm.context(m).method
+
+    def drop(x, extras, state, layer, removed, k):
+        keep = x.shape[1] - state.num_prefix - removed
+        state.size, state.pos, state.merged = state.size[:, :keep], state.pos[:, :keep], True
+        return x[:, :state.num_prefix + keep]
+
+    step.reduce = drop
+    step.attention_request = lambda layer: {}
+    return m
+
+
+def step_wall_ms(model: torch.nn.Module, x: torch.Tensor, forwards: int) -> tuple[float, float]:
+    """(ms per forward inside the patched method's ``reduce``, ms per forward) over ``forwards``
+    instrumented forwards of ``model`` on ``x``."""
+    step = pagtm.context(model).method
+    reduce, spent = step.reduce, [0.0]
+
+    def timed(*args, **kwargs):
+        start = time.perf_counter()
+        out = reduce(*args, **kwargs)
+        spent[0] += time.perf_counter() - start
+        return out
+
+    step.reduce = timed
+    try:
+        with torch.inference_mode():
+            start = time.perf_counter()
+            for _ in range(forwards):
+                model.forward_features(x)
+            total = time.perf_counter() - start
+    finally:
+        del step.reduce  # the class method again
+    return 1000 * spent[0] / forwards, 1000 * total / forwards
 
 
 def main() -> None:
@@ -45,10 +96,13 @@ def main() -> None:
     g = torch.Generator().manual_seed(0)
     full, small = torch.randn(1, 3, args.size, args.size, generator=g), torch.randn(1, 3, side, side, generator=g)
     configs = {"unreduced": (base, full), f"unreduced {side}px": (base, small)}
+    methods = {}
     for method in args.methods.split(","):
         m = copy.deepcopy(base)
         pagtm.apply(m, method, r=args.r)
-        configs[f"{method} r={args.r:g}"] = (m, full)
+        configs[f"{method} r={args.r:g}"] = methods[method] = (m, full)
+    first = args.methods.split(",")[0]
+    configs[f"schedule only, r={args.r:g}"] = (schedule_only(base, first, args.r), full)
 
     def forward(m, x):
         def run():
@@ -66,6 +120,13 @@ def main() -> None:
         sp = t.speedup_adjacent or 1.0
         rows.append({"label": label, "p50_ms": 1000 * t.median, "speedup_paired": sp, "cold_ms": 1000 * cold[label]})
         print(f"| {label} | {1000 * t.median:.1f} | x{sp:.3f} |")
+    step_ms = {}
+    for method, (m, x) in methods.items():
+        step_ms[method] = step_wall_ms(m, x, args.profiled)
+    print(f"\nwall time inside the merge steps (reduce), per forward, over {args.profiled} forwards:\n")
+    print("| method | step ms | share of the forward |\n|---|---|---|")
+    for method, (ms, total) in step_ms.items():
+        print(f"| {method} | {ms:.1f} | {100 * ms / total:.1f}% |")
     from torch.profiler import ProfilerActivity, profile
 
     ops = {}
@@ -75,15 +136,19 @@ def main() -> None:
                 run()
         events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
         total = sum(e.self_cpu_time_total for e in events)
+        listed = events[:args.top] + [e for e in events[args.top:] if e.key.startswith("pagtm_kernels::")]
         ops[label] = [{"op": e.key, "self_ms_per_forward": e.self_cpu_time_total / 1000 / args.profiled,
+                       "inclusive_ms_per_forward": e.cpu_time_total / 1000 / args.profiled,
                        "share": e.self_cpu_time_total / total, "calls_per_forward": e.count / args.profiled}
-                      for e in events[:args.top]]
-        print(f"\n{label}: self time per forward, top {args.top} ops (profiler overhead included)\n")
-        print("| op | ms | share | calls |\n|---|---|---|---|")
+                      for e in listed]
+        print(f"\n{label}: self time per forward, top {args.top} ops and pagtm's own (profiler overhead included)\n")
+        print("| op | self ms | inclusive ms | share | calls |\n|---|---|---|---|---|")
         for o in ops[label]:
-            print(f"| {o['op']} | {o['self_ms_per_forward']:.2f} | {100 * o['share']:.1f}% | {o['calls_per_forward']:.0f} |")
+            print(f"| {o['op']} | {o['self_ms_per_forward']:.2f} | {o['inclusive_ms_per_forward']:.2f} | "
+                  f"{100 * o['share']:.1f}% | {o['calls_per_forward']:.0f} |")
     out = {"env": env, "uptime": load, "command": " ".join(sys.argv), "model": args.model, "size": args.size,
-           "r": args.r, "equal_flops_size": side, "rows": rows, "ops": ops}
+           "r": args.r, "equal_flops_size": side, "rows": rows, "ops": ops,
+           "step_wall_ms": {k: {"ms_per_forward": ms, "forward_ms": total} for k, (ms, total) in step_ms.items()}}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"\nwrote {args.out}")

@@ -120,3 +120,26 @@ def test_paper_salad_row_exactly(vitb):
     got = [round(r["paper_gmacs_salad_change_pct"], 2) for r in rows[1:]]
     assert got == pytest.approx([-15.19, -25.71, -35.07], abs=0.015), got
     assert all(r["merge_gmacs"] > 0 for r in rows[1:]) and rows[0]["merge_gmacs"] == 0
+
+
+def test_bench_smaller_backbone_row_runs_the_next_smaller_dinov2_unreduced(tmp_path):
+    """--smaller-backbone: the next smaller DINOv2 (ViT-B/14 -> ViT-S/14, registers kept) is a row of
+    its own, counted and timed on that model at the full input, paired against the unreduced model;
+    ViT-S/14, the smallest, is refused naming why."""
+    from pagtm.bench.run import BenchSetup, run
+    from pagtm.models.config import smaller_backbone
+
+    assert smaller_backbone("dinov2_vitb14") == "dinov2_vits14"
+    assert smaller_backbone("dinov2_vitg14_reg") == "dinov2_vitl14_reg" and smaller_backbone("dinov2_vits14") is None
+    model = pagtm.models.create_model("dinov2_vitb14", depth=2)
+    report = run(BenchSetup(model="dinov2_vitb14", methods=["none", "tome"], rs=[0.5], image_size=56, batch_size=1,
+                            repeats=2, smaller_backbone=True, out=str(tmp_path)), model=model)
+    rows = {r["label"]: r for r in report.rows}
+    small = rows["backbone dinov2_vits14"]
+    vits = pagtm.models.load("dinov2_vits14")
+    assert small["gflops"] == pytest.approx(count_flops(vits, torch.zeros(1, 3, 56, 56)).gflops())
+    assert small["tokens_per_layer"] == [16] * 12 and small["image_size"] == 56  # ViT-S's 12 blocks, not ViT-B's 2
+    assert len(small["baseline_latencies_ms"]) == 2 and small["speedup_paired"] > 0
+    assert "| backbone dinov2_vits14 | 0 |" in report.text
+    with pytest.raises(InputError, match="smallest DINOv2"):
+        run(BenchSetup(methods=["none", "tome"], smaller_backbone=True, out=str(tmp_path)), model=vits)

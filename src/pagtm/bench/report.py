@@ -12,6 +12,7 @@ from .. import merging
 from ..merging.hosts import find_host
 from .flops import count_flops, salad_head_gmacs
 from .machine import cpu_info
+from .runtimes import torch_runner
 from .throughput import Config, peak_memory, time_configs
 
 
@@ -29,12 +30,19 @@ def tokens_per_layer(model: torch.nn.Module, cfg: Config, images: torch.Tensor) 
 
 def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
           measure_time: bool = True, autocast_dtype: torch.dtype | None = None,
-          runners: dict | None = None, salad_head: bool = False) -> list[dict]:
-    """One row per config with FLOPs (full and paper convention), tokens, latency, throughput."""
+          runners: dict | None = None, salad_head: bool = False,
+          backbones: dict[str, torch.nn.Module] | None = None) -> list[dict]:
+    """One row per config with FLOPs (full and paper convention), tokens, latency, throughput.
+    ``backbones``: architecture -> model, for the configs that run another (smaller) backbone."""
     rows = []
+    backbones = backbones or {}
+
+    def model_of(cfg: Config) -> torch.nn.Module:
+        return backbones[cfg.backbone] if cfg.backbone else model
+
     for cfg in configs:
-        with cfg.patched(model):
-            f = count_flops(model, cfg.inputs(images)[:1])  # FLOPs do not depend on the dtype
+        with cfg.patched(model_of(cfg)):
+            f = count_flops(model_of(cfg), cfg.inputs(images)[:1])  # FLOPs do not depend on the dtype
         rows.append({
             "method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options, "fused": cfg.fused,
             "image_size": cfg.size or images.shape[-1],
@@ -42,13 +50,17 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
             "gflops": f.gflops(), "paper_gmacs": f.paper_gmacs(),
             "attention_gflops": f.attention / 1e9, "merge_gflops": f.merge / 1e9,
             "merge_gmacs": f.merge_gmacs(), "paper_gmacs_backbone": f.paper_gmacs(include_merge=False),
-            "tokens_per_layer": tokens_per_layer(model, cfg, images),
+            "tokens_per_layer": tokens_per_layer(model_of(cfg), cfg, images), "backbone": cfg.backbone,
         })
         if salad_head:  # the paper's SALAD row: backbone without the merge step + head on the kept tokens
-            head = salad_head_gmacs(rows[-1]["tokens_per_layer"][-1], _width(model))
+            head = salad_head_gmacs(rows[-1]["tokens_per_layer"][-1], _width(model_of(cfg)))
             rows[-1].update({"salad_head_gmacs": head, "paper_gmacs_salad": rows[-1]["paper_gmacs_backbone"] + head})
     if measure_time:
         cold: dict[str, float] = {}
+        runners = dict(runners or {})
+        for cfg in configs:  # another backbone runs as its own callable (``model`` is patched per turn)
+            if cfg.backbone and cfg.label not in runners:
+                runners[cfg.label] = torch_runner(model_of(cfg), cfg.inputs(images), autocast_dtype)
         timings = time_configs(model, configs, images, repeats=repeats, autocast_dtype=autocast_dtype,
                                runners=runners, cold=cold)
         for row, cfg in zip(rows, configs):
@@ -64,7 +76,7 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
                         "page_faults": statistics.median(t.page_faults) if t.page_faults else None,
                         "system_ms": 1000 * statistics.median(t.system_seconds) if t.system_seconds else None,
                         "baseline_latencies_ms": [1000 * x for x in t.baseline_seconds or []]})
-            mem = peak_memory(model, cfg, cfg.inputs(images))
+            mem = peak_memory(model_of(cfg), cfg, cfg.inputs(images))
             row["peak_mem_mb"] = None if mem is None else mem / 2**20
     base = next((r for r in rows if r["method"] == "none" or r["r"] == 0), None)
     if base is not None:

@@ -42,6 +42,7 @@ class BenchSetup:
     memory: bool = False
     salad_head: bool = False
     equal_flops: bool = False  # also the unreduced model at the input of each r's FLOPs (for the first method)
+    smaller_backbone: bool = False  # also the next smaller DINOv2, unreduced at the full input (models.smaller_backbone)
     out: str = "runs/bench"  # exported ONNX graphs go under it (--runtime onnxruntime/openvino)
 
     def normalized(self) -> "BenchSetup":
@@ -84,6 +85,12 @@ class BenchSetup:
             _need(self.runtime, "onnx" if self.runtime == "onnxruntime" else "openvino")
         if self.equal_flops and not [m for m in self.methods if m != "none"]:
             raise InputError("--equal-flops needs a reduction method in --methods to match the FLOPs of")
+        if self.smaller_backbone:
+            from ..models.config import smaller_backbone
+
+            if smaller_backbone(self.model) is None:
+                raise InputError(f"--smaller-backbone: {self.model} is the smallest DINOv2, there is none smaller to "
+                                 "compare with; use --equal-flops for the smaller input instead")
 
     @property
     def autocast_dtype(self) -> torch.dtype | None:
@@ -114,32 +121,34 @@ def load_model(name: str) -> torch.nn.Module:
     return models.load(name) if name == models.EMBEDDED else models.create_model(name)
 
 
-def _runners(model, configs, images, setup: BenchSetup) -> dict:
-    """label -> callable running one forward of that configuration in the setup's runtime."""
+def _runners(model, configs, images, setup: BenchSetup, backbones: dict | None = None) -> dict:
+    """label -> callable running one forward of that configuration in the setup's runtime
+    (``backbones``: architecture -> model, for configurations that run another backbone)."""
     from .runtimes import export_onnx, exported_runner, torch_runner
 
     runners = {}
     for cfg in configs:
+        own = backbones[cfg.backbone] if cfg.backbone else model
         if setup.compile:  # a compiled graph keeps its model: one patched copy per configuration
-            m = copy.deepcopy(model)
+            m = copy.deepcopy(own)
             cfg.apply(m)
             runners[cfg.label] = torch_runner(m, cfg.inputs(images), None if setup.cast else setup.autocast_dtype,
                                               compiled=True, freezing=True)
         else:
             x = cfg.inputs(images)
-            with cfg.patched(model):
-                path = export_onnx(model, Path(setup.out) / "onnx" / f"{cfg.label.replace(',', '_')}.onnx",
-                                   x.shape[-1], x.shape[0])
+            with cfg.patched(own):
+                name = cfg.label.replace(",", "_").replace(" ", "_")
+                path = export_onnx(own, Path(setup.out) / "onnx" / f"{name}.onnx", x.shape[-1], x.shape[0])
             runners[cfg.label] = exported_runner(path, setup.runtime, x, setup.dtype)
     return runners
 
 
 def slower_rows(rows: list[dict]) -> list[dict]:
     """Reduced rows that remove tokens yet ran slower than the unreduced model (paired ratio)."""
-    from .throughput import RESIZE
+    from .throughput import BACKBONE, RESIZE
 
     base_tokens = rows[0]["tokens_per_layer"][-1] if rows else 0
-    return [r for r in rows if r["method"] not in ("none", RESIZE) and r["tokens_per_layer"][-1] < base_tokens
+    return [r for r in rows if r["method"] not in ("none", RESIZE, BACKBONE) and r["tokens_per_layer"][-1] < base_tokens
             and (r.get("speedup_paired") or 2) < SLOWER_THAN_UNREDUCED]
 
 
@@ -150,7 +159,7 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
     from ..kernels import build
     from ..kernels.policy import resolve as resolve_kernels
     from .report import bench, environment, machine_label, markdown_table
-    from .throughput import RESIZE, Config
+    from .throughput import BACKBONE, RESIZE, Config
 
     setup = setup.normalized()
     dev = torch.device(setup.device)
@@ -164,19 +173,30 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
 
             configs.append(Config(RESIZE, r, size=equal_flops_size(model, setup.image_size, reduced[0], r)))
     torch_dtype = setup.autocast_dtype
+    backbones = {}
+    if setup.smaller_backbone:  # its own weights where they are embedded, else random (cost only)
+        from ..models.config import smaller_backbone
+
+        name = smaller_backbone(setup.model)
+        backbones[name] = load_model(name).eval().to(dev)
+        configs.append(Config(BACKBONE, 0.0, backbone=name))
     images = torch.randn(setup.batch_size, 3, setup.image_size, setup.image_size, device=dev)
     if setup.cast:
         model, images = model.to(torch_dtype), images.to(torch_dtype)
+        backbones = {k: m.to(torch_dtype) for k, m in backbones.items()}
     runners = None
     if setup.measure_time and (setup.runtime != "torch" or setup.compile):
-        runners = _runners(model, configs, images, setup)
+        runners = _runners(model, configs, images, setup, backbones)
     rows = bench(model, configs, images, repeats=setup.repeats, measure_time=setup.measure_time,
-                 autocast_dtype=None if setup.cast else torch_dtype, runners=runners, salad_head=setup.salad_head)
+                 autocast_dtype=None if setup.cast else torch_dtype, runners=runners, salad_head=setup.salad_head,
+                 backbones=backbones)
     if setup.memory and dev.type == "cpu":
         from .memory import peak_rss_mb
 
-        for row in rows:
-            row["peak_mem_mb"] = peak_rss_mb(setup.model, row["method"], row["r"], setup.image_size, setup.batch_size)
+        for row in rows:  # each row's own model and input (a smaller input, a smaller backbone: unpatched)
+            method = "none" if row["method"] in (RESIZE, BACKBONE) else row["method"]
+            row["peak_mem_mb"] = peak_rss_mb(row["backbone"] or setup.model, method, row["r"], row["image_size"],
+                                             setup.batch_size)
     warnings = [f"{r['label']} is slower than no merging in this run (x{r['speedup_paired']:.3f} paired); at this "
                 "precision and size the merge step costs more than the tokens it removes" for r in slower_rows(rows)]
     env = environment()

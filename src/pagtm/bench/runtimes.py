@@ -42,24 +42,29 @@ class _Exported(nn.Module):
         return feats["x_norm_clstoken"], patches, size
 
 
+_EXPORTER_LOGS = ("torch.onnx._internal.exporter._registration", "onnxscript.optimizer", "onnx_ir")
+
+
 def export_onnx(model: nn.Module, out: str | Path, image_size: int, batch_size: int = 1) -> Path:
     """Write ``model`` (patched or not) as ONNX for inputs [batch_size, 3, image_size, image_size]."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     x = torch.zeros(batch_size, 3, image_size, image_size)
     wrapper = _Exported(model).eval()
-    # the exporter's notes on its own internals (warnings, and its constant folder's log of shape
-    # evaluations it skips) are not the user's business: errors still raise
-    folding = logging.getLogger("onnxscript.optimizer._constant_folding")
-    level = folding.level
-    folding.setLevel(logging.ERROR)
+    # the exporter's notes on its own internals (warnings, torchvision ops it skips, its optimizer's
+    # log of shape evaluations and initializers) are not the user's business: errors still raise
+    loggers = [logging.getLogger(name) for name in _EXPORTER_LOGS]
+    levels = [log.level for log in loggers]
+    for log in loggers:
+        log.setLevel(logging.ERROR)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             torch.onnx.export(wrapper, (x,), str(out), dynamo=True, opset_version=OPSET, input_names=["images"],
                               output_names=OUTPUT_NAMES, external_data=False, verbose=False)
     finally:
-        folding.setLevel(level)
+        for log, level in zip(loggers, levels):
+            log.setLevel(level)
     return out
 
 

@@ -27,8 +27,10 @@ def keep_kernels_cached() -> None:
     os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", ONEDNN_CACHE_CAPACITY)
 
 
-# The equal-compute rows: the unreduced model at the smaller input (``size``) of r's FLOPs.
+# The equal-compute rows: the unreduced model at the smaller input (``size``) of r's FLOPs, and
+# the next smaller DINOv2 (``backbone``), unreduced at the full input.
 RESIZE = "resize"
+BACKBONE = "backbone"
 
 
 @dataclass
@@ -41,6 +43,7 @@ class Config:
     brgemm: bool = True  # False: PAGTM's attention without the brgemm kernel (to compare; Config.kernels)
     fused_select: bool = True  # False: PAGTM's pair selection in torch ops (to compare; Config.kernels)
     size: int | None = None  # the input side where it is not the benchmark's (RESIZE rows)
+    backbone: str | None = None  # the architecture of a BACKBONE row (a smaller DINOv2, run unreduced)
 
     @property
     def label(self) -> str:
@@ -48,6 +51,8 @@ class Config:
             return "none"
         if self.method == RESIZE:
             return f"resize@{self.r:g},{self.size}px"
+        if self.method == BACKBONE:
+            return f"backbone {self.backbone}"
         extra = "".join(f",{k}={v}" for k, v in sorted(self.options.items()))
         return (f"{self.method}@{self.r:g}{extra}" + ("" if self.fused else ",unfused")
                 + ("" if self.padded_keys else ",unpadded") + ("" if self.brgemm else ",batched")
@@ -89,8 +94,9 @@ class Config:
 
     @property
     def unreduced(self) -> bool:
-        """The model runs unpatched: no method, r = 0, or the unreduced model at a smaller input."""
-        return self.method in ("none", RESIZE) or self.r == 0
+        """The model runs unpatched: no method, r = 0, the unreduced model at a smaller input, or a
+        smaller backbone."""
+        return self.method in ("none", RESIZE, BACKBONE) or self.r == 0
 
     def patched(self, model: torch.nn.Module):
         """``with cfg.patched(model):`` this configuration, restored afterwards."""

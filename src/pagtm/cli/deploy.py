@@ -35,6 +35,9 @@ from .options import (POSITIVE, _check_configs, _check_model, _check_writable, _
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
 @click.option("--equal-flops", is_flag=True,
               help="also, at every r, the unreduced model at the smaller input of the first method's FLOPs")
+@click.option("--smaller-backbone", is_flag=True,
+              help="also the next smaller DINOv2 (ViT-B/14 -> ViT-S/14, ...), unreduced at the full input: the other "
+                   "simple alternative to merging (ViT-S/14 with its embedded weights, others random: cost only)")
 @click.option("--salad-head", is_flag=True, help="also count SALAD's head on the kept tokens (the paper's SALAD row)")
 @click.option("--threads", default=None, type=POSITIVE)
 @click.option("--keep-freed-memory", is_flag=True,
@@ -45,7 +48,7 @@ from .options import (POSITIVE, _check_configs, _check_model, _check_writable, _
               help="a config.json from `pagtm tune`: that configuration (and its input size, precision) against the "
                    "unreduced model")
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
-              memory, equal_flops, salad_head, threads, keep_freed_memory, out, config_path):
+              memory, equal_flops, smaller_backbone, salad_head, threads, keep_freed_memory, out, config_path):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from ..bench.allocator import choose_allocator
     from ..bench.run import BenchSetup, run
@@ -75,7 +78,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     setup = BenchSetup(model=model_name, methods=methods, rs=rs, image_size=image_size, batch_size=batch_size,
                        repeats=repeats, device=device, dtype=dtype, cast=cast, runtime=runtime, compile=compiled,
                        measure_time=not no_time, memory=memory, salad_head=salad_head, equal_flops=equal_flops,
-                       out=out).normalized()
+                       smaller_backbone=smaller_backbone, out=out).normalized()
     _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
     warn_emulated(setup.device, setup.dtype, runtime)

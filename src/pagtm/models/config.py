@@ -46,6 +46,16 @@ for _name, _cfg in _BASE.items():
     MODEL_CONFIGS[f"dinov2_{_name}_reg"] = _cfg.with_(num_register_tokens=4)
 
 
+def smaller_backbone(name: str) -> str | None:
+    """The next smaller DINOv2 than ``name``, with the same registers (``"dinov2_vitb14"`` ->
+    ``"dinov2_vits14"``), or None for ViT-S/14, the smallest."""
+    get_config(name)  # an unknown name is named as such
+    sizes = list(_BASE)
+    base, _, reg = name.removeprefix("dinov2_").partition("_")
+    i = sizes.index(base)
+    return None if i == 0 else f"dinov2_{sizes[i - 1]}" + (f"_{reg}" if reg else "")
+
+
 def get_config(name: str) -> ViTConfig:
     """Config of a named architecture, e.g. ``"dinov2_vitb14"`` or ``"dinov2_vits14_reg"``."""
     try:

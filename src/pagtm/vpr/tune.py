@@ -214,9 +214,10 @@ def search(points: Sequence[Point], reference: Point, evaluate: Callable[[Point]
                 break
     pick, why = choose(points, reference, budget_ms, max_drop)
     if pick is not None and refine is not None and pick.candidate.method != "none":
-        extra = [p for p in refine(pick) if budget_ms is None or p.ms <= budget_ms]
+        extra = refine(pick)  # all of them reported; quality only where it can be chosen
         for p in extra:
-            evaluate(p)
+            if budget_ms is None or p.ms <= budget_ms:
+                evaluate(p)
         points += extra
         pick, why = choose(points, reference, budget_ms, max_drop)
     return pick, why, points
