@@ -143,3 +143,14 @@ def test_bench_smaller_backbone_row_runs_the_next_smaller_dinov2_unreduced(tmp_p
     assert "| backbone dinov2_vits14 | 0 |" in report.text
     with pytest.raises(InputError, match="smallest DINOv2"):
         run(BenchSetup(methods=["none", "tome"], smaller_backbone=True, out=str(tmp_path)), model=vits)
+
+
+def test_bench_memory_measures_every_row_on_its_own_model_and_input(tmp_path):
+    """--memory with --equal-flops: the resize row's peak memory is the unreduced model's at its own
+    input (one process per row), not a patch by a method named "resize"."""
+    from pagtm.bench.run import BenchSetup, run
+
+    report = run(BenchSetup(methods=["none", "tome"], rs=[0.5], image_size=56, batch_size=1, measure_time=False,
+                            memory=True, equal_flops=True, out=str(tmp_path)), model=pagtm.models.create_model("dinov2_vits14"))
+    assert [r["method"] for r in report.rows] == ["none", "tome", "resize"]
+    assert all(r["peak_mem_mb"] is not None and r["peak_mem_mb"] >= 0 for r in report.rows)

@@ -22,7 +22,8 @@ def from_config(path, kw: dict) -> tuple[str, float, dict]:
 
     cfg = TunedConfig.load(path)
     kw.update(image_size=cfg.image_size, dtype=cfg.precision, model_name=cfg.model, weights=cfg.weights)
-    click.echo(f"--config {path}: {cfg.method} r={cfg.r:g} {cfg.options or ''} at {cfg.image_size}px, {cfg.precision}, "
+    opts = "".join(f" {k}={v}" for k, v in cfg.options.items())
+    click.echo(f"--config {path}: {cfg.method} r={cfg.r:g}{opts} at {cfg.image_size}px, {cfg.precision}, "
                f"{cfg.runtime}, {cfg.model}" + (f" ({cfg.weights})" if cfg.weights else ""), err=True)
     return cfg.method, cfg.r, dict(cfg.options)
 
