@@ -98,6 +98,8 @@ def test_both_directions_pool_their_queries_in_the_command_and_in_python(gardens
     assert exp.name == data["dataset"]
     text, tests = exp.report(rows, [("heading", rows)])
     assert text.startswith("heading\n\n|") and "Evidence" in text and len(tests) == 1
+    resize = exp.run(lambda ev: table(ev, ["tome"], [0.5], equal_flops=True))[-1]
+    assert resize.method == "resize" and resize.row()["image_size"] < 112  # pooled, it keeps its own input
     with pytest.raises(ValueError, match="exclude each other"):
         open_experiment(str(gardens), reverse=True, both_directions=True)
 
@@ -191,3 +193,47 @@ def test_timed_table_times_every_row_and_curves_take_it_as_x(gardens, tmp_path, 
     assert bad.exit_code == 2 and "no measured latency at batch 8" in bad.output and "batch 1, 3" in bad.output
     refused = CliRunner().invoke(main, ["table", "--data", str(gardens), "--timed", "--dtype", "bf16-weights"])
     assert refused.exit_code == 2 and "--timed times float32 or bf16" in refused.output
+
+
+def test_smaller_backbone_row_is_the_next_smaller_dinov2_paired_against_every_row(gardens, tmp_path, monkeypatch):
+    """--smaller-backbone: a ViT-B/14 table gets ViT-S/14 (embedded weights) unreduced on the same
+    images as a row of every r's group, paired-tested against the baseline and every method, and a
+    point of its own in the curves; ViT-S/14, the smallest, and --timed with it are refused."""
+    import pagtm
+
+    real_load = pagtm.models.load
+
+    def load(name="dinov2_vits14", weights=None, *args, **kwargs):  # ViT-B/14 without its weights here: random, 2 blocks
+        if name == "dinov2_vitb14":
+            return pagtm.models.create_model(name, depth=2).eval()
+        return real_load(name, weights, *args, **kwargs)
+
+    monkeypatch.setattr(pagtm.models, "load", load)
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    common = ["--data", str(gardens), "--limit", "6", "--size", "56", "--agg", "cls"]
+    out = tmp_path / "b"
+    res = CliRunner().invoke(main, ["table", *common, "--model", "dinov2_vitb14", "--r", "0.3,0.5",
+                                    "--methods", "none,tome", "--smaller-backbone", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads((out / "table.json").read_text())
+    rows = data["rows"]
+    assert [r["method"] for r in rows] == ["none", "tome", "tome", "backbone"]
+    assert rows[3]["backbone"] == "dinov2_vits14" and data["smaller_backbone"].startswith("dinov2_vits14")
+    assert res.output.split("Evidence")[0].count("| backbone dinov2_vits14 | 0 |") == 2  # in the group of each r
+    res = CliRunner().invoke(main, ["table", *common, "--methods", "none", "--out", str(tmp_path / "s")])
+    assert res.exit_code == 0, res.output
+    vits = json.loads((tmp_path / "s" / "table.json").read_text())["rows"][0]
+    assert rows[3]["cls_R@1"] == vits["cls_R@1"] and rows[3]["cls_R@5"] == vits["cls_R@5"]
+    pairs = {(t["a"], t["b"], t["r"]) for t in data["paired_tests"]}
+    assert ("baseline", "backbone dinov2_vits14", 0.0) in pairs
+    assert {("backbone dinov2_vits14", t["b"], r) for t in data["paired_tests"] for r in (0.3, 0.5)
+            if t["b"].startswith("tome") and t["r"] == r} <= pairs
+    png = tmp_path / "curves.png"
+    res = CliRunner().invoke(main, ["plot", "curves", "--table", str(out / "table.json"), "--out", str(png)])
+    assert res.exit_code == 0 and png.stat().st_size > 0, res.output
+
+    res = CliRunner().invoke(main, ["table", *common, "--smaller-backbone", "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "smallest DINOv2" in res.output
+    res = CliRunner().invoke(main, ["table", *common, "--model", "dinov2_vitb14", "--smaller-backbone", "--timed",
+                                    "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "pagtm bench --smaller-backbone" in res.output

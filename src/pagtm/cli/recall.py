@@ -10,12 +10,12 @@ import click
 from ..merging import registry
 from .common import command_line, from_config, warn_emulated
 from .options import (POSITIVE, _check_configs, _check_model, _check_trained, _check_writable, _method_cb,
-                      _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, METHODS_DEFAULT_HELP, common_options)
+                      _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _weights_cb, METHODS_DEFAULT_HELP, common_options)
 
 
 def _experiment(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
                 reverse, both_directions, allow_unmatched, no_cache, threads, dtype, compiled, kernels, out, methods,
-                rs, options):
+                rs, options, smaller_backbone=None, smaller_weights=None):
     """Check everything that can be checked, then open the experiment (hashes the images)."""
     import torch
 
@@ -42,7 +42,8 @@ def _experiment(data, model_name, weights, image_size, batch_size, aggregators, 
                   cache_dir=None if no_cache else cache_dir(), dtype=dtype, compile=compiled, kernels=kernels,
                   weights=weights)
     exp = open_experiment(data, setup=setup, model_name=model_name, reverse=reverse, both_directions=both_directions,
-                          allow_unmatched=allow_unmatched, limit=limit)
+                          allow_unmatched=allow_unmatched, limit=limit, smaller_backbone=smaller_backbone,
+                          smaller_weights=smaller_weights)
     for ev in exp.evaluators:
         if ev.dataset.info.get("unmatched_dropped"):
             click.echo(f"{ev.dataset.name}: {ev.dataset.info['unmatched_dropped']} queries without a true match left "
@@ -111,22 +112,41 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, config_p
               help="also time every row on this machine: ms per image at batch 1 and at --batch-size, paired against "
                    "the unreduced model (warm, interleaved)")
 @click.option("--timed-repeats", default=5, show_default=True, type=POSITIVE, help="timed forwards per row and batch")
-def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, **kw):
+@click.option("--smaller-backbone", is_flag=True,
+              help="also the next smaller DINOv2 (ViT-B/14 -> ViT-S/14, ...) unreduced on the same images, a row "
+                   "paired-tested against every other (its weights: --smaller-weights, default embedded ViT-S/14)")
+@click.option("--smaller-weights", default=None, callback=_weights_cb,
+              help="checkpoint of the smaller backbone (default: embedded, for ViT-S/14)")
+def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, smaller_backbone, smaller_weights, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
+    from ..models.config import smaller_backbone as next_smaller
     from ..vpr.evaluate import ATTENTION_RULES, table
 
     if equal_flops and not [m for m in methods if m != "none"]:
         raise click.BadParameter("needs a reduction method in --methods to match the FLOPs of", param_hint="--equal-flops")
+    small = None
+    if smaller_backbone:
+        small = next_smaller(kw["model_name"])
+        if small is None:
+            raise click.BadParameter(f"{kw['model_name']} is the smallest DINOv2, there is none smaller to compare "
+                                     "with; use --equal-flops for the smaller input instead", param_hint="--smaller-backbone")
+        if timed:
+            raise click.BadParameter("--timed times every row on the table's model; time the smaller backbone with "
+                                     "`pagtm bench --smaller-backbone`", param_hint="--smaller-backbone")
+    elif smaller_weights:
+        raise click.BadParameter("is for --smaller-backbone", param_hint="--smaller-weights")
     if timed and kw["dtype"] not in ("fp32", "bf16"):
         raise click.BadParameter("--timed times float32 or bf16 autocast rows; use --dtype fp32 or bf16",
                                  param_hint="--timed")
     rule = ATTENTION_RULES[attention_rule]
-    exp = _experiment(**kw, methods=methods, rs=rs, options=rule)
+    exp = _experiment(**kw, methods=methods, rs=rs, options=rule, smaller_backbone=small, smaller_weights=smaller_weights)
     results = exp.run(lambda e: table(e, methods, rs, rule, equal_flops))
     timing = _time_rows(exp, results, kw, timed_repeats) if timed else None
     base = [x for x in results if x.method == "none"]
+    backbone = [row] if (row := exp.backbone_row()) is not None else []
     groups = [(f"Recall@1 / Recall@5 (%), r = {r:g}, {exp.name}, attention rule: {attention_rule}",
-               base + [x for x in results if x.method != "none" and x.r == r]) for r in rs]
+               base + [x for x in results if x.method != "none" and x.r == r] + backbone) for r in rs]
+    results = results + backbone
     text, tests = exp.report(results, groups)
     click.echo(text)
     meta = {**exp.metadata(command_line(), "table"), "attention_rule": attention_rule, "paired_tests": tests}

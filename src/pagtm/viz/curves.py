@@ -15,10 +15,12 @@ def style_of(method: str, index: int) -> tuple[str, str, str]:
     """(colour, marker, label) of a method as its class declares them (``style``, ``label``);
     a method without a style, or a name no method has, gets one of its own, never none."""
     from ..merging import registry
-    from ..vpr.evaluate import RESIZE
+    from ..vpr.evaluate import BACKBONE, RESIZE
 
     if method == RESIZE:
         return "0.35", "s", "unreduced, smaller input"
+    if method == BACKBONE:
+        return "0.15", "D", "smaller backbone"
     try:
         cls = registry.method_class(method)
     except ValueError:
@@ -90,11 +92,13 @@ def plot_curves(table: dict, flops: dict[tuple[str, float], float], out: str | P
 
 def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", convention: str = "paper") -> dict:
     """GFLOPs per (method, r) from a ``pagtm bench`` JSON, the rest counted now for ``arch`` (the
-    equal-FLOPs rows, method "resize", at their own input size)."""
+    equal-FLOPs rows, method "resize", at their own input size; a smaller backbone's row, method
+    "backbone", on its own architecture)."""
     field = "paper_gmacs" if convention == "paper" else "gflops"
     out = {}
     if bench is not None:
-        out = {(r["method"] if r["r"] else "none", float(r["r"])): r[field] for r in bench["rows"]}
+        out = {(r["method"] if r["r"] else "none", float(r["r"])): r[field] for r in bench["rows"]
+               if r["method"] != "backbone"}  # a smaller backbone's row is counted below, on its own architecture
     import torch
 
     from .. import merging, models
@@ -110,6 +114,8 @@ def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", conv
         if method == "resize":  # the unreduced model at a smaller input
             side = int(r["image_size"])
             f = count_flops(model, torch.randn(1, 3, side, side))
+        elif method == "backbone":  # a smaller DINOv2, unreduced at the table's input
+            f = count_flops(models.create_model(r["backbone"]), x)
         else:
             with merging.patched(model, method, ratio, **(r.get("options") or {})):
                 f = count_flops(model, x)

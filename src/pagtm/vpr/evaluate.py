@@ -14,7 +14,8 @@ import torch
 from torch import nn
 
 from .. import merging
-from ..bench.throughput import RESIZE  # the equal-compute rows: the unreduced model at a smaller input
+# the equal-compute rows: the unreduced model at a smaller input, and a smaller backbone unreduced
+from ..bench.throughput import BACKBONE, RESIZE
 from ..kernels.policy import KernelPolicy, resolve as resolve_kernels
 from ..merging import MergeConfig
 from ..merging.patch import uses_kernels
@@ -63,7 +64,8 @@ class NothingMergedWarning(UserWarning):
 @dataclass
 class Result:
     """One row of a table. ``method`` "none" is the unreduced model, ``RESIZE`` the unreduced model
-    at the smaller input of equal FLOPs to its ``r`` (``image_size``)."""
+    at the smaller input of equal FLOPs to its ``r`` (``image_size``), ``BACKBONE`` a smaller DINOv2
+    (``backbone``) unreduced at the full input."""
 
     method: str
     r: float
@@ -80,11 +82,12 @@ class Result:
     top1_agreement: dict[str, float] = field(default_factory=dict)  # share of queries with the same top-1
     image_size: int | None = None  # the input side of this row where it is not the setup's
     timing: dict[int, dict[str, float]] = field(default_factory=dict)  # batch -> ms per image, paired speed-up
+    backbone: str | None = None  # the architecture of a BACKBONE row
 
     @property
     def merges_nothing(self) -> bool:
         """A reduction row whose schedule removed no token (r too small for the input size)."""
-        return self.method not in ("none", RESIZE) and self.tokens_removed == 0 and self.r > 0
+        return self.method not in ("none", RESIZE, BACKBONE) and self.tokens_removed == 0 and self.r > 0
 
     def row(self) -> dict:
         out = {"label": self.label or self.method, "method": self.method, "r": self.r, "options": self.options,
@@ -92,6 +95,8 @@ class Result:
                "merges_nothing": self.merges_nothing, "seconds": round(self.seconds, 2)}
         if self.image_size is not None:
             out["image_size"] = self.image_size
+        if self.backbone is not None:
+            out["backbone"] = self.backbone
         for agg, rec in self.recalls.items():
             for n, v in rec.items():
                 out[f"{agg}_R@{n}"] = round(v, 2)
@@ -404,7 +409,8 @@ def pool(a: list[Result], b: list[Result]) -> list[Result]:
     for x, y in zip(a, b, strict=True):
         if (x.method, x.r, x.label) != (y.method, y.r, y.label):
             raise ValueError(f"cannot pool {x.label or x.method} with {y.label or y.method}")
-        res = Result(x.method, x.r, x.options, {}, x.seconds + y.seconds, x.label, x.tokens_removed, x.num_patches)
+        res = Result(x.method, x.r, x.options, {}, x.seconds + y.seconds, x.label, x.tokens_removed, x.num_patches,
+                     image_size=x.image_size, backbone=x.backbone)
         nx, ny = len(next(iter(x.top1.values()))), len(next(iter(y.top1.values())))
         for agg in x.recalls:
             res.hits[agg] = {n: np.concatenate([x.hits[agg][n], y.hits[agg][n]]) for n in x.hits[agg]}
@@ -420,14 +426,20 @@ def pool(a: list[Result], b: list[Result]) -> list[Result]:
 
 def paired_tests(results: list[Result], aggregators: list[str], n: int = 1) -> list[dict]:
     """Exact McNemar tests on Recall@n hits: every pair of reduction rows at the same r, and
-    each of them against the baseline. ``significant`` is p < 0.05 (no multiple-test correction:
-    read it as a screen, the p-values are given)."""
+    each of them against the baseline; a smaller backbone's row (BACKBONE) against the baseline and
+    every row at every r. ``significant`` is p < 0.05 (no multiple-test correction: read it as a
+    screen, the p-values are given)."""
     base = next((x for x in results if x.method == "none"), None)
+    backbones = [x for x in results if x.method == BACKBONE]
     out = []
-    for r in sorted({x.r for x in results if x.method != "none"}):
-        group = [x for x in results if x.method != "none" and x.r == r]
+    plan = [(0.0, [(base, b) for b in backbones] if base is not None else [])]
+    for r in sorted({x.r for x in results if x.method not in ("none", BACKBONE)}):
+        group = [x for x in results if x.method not in ("none", BACKBONE) and x.r == r]
         pairs = [(base, x) for x in group] if base is not None else []
         pairs += [(a, b) for i, a in enumerate(group) for b in group[i + 1:]]
+        pairs += [(b, x) for b in backbones for x in group]
+        plan.append((r, pairs))
+    for r, pairs in plan:
         for a, b in pairs:
             for agg in aggregators:
                 p = mcnemar_exact(a.hits[agg][n], b.hits[agg][n])
