@@ -237,3 +237,6 @@ def test_smaller_backbone_row_is_the_next_smaller_dinov2_paired_against_every_ro
     res = CliRunner().invoke(main, ["table", *common, "--model", "dinov2_vitb14", "--smaller-backbone", "--timed",
                                     "--out", str(tmp_path / "x")])
     assert res.exit_code != 0 and "pagtm bench --smaller-backbone" in res.output
+    res = CliRunner().invoke(main, ["table", *common, "--model", "dinov2_vitl14", "--smaller-backbone",
+                                    "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "dinov2_vitb14 has no embedded weights" in res.output

@@ -133,6 +133,11 @@ def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, sm
         if timed:
             raise click.BadParameter("--timed times every row on the table's model; time the smaller backbone with "
                                      "`pagtm bench --smaller-backbone`", param_hint="--smaller-backbone")
+        from ..models import EMBEDDED
+
+        if small != EMBEDDED and smaller_weights is None:
+            raise click.BadParameter(f"the smaller backbone {small} has no embedded weights; pass its checkpoint "
+                                     "(or 'hub')", param_hint="--smaller-weights")
     elif smaller_weights:
         raise click.BadParameter("is for --smaller-backbone", param_hint="--smaller-weights")
     if timed and kw["dtype"] not in ("fp32", "bf16"):
