@@ -82,15 +82,13 @@ class BenchSetup:
                                  "for bf16")
             from .runtimes import _need
 
-            _need(self.runtime, "onnx" if self.runtime == "onnxruntime" else "openvino")
+            _need(self.runtime)
         if self.equal_flops and not [m for m in self.methods if m != "none"]:
             raise InputError("--equal-flops needs a reduction method in --methods to match the FLOPs of")
         if self.smaller_backbone:
-            from ..models.config import smaller_backbone
+            from ..models.config import require_smaller_backbone
 
-            if smaller_backbone(self.model) is None:
-                raise InputError(f"--smaller-backbone: {self.model} is the smallest DINOv2, there is none smaller to "
-                                 "compare with; use --equal-flops for the smaller input instead")
+            require_smaller_backbone(self.model)
 
     @property
     def autocast_dtype(self) -> torch.dtype | None:
@@ -175,9 +173,9 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
     torch_dtype = setup.autocast_dtype
     backbones = {}
     if setup.smaller_backbone:  # its own weights where they are embedded, else random (cost only)
-        from ..models.config import smaller_backbone
+        from ..models.config import require_smaller_backbone
 
-        name = smaller_backbone(setup.model)
+        name = require_smaller_backbone(setup.model)
         backbones[name] = load_model(name).eval().to(dev)
         configs.append(Config(BACKBONE, 0.0, backbone=name))
     images = torch.randn(setup.batch_size, 3, setup.image_size, setup.image_size, device=dev)

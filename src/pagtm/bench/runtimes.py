@@ -85,35 +85,35 @@ def runtime_unavailable(runtime: str) -> str | None:
     """Why the exported ``runtime`` (onnxruntime, openvino) cannot run here, or None when it can."""
     import importlib.util
 
-    if importlib.util.find_spec(runtime) is None:
-        return f"the {runtime} runtime is not installed; pip install 'pagtm[{EXTRAS[runtime]}]'"
-    return None
+    return _not_installed(runtime) if importlib.util.find_spec(runtime) is None else None
 
 
-def exported_difference(model: nn.Module, run: Callable[[np.ndarray], list[np.ndarray]], images: Tensor,
-                        autocast_dtype: torch.dtype | None = None) -> float:
+def _not_installed(runtime: str) -> str:
+    return f"the {runtime} runtime is not installed; pip install 'pagtm[{EXTRAS[runtime]}]'"
+
+
+def exported_difference(model: nn.Module, run: Callable[[np.ndarray], list[np.ndarray]], images: Tensor) -> float:
     """The largest absolute difference between an exported graph's ``run`` and ``model`` in torch
-    (CLS and patch tokens) on ``images``."""
-    got = run(images.float().numpy())
-    with torch.inference_mode(), torch.autocast("cpu", dtype=autocast_dtype or torch.float32,
-                                                enabled=autocast_dtype is not None):
+    (CLS and patch tokens) on float32 ``images``."""
+    got = run(images.numpy())
+    with torch.inference_mode():
         ref = model.forward_features(images)
-    return max(float(np.abs(got[0] - ref["x_norm_clstoken"].float().numpy()).max()),
-               float(np.abs(got[1] - ref["x_norm_patchtokens"].float().numpy()).max()))
+    return max(float(np.abs(got[0] - ref["x_norm_clstoken"].numpy()).max()),
+               float(np.abs(got[1] - ref["x_norm_patchtokens"].numpy()).max()))
 
 
-def _need(module: str, extra: str):
+def _need(module: str):
     import importlib
 
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise RuntimeError(f"the {module} runtime is not installed; pip install 'pagtm[{extra}]'") from None
+        raise RuntimeError(_not_installed(module)) from None
 
 
 def onnxruntime_session(path: str | Path, threads: int | None = None) -> Callable[[np.ndarray], list[np.ndarray]]:
     """images [B, 3, H, W] float32 -> [cls, patch_tokens, token_size] with ONNX Runtime (CPU)."""
-    ort = _need("onnxruntime", "onnx")
+    ort = _need("onnxruntime")
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     if threads:
@@ -126,7 +126,7 @@ def onnxruntime_session(path: str | Path, threads: int | None = None) -> Callabl
 def openvino_session(path: str | Path, precision: str = "fp32",
                      threads: int | None = None) -> Callable[[np.ndarray], list[np.ndarray]]:
     """The same with OpenVINO on the CPU; ``precision="bf16"`` runs on AMX where the CPU has it."""
-    ov = _need("openvino", "openvino")
+    ov = _need("openvino")
     core = ov.Core()
     config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32"}
     if threads:

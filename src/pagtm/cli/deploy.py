@@ -64,7 +64,9 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
         image_size, dtype, model_name = kw["image_size"], kw["dtype"], kw["model_name"]
         tuned = tuned_runtime(config_path)  # timed as tune timed it: compiled, or exported to that runtime
         compiled = compiled or tuned == "compile"
-        if tuned in ("onnxruntime", "openvino") and runtime == "torch":
+        from ..vpr.tune import EXPORTED
+
+        if tuned in EXPORTED and runtime == "torch":
             runtime = tuned
 
     keep_kernels_cached()  # before the first kernel is built: configurations interleave

@@ -119,17 +119,14 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, config_p
               help="checkpoint of the smaller backbone (default: embedded, for ViT-S/14)")
 def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, smaller_backbone, smaller_weights, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
-    from ..models.config import smaller_backbone as next_smaller
+    from ..models.config import require_smaller_backbone
     from ..vpr.evaluate import ATTENTION_RULES, table
 
     if equal_flops and not [m for m in methods if m != "none"]:
         raise click.BadParameter("needs a reduction method in --methods to match the FLOPs of", param_hint="--equal-flops")
     small = None
     if smaller_backbone:
-        small = next_smaller(kw["model_name"])
-        if small is None:
-            raise click.BadParameter(f"{kw['model_name']} is the smallest DINOv2, there is none smaller to compare "
-                                     "with; use --equal-flops for the smaller input instead", param_hint="--smaller-backbone")
+        small = require_smaller_backbone(kw["model_name"])
         if timed:
             raise click.BadParameter("--timed times every row on the table's model; time the smaller backbone with "
                                      "`pagtm bench --smaller-backbone`", param_hint="--smaller-backbone")

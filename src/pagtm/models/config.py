@@ -56,6 +56,18 @@ def smaller_backbone(name: str) -> str | None:
     return None if i == 0 else f"dinov2_{sizes[i - 1]}" + (f"_{reg}" if reg else "")
 
 
+def require_smaller_backbone(name: str) -> str:
+    """:func:`smaller_backbone` of ``name``; for ViT-S/14, which has none, an InputError that says
+    so and names the other equal-compute baseline."""
+    from ..errors import InputError
+
+    small = smaller_backbone(name)
+    if small is None:
+        raise InputError(f"--smaller-backbone: {name} is the smallest DINOv2, there is none smaller to compare with; "
+                         "use --equal-flops for the smaller input instead")
+    return small
+
+
 def get_config(name: str) -> ViTConfig:
     """Config of a named architecture, e.g. ``"dinov2_vitb14"`` or ``"dinov2_vits14_reg"``."""
     try:

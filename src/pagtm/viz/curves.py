@@ -94,11 +94,13 @@ def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", conv
     """GFLOPs per (method, r) from a ``pagtm bench`` JSON, the rest counted now for ``arch`` (the
     equal-FLOPs rows, method "resize", at their own input size; a smaller backbone's row, method
     "backbone", on its own architecture)."""
+    from ..vpr.evaluate import BACKBONE, RESIZE
+
     field = "paper_gmacs" if convention == "paper" else "gflops"
     out = {}
     if bench is not None:
         out = {(r["method"] if r["r"] else "none", float(r["r"])): r[field] for r in bench["rows"]
-               if r["method"] != "backbone"}  # a smaller backbone's row is counted below, on its own architecture
+               if r["method"] != BACKBONE}  # a smaller backbone's row is counted below, on its own architecture
     import torch
 
     from .. import merging, models
@@ -111,10 +113,10 @@ def flops_for(table: dict, bench: dict | None, arch: str = "dinov2_vits14", conv
         method, ratio = r["method"], float(r["r"])
         if (method, ratio) in out:
             continue
-        if method == "resize":  # the unreduced model at a smaller input
+        if method == RESIZE:  # the unreduced model at a smaller input
             side = int(r["image_size"])
             f = count_flops(model, torch.randn(1, 3, side, side))
-        elif method == "backbone":  # a smaller DINOv2, unreduced at the table's input
+        elif method == BACKBONE:  # a smaller DINOv2, unreduced at the table's input
             f = count_flops(models.create_model(r["backbone"]), x)
         else:
             with merging.patched(model, method, ratio, **(r.get("options") or {})):

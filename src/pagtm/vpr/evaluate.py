@@ -35,8 +35,6 @@ ATTENTION_RULES = {"published": {}, "on": {"prop_attn": True, "size_weighted": T
                    "off": {"prop_attn": False, "size_weighted": False}}
 
 
-
-
 @dataclass
 class Setup:
     """What stays fixed across the configurations of one table."""

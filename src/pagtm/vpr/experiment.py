@@ -57,12 +57,10 @@ class Experiment:
         drift: its descriptors live in another space), both directions pooled; None without one."""
         if not self.backbones:
             return None
-        runs = []
-        for ev in self.backbones:
-            res = ev.run("none", 0.0, label=f"backbone {self.backbone}")
+        rows = [ev.run("none", 0.0, label=f"backbone {self.backbone}") for ev in self.backbones]
+        for res in rows:
             res.method, res.backbone = BACKBONE, self.backbone
-            runs.append([res])
-        return runs[0][0] if len(runs) == 1 else pool(runs[0], runs[1])[0]
+        return rows[0] if len(rows) == 1 else pool([rows[0]], [rows[1]])[0]
 
     def metadata(self, command: str, kind: str) -> dict:
         meta = metadata(self.evaluators, command, kind, self.name)
