@@ -163,3 +163,21 @@ def test_shards_are_written_through_closed_files(tmp_path):
     reopened = vi.IndexStore.open(tmp_path / "idx")
     np.testing.assert_array_equal(reopened.descriptors(), np.ones((2, 3), np.float32))
     assert [r["path"] for r in reopened.rows()] == ["a.jpg", "b.jpg"]
+
+
+def test_encoder_warm_up_runs_the_whole_encoding_at_every_batch_and_changes_nothing(tmp_path, gardens, encoder,
+                                                                                  monkeypatch):
+    db = _folder(tmp_path, gardens, "day_left", 2, "db")
+    paths = sorted(p.name for p in db.iterdir())
+    before, _, _ = encoder(db, paths)
+    seen = []
+    real = encoder.aggregator.forward
+    monkeypatch.setattr(encoder.aggregator, "forward", lambda tokens: (seen.append(tokens.patches.shape), real(tokens))[1])
+    times = encoder.warm_up(batch=[1, 3], runs=2)
+    assert sorted(times) == [(224, 1), (224, 3)] and all(len(t) == 2 and min(t) > 0 for t in times.values())
+    # the aggregator saw the merged tokens of the settings' size (16x16 patches, ToMe r = 0.5 leaves fewer)
+    assert [s[0] for s in seen] == [1, 1, 3, 3] and all(s[1] < 256 for s in seen)
+    assert pagtm.merging.last_state(encoder.model).grid == (16, 16)
+    monkeypatch.undo()
+    after, _, _ = encoder(db, paths)
+    np.testing.assert_array_equal(before, after)

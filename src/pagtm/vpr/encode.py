@@ -125,6 +125,19 @@ class Encoder:
         self.aggregator = aggs.build(settings.aggregator, settings.size_weighted, weights=weights)
         self.autocast = DTYPES[settings.dtype]
 
+    def warm_up(self, batch: int | Sequence[int] = 1, runs: int = 2) -> dict[tuple[int, int], list[float]]:
+        """Run the whole encoding (backbone, merging, aggregator) ``runs`` times on blank images of
+        the settings' size at each ``batch`` before the first real query, so that the first frame
+        does not pay the one-time cost of every new token count (:func:`pagtm.warm_up`).
+        Returns {(size, batch): [seconds of each run]}: the first is the cold cost."""
+        from ..models.warmup import warm_up
+        from .encode import encode_batch
+
+        def forward(images):
+            return self.aggregator(encode_batch(self.model, images, self.autocast))
+
+        return warm_up(self.model, self.settings.image_size, batch, runs=runs, forward=forward)
+
     def __call__(self, root: Path, paths: Sequence[str], strict: bool = False):
         """(L2-normalised descriptors [n, D], paths of those n, {path: error})."""
         import torch
