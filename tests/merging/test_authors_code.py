@@ -35,10 +35,13 @@ def _photos() -> torch.Tensor:
     return torch.stack([pagtm.models.preprocess(f, size=SIZE) for f in (files[3], files[120])])
 
 
-# Photos have exactly identical patches (saturated sky): their energies tie exactly, and a tie is
-# broken by the token order, which is the layout's (the code's energy order, pagtm's original
-# one), not the method's. PiToMe is therefore compared on noise images, which have no such ties.
-CASES = [("tome", _noise), ("tofu", _noise), ("pitome", _noise), ("tome", _photos), ("tofu", _photos)]
+# ToMe and ToFu keep the code's token order, so pagtm and the reference run the same sums in the
+# same order and merge the same groups end to end. PiToMe's code leaves its tokens in energy order
+# while pagtm keeps the original one: the attention then sums its keys in another order, the
+# energies differ by rounding (~1e-7), and 529 energies in a block have neighbours closer than
+# that, so which of two near-equal tokens becomes a source differs between CPUs. PiToMe is
+# therefore compared block by block on pagtm's own keys (test_pitome_decides_as_the_authors_code).
+CASES = [("tome", _noise), ("tofu", _noise), ("tome", _photos), ("tofu", _photos)]
 
 
 def _attention(blk, x: torch.Tensor, size: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,31 +96,42 @@ def _tome_block(blk, x, size, groups, r, mode):
     return x + blk.ls2(blk.mlp(blk.norm2(x))), size, groups
 
 
+def _pitome_decision(metric: torch.Tensor, r: int, margin: float, bsm: bool):
+    """pitome_vision's choice on the patch keys [n, D]: (a, b, src, dst, keep), sources a[src[j]]
+    merging into destinations b[dst[j]], the unmerged a[keep] in front of b in the code's layout.
+    bsm: all tokens alternately in energy order, ToMe's best edges (pitome_bsm); else the 2r most
+    energetic, every source merging, the rest protected (pitome)."""
+    m = F.normalize(metric, dim=-1)
+    sim = m @ m.T
+    energy = F.elu(sim - margin).mean(dim=-1)
+    idx = energy.argsort(descending=True).tolist()
+    if bsm:
+        a, b = idx[0::2], idx[1::2]
+        node_max, node_idx = sim[a][:, b].max(dim=-1)
+        edge = node_max.argsort(descending=True)
+        src, keep = edge[:r], edge[r:].tolist()  # unmerged sources in edge order
+        return a, b, src, node_idx[src], keep
+    a, b = idx[: 2 * r][0::2], idx[: 2 * r][1::2]
+    src, dst = torch.arange(r), sim[a][:, b].argmax(dim=-1)
+    protected = idx[2 * r:]
+    return protected + a, b, src + len(protected), dst, list(range(len(protected)))  # layout: [protected, dst]
+
+
 def _pitome_block(blk, x, size, groups, r, margin, bsm):
     """pitome_vision on the patch tokens (CLS kept in front): pitome_bsm or pitome, merge_wavg."""
     out, metric = _attention(blk, x, None)  # the code's block never passes sizes to its attention
     x = x + blk.ls1(out)
     cls, x, size, groups = x[:1], x[1:], size[1:], groups[1:]
-    m = F.normalize(metric[1:], dim=-1)
-    sim = m @ m.T
-    energy = F.elu(sim - margin).mean(dim=-1)
-    idx = energy.argsort(descending=True).tolist()
-    if bsm:  # all tokens alternately in energy order, ToMe's best edges
-        a, b = idx[0::2], idx[1::2]
-        node_max, node_idx = sim[a][:, b].max(dim=-1)
-        edge = node_max.argsort(descending=True)
-        src, keep = edge[:r], edge[r:].tolist()  # unmerged sources in edge order
-        dst = node_idx[src]
-    else:  # the 2r most energetic: every source merges; the rest are protected
-        a, b = idx[: 2 * r][0::2], idx[: 2 * r][1::2]
-        src, dst = torch.arange(r), sim[a][:, b].argmax(dim=-1)
-        protected = idx[2 * r:]
-        a, keep = protected + a, list(range(len(protected)))  # layout: [protected, dst]
-        src = src + len(protected)
+    a, b, src, dst, keep = _pitome_decision(metric[1:], r, margin, bsm)
     x, size, groups = _wavg(x, size, groups, keep, a, b, src, dst)
     x = torch.cat([cls, x])
     size, groups = torch.cat([torch.ones(1), size]), [set()] + groups
     return x + blk.ls2(blk.mlp(blk.norm2(x))), size, groups
+
+
+def _pitome_schedule(layer: int, depth: int) -> tuple[float, bool]:
+    """The code's ViT patch: margin 0.75 - 0.75 l / L, pitome_bsm in the first ceil(L / 2) blocks."""
+    return 0.75 - 0.75 * layer / depth, layer < math.ceil(depth * 0.5)
 
 
 def _reference(vit, image, method):
@@ -130,8 +144,7 @@ def _reference(vit, image, method):
     per_block = []
     for layer, blk in enumerate(vit.blocks):
         if method == "pitome":
-            x, size, groups = _pitome_block(blk, x, size, groups, R, 0.75 - 0.75 * layer / L,
-                                            bsm=layer < math.ceil(L * 0.5))
+            x, size, groups = _pitome_block(blk, x, size, groups, R, *_pitome_schedule(layer, L))
         else:
             mode = "mean" if method == "tome" else ("prune" if layer < L // 2 else "mlerp")
             x, size, groups = _tome_block(blk, x, size, groups, R, mode)
@@ -158,12 +171,42 @@ def test_merges_the_groups_of_the_authors_code_in_every_block(vits14, method, ma
         with torch.no_grad():
             ref_cls, ref_blocks = _reference(vits14, images[b], method)
         for layer, (ref, assign) in enumerate(zip(ref_blocks, steps), start=1):
-            ours = _pagtm_groups(assign[b])
-            if method == "pitome":  # the code leaves energy order; pagtm keeps the original one
-                assert set(ours) == set(ref), f"image {b}, block {layer}: other groups than the code's"
-            else:  # the same groups in the same order: ToMe's order decides every later split
-                assert ours == ref, f"image {b}, block {layer}: other groups or order than ToMe's code"
+            # the same groups in the same order: ToMe's order decides every later split
+            assert _pagtm_groups(assign[b]) == ref, f"image {b}, block {layer}: other groups or order than the code's"
         assert (cls[b] - ref_cls).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("make", [_noise, _photos], ids=["noise", "photos"])
+def test_pitome_decides_as_the_authors_code_in_every_block(vits14, make):
+    """In every block, the code's choice (margin, pitome_bsm or pitome, energies, split, edges) made
+    on the keys pagtm's block computed, applied to pagtm's groups entering the block, gives the
+    groups pagtm's block leaves, for every image of the batch."""
+    images = make()
+    seen = []  # per block: (layer, patch keys [B, n, D], assign [B, N] before the step)
+    with torch.no_grad(), pagtm.patched(vits14, "pitome", tokens_per_layer=R):
+        step = pagtm.context(vits14).method
+        reduce = step.reduce
+
+        def spy(x, extras, state, layer, m, k):
+            seen.append((layer, extras.keys[:, state.num_prefix:].clone(), state.assign.clone()))
+            return reduce(x, extras, state, layer, m, k)
+
+        step.reduce = spy
+        vits14(images)
+        final = pagtm.last_state(vits14).assign
+    depth = len(vits14.blocks)
+    assert [layer for layer, _, _ in seen] == list(range(depth))
+    after = [assign for _, _, assign in seen[1:]] + [final]
+    for (layer, keys, before), assign in zip(seen, after):
+        for b in range(images.shape[0]):
+            groups = _pagtm_groups(before[b])
+            a, d, src, dst, _ = _pitome_decision(keys[b], R, *_pitome_schedule(layer, depth))
+            merged = [set(g) for g in groups]
+            for s, t in zip(src.tolist(), dst.tolist()):
+                merged[d[t]] |= groups[a[s]]
+            sources = {a[s] for s in src.tolist()}
+            expected = {frozenset(g) for i, g in enumerate(merged) if i not in sources}
+            assert set(_pagtm_groups(assign[b])) == expected, f"image {b}, block {layer + 1}: other groups than the code's"
 
 
 @pytest.mark.parametrize("method", ["tome", "pitome"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 
@@ -48,9 +49,7 @@ class TokenState:
 
     def key_bias(self) -> Tensor:
         """[B, num_prefix + n] log(size) for proportional attention (prefix tokens have size 1)."""
-        b = self.size.shape[0]
-        prefix = torch.zeros(b, self.num_prefix, device=self.size.device, dtype=self.size.dtype)
-        return torch.cat([prefix, self.size.log()], dim=1)
+        return F.pad(self.size.log(), (self.num_prefix, 0))  # log(1) = 0 in front: one op fewer than a cat
 
 
 def unmerge(tokens: Tensor, assign: Tensor) -> Tensor:
