@@ -122,16 +122,14 @@ def load_model(name: str) -> torch.nn.Module:
 def _runners(model, configs, images, setup: BenchSetup, backbones: dict | None = None) -> dict:
     """label -> callable running one forward of that configuration in the setup's runtime
     (``backbones``: architecture -> model, for configurations that run another backbone)."""
-    from .runtimes import export_onnx, exported_runner, torch_runner
+    from .runtimes import compiled_runner, export_onnx, exported_runner
 
     runners = {}
     for cfg in configs:
         own = backbones[cfg.backbone] if cfg.backbone else model
-        if setup.compile:  # a compiled graph keeps its model: one patched copy per configuration
-            m = copy.deepcopy(own)
-            cfg.apply(m)
-            runners[cfg.label] = torch_runner(m, cfg.inputs(images), None if setup.cast else setup.autocast_dtype,
-                                              compiled=True, freezing=True)
+        if setup.compile:  # one patched copy per configuration
+            runners[cfg.label] = compiled_runner(own, cfg.apply, cfg.inputs(images),
+                                                 None if setup.cast else setup.autocast_dtype)
         else:
             x = cfg.inputs(images)
             with cfg.patched(own):

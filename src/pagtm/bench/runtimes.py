@@ -141,6 +141,18 @@ def openvino_session(path: str | Path, precision: str = "fp32",
     return run
 
 
+def compiled_runner(model: nn.Module, patch: Callable[[nn.Module], object], images: Tensor,
+                    autocast_dtype: torch.dtype | None = None) -> Callable[[], dict]:
+    """:func:`torch_runner` of a torch.compile graph (inductor freezing, the CPU deployment
+    setting) built on its own copy of ``model``, patched first by ``patch(copy)``: a compiled
+    graph keeps the model it was built from, so each configuration needs its own."""
+    import copy
+
+    m = copy.deepcopy(model)
+    patch(m)
+    return torch_runner(m, images, autocast_dtype, compiled=True, freezing=True)
+
+
 def torch_runner(model: nn.Module, images: Tensor, autocast_dtype: torch.dtype | None = None,
                  compiled: bool = False, freezing: bool = False) -> Callable[[], dict]:
     """A zero-argument callable running one ``forward_features`` of ``model`` (as patched now)

@@ -236,15 +236,14 @@ def _forward(model: nn.Module, cand: Candidate, batch: int, device, kernels=None
     if cand.runtime in EXPORTED:
         return _exported_forward(model, cand, x, kernels)
     if cand.runtime == "compile":
-        import copy
+        from ..bench.runtimes import compiled_runner
 
-        from ..bench.runtimes import torch_runner
+        def patch(m: nn.Module) -> None:
+            merging.remove(m)
+            if cand.method != "none":
+                merging.apply(m, cand.method, cand.r, kernels=kernels, **dict(cand.options))
 
-        m = copy.deepcopy(model)
-        merging.remove(m)
-        if cand.method != "none":
-            merging.apply(m, cand.method, cand.r, kernels=kernels, **dict(cand.options))
-        return torch_runner(m, x, amp, compiled=True, freezing=True)
+        return compiled_runner(model, patch, x, amp)
 
     def run():
         with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
