@@ -332,6 +332,15 @@ class Evaluator:
         compares the descriptors with the unreduced model's (drift, top-1 agreement)."""
         start = time.perf_counter()
         desc, removed = self.descriptors(method, r, label, size=size, **options)
+        res = self.score(method, r, desc, removed, label, fidelity, **options)
+        res.seconds = time.perf_counter() - start
+        return res
+
+    def score(self, method: str, r: float, desc: dict[str, np.ndarray], removed: int, label: str = "",
+              fidelity: bool = False, **options) -> Result:
+        """The :class:`Result` of descriptors ``desc`` ({aggregator: [database + queries, D]}, from
+        :meth:`descriptors`) of one configuration: Recall@N with bootstrap intervals, and with
+        ``fidelity`` the drift and top-1 agreement against the unreduced model."""
         n_db = len(self.dataset.database)
         res = Result(method, r if method != "none" else 0.0, options, {}, 0.0, label, removed, self.num_patches)
         for name, d in desc.items():
@@ -346,7 +355,6 @@ class Evaluator:
             for name, d in desc.items():
                 res.drift[name] = descriptor_drift(base[name], d)
                 res.top1_agreement[name] = top1_agreement(ref_top1[name], res.top1[name])
-        res.seconds = time.perf_counter() - start
         return res
 
 

@@ -572,6 +572,7 @@ def recall_quality(model: nn.Module, dataset, setup, aggregator: str = "gem"):
     from .stats import descriptor_drift
 
     evaluators: dict[tuple[int, str], Evaluator] = {}
+    reference: dict[str, np.ndarray] = {}  # the unreduced model's descriptors at the setup's size, read once
 
     def evaluator(size: int, precision: str) -> Evaluator:
         key = (size, precision)
@@ -583,10 +584,11 @@ def recall_quality(model: nn.Module, dataset, setup, aggregator: str = "gem"):
     def quality(c: Candidate):
         ev = evaluator(c.size, c.precision)
         label = f"{c.method} @{c.size}px"  # the evaluator adds r
-        res = ev.run(c.method, c.r, label=label, **dict(c.options))
-        ref, _ = evaluator(setup.image_size, "fp32").descriptors("none", 0.0, "baseline")
-        desc, _ = ev.descriptors(c.method, c.r, label, **dict(c.options))
-        drift = descriptor_drift(ref[aggregator], desc[aggregator])
+        desc, removed = ev.descriptors(c.method, c.r, label, **dict(c.options))
+        res = ev.score(c.method, c.r, desc, removed, label, **dict(c.options))
+        if not reference:
+            reference.update(evaluator(setup.image_size, "fp32").descriptors("none", 0.0, "baseline")[0])
+        drift = descriptor_drift(reference[aggregator], desc[aggregator])
         return res.recalls[aggregator][1], res.ci95[aggregator][1], drift
 
     return quality
