@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 import pagtm
+from pagtm.bench.flops import count_flops
 from pagtm.bench.report import environment, machine_label
 from pagtm.bench.run import load_model
 from pagtm.bench.throughput import time_callables
@@ -110,16 +111,21 @@ def main() -> None:
                 return m.forward_features(x)
         return run
 
+    full_gflops = count_flops(base, torch.zeros(1, 3, args.size, args.size)).gflops()
+    ideal = full_gflops / count_flops(methods[first][0], torch.zeros(1, 3, args.size, args.size)).gflops()
     runners = {label: forward(m, x) for label, (m, x) in configs.items()}
     timings, cold = time_callables(runners, 1, args.repeats, warmup=3, baseline="unreduced")
     print(f"{args.model}, batch 1, fp32 eager, {machine_label(env)}, {env['threads']} threads, torch {env['torch']}; "
           f"{load}\n")
-    print("| configuration | p50 ms | speed-up, paired |\n|---|---|---|")
+    print(f"share: the part of {first}'s FLOP-ideal gain (x{ideal:.3f}) that became time\n")
+    print("| configuration | p50 ms | speed-up, paired | share |\n|---|---|---|---|")
     rows = []
     for label, t in timings.items():
         sp = t.speedup_adjacent or 1.0
-        rows.append({"label": label, "p50_ms": 1000 * t.median, "speedup_paired": sp, "cold_ms": 1000 * cold[label]})
-        print(f"| {label} | {1000 * t.median:.1f} | x{sp:.3f} |")
+        share = (sp - 1) / (ideal - 1)
+        rows.append({"label": label, "p50_ms": 1000 * t.median, "speedup_paired": sp, "share_of_ideal": share,
+                     "cold_ms": 1000 * cold[label]})
+        print(f"| {label} | {1000 * t.median:.1f} | x{sp:.3f} | {'-' if label == 'unreduced' else f'{100 * share:.0f}%'} |")
     step_ms = {}
     for method, (m, x) in methods.items():
         step_ms[method] = step_wall_ms(m, x, args.profiled)
@@ -147,7 +153,7 @@ def main() -> None:
             print(f"| {o['op']} | {o['self_ms_per_forward']:.2f} | {o['inclusive_ms_per_forward']:.2f} | "
                   f"{100 * o['share']:.1f}% | {o['calls_per_forward']:.0f} |")
     out = {"env": env, "uptime": load, "command": " ".join(sys.argv), "model": args.model, "size": args.size,
-           "r": args.r, "equal_flops_size": side, "rows": rows, "ops": ops,
+           "r": args.r, "equal_flops_size": side, "flop_ideal_speedup": ideal, "rows": rows, "ops": ops,
            "step_wall_ms": {k: {"ms_per_forward": ms, "forward_ms": total} for k, (ms, total) in step_ms.items()}}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
