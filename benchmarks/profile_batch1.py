@@ -11,8 +11,8 @@ Two more measurements split a merged forward into the blocks and the merge steps
   no proportional attention, no matching and no merge. Its speed-up is what the merged blocks
   themselves reach; the gap from it to a method is what that method's steps cost.
 - the wall time inside each method's ``reduce`` (the whole merge step after the attention: the
-  selection and the merge), summed per forward over a few instrumented forwards apart from the
-  timed ones. The profiler's self time of the step's ops undercounts it (it leaves out their
+  selection and the merge, its Python included), per block and summed per forward, over a few
+  instrumented forwards apart from the timed ones. The profiler's self time of the step's ops undercounts it (it leaves out their
   Python, their dispatch and the ATen calls they make), which is why both are printed.
 """
 
@@ -54,16 +54,17 @@ def schedule_only(model: torch.nn.Module, method: str, r: float) -> torch.nn.Mod
     return m
 
 
-def step_wall_ms(model: torch.nn.Module, x: torch.Tensor, forwards: int) -> tuple[float, float]:
-    """(ms per forward inside the patched method's ``reduce``, ms per forward) over ``forwards``
-    instrumented forwards of ``model`` on ``x``."""
-    step = pagtm.context(model).method
-    reduce, spent = step.reduce, [0.0]
+def step_wall_ms(model: torch.nn.Module, x: torch.Tensor, forwards: int) -> tuple[float, float, list[float]]:
+    """(ms per forward inside the patched method's ``reduce``, ms per forward, ms per forward in
+    each block's step) over ``forwards`` instrumented forwards of ``model`` on ``x``."""
+    ctx = pagtm.context(model)
+    step = ctx.method
+    reduce, per_block = step.reduce, [0.0] * ctx.depth
 
-    def timed(*args, **kwargs):
+    def timed(x, extras, state, layer, *args, **kwargs):
         start = time.perf_counter()
-        out = reduce(*args, **kwargs)
-        spent[0] += time.perf_counter() - start
+        out = reduce(x, extras, state, layer, *args, **kwargs)
+        per_block[layer] += time.perf_counter() - start
         return out
 
     step.reduce = timed
@@ -75,7 +76,8 @@ def step_wall_ms(model: torch.nn.Module, x: torch.Tensor, forwards: int) -> tupl
             total = time.perf_counter() - start
     finally:
         del step.reduce  # the class method again
-    return 1000 * spent[0] / forwards, 1000 * total / forwards
+    blocks = [1000 * t / forwards for t in per_block]
+    return sum(blocks), 1000 * total / forwards, blocks
 
 
 def main() -> None:
@@ -130,9 +132,9 @@ def main() -> None:
     for method, (m, x) in methods.items():
         step_ms[method] = step_wall_ms(m, x, args.profiled)
     print(f"\nwall time inside the merge steps (reduce), per forward, over {args.profiled} forwards:\n")
-    print("| method | step ms | share of the forward |\n|---|---|---|")
-    for method, (ms, total) in step_ms.items():
-        print(f"| {method} | {ms:.1f} | {100 * ms / total:.1f}% |")
+    print("| method | step ms | share of the forward | ms in the step of block 1, 2, ... |\n|---|---|---|---|")
+    for method, (ms, total, blocks) in step_ms.items():
+        print(f"| {method} | {ms:.1f} | {100 * ms / total:.1f}% | {' '.join(f'{b:.2f}' for b in blocks)} |")
     from torch.profiler import ProfilerActivity, profile
 
     ops = {}
@@ -154,7 +156,8 @@ def main() -> None:
                   f"{100 * o['share']:.1f}% | {o['calls_per_forward']:.0f} |")
     out = {"env": env, "uptime": load, "command": " ".join(sys.argv), "model": args.model, "size": args.size,
            "r": args.r, "equal_flops_size": side, "flop_ideal_speedup": ideal, "rows": rows, "ops": ops,
-           "step_wall_ms": {k: {"ms_per_forward": ms, "forward_ms": total} for k, (ms, total) in step_ms.items()}}
+           "step_wall_ms": {k: {"ms_per_forward": ms, "forward_ms": total, "ms_per_block": blocks}
+                            for k, (ms, total, blocks) in step_ms.items()}}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"\nwrote {args.out}")
