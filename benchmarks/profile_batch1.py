@@ -12,8 +12,9 @@ Two more measurements split a merged forward into the blocks and the merge steps
   themselves reach; the gap from it to a method is what that method's steps cost.
 - the wall time inside each method's ``reduce`` (the whole merge step after the attention: the
   selection and the merge, its Python included), per block and summed per forward, over a few
-  instrumented forwards apart from the timed ones. The profiler's self time of the step's ops undercounts it (it leaves out their
-  Python, their dispatch and the ATen calls they make), which is why both are printed.
+  instrumented forwards apart from the timed ones. The profiler's self time of the step's ops
+  undercounts it (it leaves out their Python, their dispatch and the ATen calls they make), which
+  is why both are printed.
 """
 
 from __future__ import annotations

@@ -200,12 +200,10 @@ def test_pitome_decides_as_the_authors_code_in_every_block(vits14, make):
     for (layer, keys, before), assign in zip(seen, after):
         for b in range(images.shape[0]):
             groups = _pagtm_groups(before[b])
-            a, d, src, dst, _ = _pitome_decision(keys[b], R, *_pitome_schedule(layer, depth))
-            merged = [set(g) for g in groups]
-            for s, t in zip(src.tolist(), dst.tolist()):
-                merged[d[t]] |= groups[a[s]]
-            sources = {a[s] for s in src.tolist()}
-            expected = {frozenset(g) for i, g in enumerate(merged) if i not in sources}
+            a, d, src, dst, keep = _pitome_decision(keys[b], R, *_pitome_schedule(layer, depth))
+            n = len(groups)  # the reference's merge books the groups; its tokens are not compared here
+            _, _, merged = _wavg(torch.zeros(n, 1), torch.ones(n), groups, keep, a, d, src, dst)
+            expected = {frozenset(g) for g in merged}
             assert set(_pagtm_groups(assign[b])) == expected, f"image {b}, block {layer + 1}: other groups than the code's"
 
 

@@ -131,7 +131,6 @@ class Encoder:
         does not pay the one-time cost of every new token count (:func:`pagtm.warm_up`).
         Returns {(size, batch): [seconds of each run]}: the first is the cold cost."""
         from ..models.warmup import warm_up
-        from .encode import encode_batch
 
         def forward(images):
             return self.aggregator(encode_batch(self.model, images, self.autocast))

@@ -572,7 +572,6 @@ def recall_quality(model: nn.Module, dataset, setup, aggregator: str = "gem"):
     from .stats import descriptor_drift
 
     evaluators: dict[tuple[int, str], Evaluator] = {}
-    reference: dict[str, np.ndarray] = {}  # the unreduced model's descriptors at the setup's size, read once
 
     def evaluator(size: int, precision: str) -> Evaluator:
         key = (size, precision)
@@ -586,9 +585,8 @@ def recall_quality(model: nn.Module, dataset, setup, aggregator: str = "gem"):
         label = f"{c.method} @{c.size}px"  # the evaluator adds r
         desc, removed = ev.descriptors(c.method, c.r, label, **dict(c.options))
         res = ev.score(c.method, c.r, desc, removed, label, **dict(c.options))
-        if not reference:
-            reference.update(evaluator(setup.image_size, "fp32").descriptors("none", 0.0, "baseline")[0])
-        drift = descriptor_drift(reference[aggregator], desc[aggregator])
+        ref, _ = evaluator(setup.image_size, "fp32").descriptors("none", 0.0, "baseline")  # kept by that evaluator
+        drift = descriptor_drift(ref[aggregator], desc[aggregator])
         return res.recalls[aggregator][1], res.ci95[aggregator][1], drift
 
     return quality
