@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import _timing
 import pagtm
 from pagtm.bench.flops import count_flops
 from pagtm.bench.report import environment, machine_label
@@ -38,16 +38,19 @@ def main() -> None:
     ap.add_argument("--methods", default="tome,pagtm")
     ap.add_argument("--repeats", type=int, default=12)
     ap.add_argument("--out", default="runs/batch1.json")
+    _timing.add_memory_flag(ap)
     args = ap.parse_args()
+    malloc = _timing.prepare(args)
     from pagtm.bench.run import load_model
 
     base = load_model(args.model).eval()
     env = environment()
     load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    print(f"{args.model}, {args.size}x{args.size}, fp32 eager, {machine_label(env)}, {env['threads']} threads, "
-          f"torch {env['torch']}; {load}")
+    print(f"{args.model}, {args.size}x{args.size}, fp32 eager, malloc: {malloc}, {machine_label(env)}, "
+          f"{env['threads']} threads, torch {env['torch']}; {load}")
     full = count_flops(base, torch.zeros(1, 3, args.size, args.size)).gflops()
-    out = {"env": env, "uptime": load, "model": args.model, "size": args.size, "command": " ".join(sys.argv),
+    out = {"env": env, "uptime": load, "model": args.model, "size": args.size, "allocator": malloc,
+           "command": " ".join(sys.argv),
            "tables": []}
     for batch in [int(b) for b in args.batch_sizes.split(",")]:
         models, sizes, ideal = {"none": base}, {"none": args.size}, {"none": 1.0}

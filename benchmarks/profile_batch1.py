@@ -4,12 +4,17 @@ of each (self time per op, summed over the profiled forwards).
 
     python benchmarks/profile_batch1.py --repeats 10 --out runs/profile_batch1.json
 
-Two more measurements split a merged forward into the blocks and the merge steps:
+More measurements split a merged forward into the blocks, the attention's extra work and the
+merge steps:
 
 - "schedule only": the first method's schedule (the same token count in every block) with each
   merge step replaced by dropping the last m patch tokens, so no side outputs of the attention,
   no proportional attention, no matching and no merge. Its speed-up is what the merged blocks
-  themselves reach; the gap from it to a method is what that method's steps cost.
+  themselves reach.
+- "<method> attention, no step": the method's own attention (the side outputs it asks for, such
+  as the keys or the importance, and its proportional attention) with the merge step replaced by
+  the same drop. The gap from "schedule only" to it is what the method's attention adds; the gap
+  from it to the method is what its steps cost.
 - the wall time inside each method's ``reduce`` (the whole merge step after the attention: the
   selection and the merge, its Python included), per block and summed per forward, over a few
   instrumented forwards apart from the timed ones. The profiler's self time of the step's ops
@@ -29,6 +34,7 @@ from pathlib import Path
 
 import torch
 
+import _timing
 import pagtm
 from pagtm.bench.flops import count_flops
 from pagtm.bench.report import environment, machine_label
@@ -37,12 +43,13 @@ from pagtm.bench.throughput import time_callables
 from pagtm.vpr.evaluate import equal_flops_size
 
 
-def schedule_only(model: torch.nn.Module, method: str, r: float) -> torch.nn.Module:
+def schedule_only(model: torch.nn.Module, method: str, r: float, attention: bool = False) -> torch.nn.Module:
     """A copy of ``model`` patched with ``method``'s schedule at ``r`` whose merge steps only drop
     the last m patch tokens: every block sees the method's token count, and nothing of the step
-    runs (no attention side outputs, no proportional attention, no matching, no merge)."""
+    runs (no matching, no merge). ``attention``: the method's attention as it runs merged (its
+    side outputs and proportional attention); otherwise the plain attention."""
     m = copy.deepcopy(model)
-    pagtm.apply(m, method, r=r, prop_attn=False)
+    pagtm.apply(m, method, r=r, **({} if attention else {"prop_attn": False}))
     step = pagtm.context(m).method
 
     def drop(x, extras, state, layer, removed, k):
@@ -51,7 +58,8 @@ def schedule_only(model: torch.nn.Module, method: str, r: float) -> torch.nn.Mod
         return x[:, :state.num_prefix + keep]
 
     step.reduce = drop
-    step.attention_request = lambda layer: {}
+    if not attention:
+        step.attention_request = lambda layer: {}
     return m
 
 
@@ -91,7 +99,9 @@ def main() -> None:
     ap.add_argument("--profiled", type=int, default=5, help="forwards under torch.profiler per configuration")
     ap.add_argument("--top", type=int, default=12, help="ops listed per configuration")
     ap.add_argument("--out", default="runs/profile_batch1.json")
+    _timing.add_memory_flag(ap)
     args = ap.parse_args()
+    malloc = _timing.prepare(args)
 
     base = load_model(args.model).eval()
     env = environment()
@@ -107,6 +117,8 @@ def main() -> None:
         configs[f"{method} r={args.r:g}"] = methods[method] = (m, full)
     first = args.methods.split(",")[0]
     configs[f"schedule only, r={args.r:g}"] = (schedule_only(base, first, args.r), full)
+    for method in methods:
+        configs[f"{method} attention, no step"] = (schedule_only(base, method, args.r, attention=True), full)
 
     def forward(m, x):
         def run():
@@ -118,8 +130,8 @@ def main() -> None:
     ideal = full_gflops / count_flops(methods[first][0], torch.zeros(1, 3, args.size, args.size)).gflops()
     runners = {label: forward(m, x) for label, (m, x) in configs.items()}
     timings, cold = time_callables(runners, 1, args.repeats, warmup=3, baseline="unreduced")
-    print(f"{args.model}, batch 1, fp32 eager, {machine_label(env)}, {env['threads']} threads, torch {env['torch']}; "
-          f"{load}\n")
+    print(f"{args.model}, batch 1, fp32 eager, malloc: {malloc}, {machine_label(env)}, {env['threads']} threads, "
+          f"torch {env['torch']}; {load}\n")
     print(f"share: the part of {first}'s FLOP-ideal gain (x{ideal:.3f}) that became time\n")
     print("| configuration | p50 ms | speed-up, paired | share |\n|---|---|---|---|")
     rows = []
@@ -129,6 +141,16 @@ def main() -> None:
         rows.append({"label": label, "p50_ms": 1000 * t.median, "speedup_paired": sp, "share_of_ideal": share,
                      "cold_ms": 1000 * cold[label]})
         print(f"| {label} | {1000 * t.median:.1f} | x{sp:.3f} | {'-' if label == 'unreduced' else f'{100 * share:.0f}%'} |")
+    shares = {row["label"]: row["share_of_ideal"] for row in rows}
+    sched = shares[f"schedule only, r={args.r:g}"]
+    split = {}
+    print("\nthe split, in points of the FLOP-ideal gain: the blocks (schedule only), what the method's attention "
+          "adds, what its steps add\n\n| method | blocks | + attention | + steps | = method |\n|---|---|---|---|---|")
+    for method in methods:
+        att, whole = shares[f"{method} attention, no step"], shares[f"{method} r={args.r:g}"]
+        split[method] = {"blocks": sched, "attention": att - sched, "steps": whole - att, "method": whole}
+        print(f"| {method} | {100 * sched:.0f}% | {100 * (att - sched):+.0f} | {100 * (whole - att):+.0f} | "
+              f"{100 * whole:.0f}% |")
     step_ms = {}
     for method, (m, x) in methods.items():
         step_ms[method] = step_wall_ms(m, x, args.profiled)
@@ -156,7 +178,8 @@ def main() -> None:
             print(f"| {o['op']} | {o['self_ms_per_forward']:.2f} | {o['inclusive_ms_per_forward']:.2f} | "
                   f"{100 * o['share']:.1f}% | {o['calls_per_forward']:.0f} |")
     out = {"env": env, "uptime": load, "command": " ".join(sys.argv), "model": args.model, "size": args.size,
-           "r": args.r, "equal_flops_size": side, "flop_ideal_speedup": ideal, "rows": rows, "ops": ops,
+           "r": args.r, "allocator": malloc, "equal_flops_size": side, "flop_ideal_speedup": ideal, "rows": rows,
+           "split": split, "ops": ops,
            "step_wall_ms": {k: {"ms_per_forward": ms, "forward_ms": total, "ms_per_block": blocks}
                             for k, (ms, total, blocks) in step_ms.items()}}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
