@@ -189,6 +189,7 @@ BENCH_CASES = [
     (["--dtype", "fp16"], "float16 is for GPUs; on this CPU use --dtype bf16"),
     (["--cast"], "--cast needs --dtype bf16 or fp16"),
     (["--batch-size", "0"], "'--batch-size': 0 is not in the range"),
+    (["--cuda-graphs"], "--cuda-graphs captures CUDA graphs: use --device cuda"),
 ]
 
 

@@ -79,3 +79,33 @@ def test_export_refuses_bad_names(tmp_path):
     assert res.exit_code == 2 and "name the file *.onnx" in res.output
     res = CliRunner().invoke(main, ["export", str(tmp_path / "m.onnx"), "--r", "0.99"])
     assert res.exit_code == 1 and "r <= " in res.output
+
+
+def test_graph_runner_refuses_cpu_images(vits14_4blocks):
+    from pagtm.bench.runtimes import graph_runner
+
+    with pytest.raises(ValueError, match="CUDA graphs run on a CUDA device"):
+        graph_runner(vits14_4blocks, lambda m: None, torch.zeros(1, 3, 56, 56))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
+@pytest.mark.parametrize("method", ["none", "tome", "pagtm"])
+def test_graph_runner_replays_the_eager_forward(vits14_4blocks, method):
+    """The replay of a captured forward gives the eager forward's tokens, replay after replay."""
+    import copy
+
+    from pagtm.bench.runtimes import graph_runner
+
+    model = copy.deepcopy(vits14_4blocks).cuda().eval()
+    patch = (lambda m: None) if method == "none" else (lambda m: pagtm.apply(m, method, r=0.5))
+    images = torch.randn(1, 3, 112, 112, device="cuda", generator=torch.Generator("cuda").manual_seed(0))
+    run = graph_runner(model, patch, images)
+    eager = copy.deepcopy(model)
+    patch(eager)
+    with torch.inference_mode():
+        want = eager.forward_features(images)
+    for _ in range(2):
+        got = run()
+        torch.cuda.synchronize()
+        for key in ("x_norm_clstoken", "x_norm_patchtokens"):
+            torch.testing.assert_close(got[key], want[key], rtol=1e-4, atol=1e-4)

@@ -38,6 +38,7 @@ class BenchSetup:
     cast: bool = False
     runtime: str = "torch"
     compile: bool = False
+    cuda_graphs: bool = False  # each configuration captured once as a CUDA graph and replayed (runtimes.graph_runner)
     measure_time: bool = True
     memory: bool = False
     salad_head: bool = False
@@ -68,6 +69,15 @@ class BenchSetup:
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise InputError(f"--device {self.device}: this torch build has no CUDA device ({torch.__version__}); "
                              "use --device cpu")
+        if self.cuda_graphs:
+            if dev.type != "cuda":
+                raise InputError("--cuda-graphs captures CUDA graphs: use --device cuda (on the CPU, --compile "
+                                 "removes the per-op cost instead)")
+            if self.compile:
+                raise InputError("--cuda-graphs and --compile: choose one (--cuda-graphs captures the eager forward "
+                                 "as it runs)")
+            if self.runtime != "torch":
+                raise InputError(f"--cuda-graphs is for --runtime torch, not {self.runtime}")
         if self.dtype == "fp16" and dev.type != "cuda":
             raise InputError("--dtype fp16: float16 is for GPUs; on this CPU use --dtype bf16")
         if self.cast and self.dtype == "fp32":
@@ -122,14 +132,14 @@ def load_model(name: str) -> torch.nn.Module:
 def _runners(model, configs, images, setup: BenchSetup, backbones: dict | None = None) -> dict:
     """label -> callable running one forward of that configuration in the setup's runtime
     (``backbones``: architecture -> model, for configurations that run another backbone)."""
-    from .runtimes import compiled_runner, export_onnx, exported_runner
+    from .runtimes import compiled_runner, export_onnx, exported_runner, graph_runner
 
     runners = {}
     for cfg in configs:
         own = backbones[cfg.backbone] if cfg.backbone else model
-        if setup.compile:  # one patched copy per configuration
-            runners[cfg.label] = compiled_runner(own, cfg.apply, cfg.inputs(images),
-                                                 None if setup.cast else setup.autocast_dtype)
+        if setup.compile or setup.cuda_graphs:  # one patched copy per configuration
+            build = graph_runner if setup.cuda_graphs else compiled_runner
+            runners[cfg.label] = build(own, cfg.apply, cfg.inputs(images), None if setup.cast else setup.autocast_dtype)
         else:
             x = cfg.inputs(images)
             with cfg.patched(own):
@@ -181,7 +191,7 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
         model, images = model.to(torch_dtype), images.to(torch_dtype)
         backbones = {k: m.to(torch_dtype) for k, m in backbones.items()}
     runners = None
-    if setup.measure_time and (setup.runtime != "torch" or setup.compile):
+    if setup.measure_time and (setup.runtime != "torch" or setup.compile or setup.cuda_graphs):
         runners = _runners(model, configs, images, setup, backbones)
     rows = bench(model, configs, images, repeats=setup.repeats, measure_time=setup.measure_time,
                  autocast_dtype=None if setup.cast else torch_dtype, runners=runners, salad_head=setup.salad_head,
@@ -199,7 +209,8 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
     on_torch = setup.runtime == "torch"
     precision = setup.dtype + (" weights" if setup.cast else " autocast" if setup.dtype != "fp32" and on_torch else "")
     title = (f"{setup.model}, {setup.image_size}x{setup.image_size}, batch {setup.batch_size}, {setup.device}, "
-             f"{precision}, {setup.runtime}{' compiled' if setup.compile else ''} "
+             f"{precision}, {setup.runtime}{' compiled' if setup.compile else ''}"
+             f"{' CUDA graphs' if setup.cuda_graphs else ''} "
              f"({machine_label(env)}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}")
     activations = torch_dtype or torch.float32
     policy = resolve_kernels(None, dev) if on_torch else None  # what the rows without a variant ran
@@ -217,7 +228,7 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
             f"{r['label']} {r['peak_mem_mb']:.0f}" for r in rows if r.get("peak_mem_mb"))
     meta = {"kind": "bench", "command": command, "env": env, "model": setup.model, "image_size": setup.image_size,
             "batch_size": setup.batch_size, "dtype": setup.dtype, "cast": setup.cast, "runtime": setup.runtime,
-            "compile": setup.compile, "allocator": allocator, "kernel_build": build.status(),
+            "compile": setup.compile, "cuda_graphs": setup.cuda_graphs, "allocator": allocator, "kernel_build": build.status(),
             "kernels": policy.key(activations) if policy is not None else None,
             "setup": asdict(setup), "rows": rows}
     return BenchReport(setup, rows, title, text, warnings, meta)

@@ -153,6 +153,47 @@ def compiled_runner(model: nn.Module, patch: Callable[[nn.Module], object], imag
     return torch_runner(m, images, autocast_dtype, compiled=True, freezing=True)
 
 
+def graph_runner(model: nn.Module, patch: Callable[[nn.Module], object], images: Tensor,
+                 autocast_dtype: torch.dtype | None = None, warmup: int = 3) -> Callable[[], dict]:
+    """One ``forward_features`` of its own copy of ``model`` (patched first by ``patch(copy)``) on
+    ``images`` (CUDA), captured once as a CUDA graph and replayed by each call: no Python, no
+    dispatch and no kernel launches per op, which at batch 1 is most of a merge step's cost on a
+    GPU. The schedule fixes every shape for the input, so one capture serves every call. The
+    outputs are the graph's own tensors, rewritten by each replay.
+
+    ``warmup`` eager forwards on a side stream come first (the merge plan is cached, cuBLAS and
+    the allocator set up), as capture requires; autocast runs without its weight cache, which
+    a captured graph cannot keep."""
+    import copy
+
+    if images.device.type != "cuda":
+        raise ValueError(f"CUDA graphs run on a CUDA device; images are on {images.device}")
+    m = copy.deepcopy(model)
+    patch(m)
+    amp = dict(device_type="cuda", dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None,
+               cache_enabled=False)
+    static = images.clone()
+    start = time.perf_counter()
+    side, main = torch.cuda.Stream(images.device), torch.cuda.current_stream(images.device)
+    side.wait_stream(main)
+    with torch.cuda.stream(side), torch.inference_mode(), torch.autocast(**amp):
+        for _ in range(warmup):
+            m.forward_features(static)
+    main.wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.inference_mode(), torch.autocast(**amp), torch.cuda.graph(graph):
+        out = m.forward_features(static)
+    torch.cuda.synchronize(images.device)
+    build_s = time.perf_counter() - start
+
+    def run():
+        graph.replay()
+        return out
+
+    run.build_s, run.model = build_s, m
+    return run
+
+
 def torch_runner(model: nn.Module, images: Tensor, autocast_dtype: torch.dtype | None = None,
                  compiled: bool = False, freezing: bool = False) -> Callable[[], dict]:
     """A zero-argument callable running one ``forward_features`` of ``model`` (as patched now)

@@ -31,6 +31,9 @@ from .options import (POSITIVE, _check_configs, _check_model, _check_writable, _
               help="run eager torch, or each configuration exported to ONNX in ONNX Runtime or OpenVINO")
 @click.option("--compile", "compiled", is_flag=True,
               help="torch.compile each configuration (torch runtime; inductor freezing, as deployed for inference)")
+@click.option("--cuda-graphs", is_flag=True,
+              help="capture each configuration once as a CUDA graph and time its replays (--device cuda; no "
+                   "per-op launch cost, what a batch-1 GPU deployment removes)")
 @click.option("--no-time", is_flag=True, help="FLOPs and tokens only")
 @click.option("--memory", is_flag=True, help="also measure peak CPU memory per configuration (one process each)")
 @click.option("--equal-flops", is_flag=True,
@@ -47,8 +50,9 @@ from .options import (POSITIVE, _check_configs, _check_model, _check_writable, _
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
               help="a config.json from `pagtm tune`: that configuration (and its input size, precision) against the "
                    "unreduced model")
-def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled, no_time,
-              memory, equal_flops, smaller_backbone, salad_head, threads, keep_freed_memory, out, config_path):
+def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled,
+              cuda_graphs, no_time, memory, equal_flops, smaller_backbone, salad_head, threads, keep_freed_memory, out,
+              config_path):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from ..bench.allocator import choose_allocator
     from ..bench.run import BenchSetup, run
@@ -79,8 +83,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     _check_model(model_name, image_size, batch_size)
     setup = BenchSetup(model=model_name, methods=methods, rs=rs, image_size=image_size, batch_size=batch_size,
                        repeats=repeats, device=device, dtype=dtype, cast=cast, runtime=runtime, compile=compiled,
-                       measure_time=not no_time, memory=memory, salad_head=salad_head, equal_flops=equal_flops,
-                       smaller_backbone=smaller_backbone, out=out).normalized()
+                       cuda_graphs=cuda_graphs, measure_time=not no_time, memory=memory, salad_head=salad_head,
+                       equal_flops=equal_flops, smaller_backbone=smaller_backbone, out=out).normalized()
     _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
     warn_emulated(setup.device, setup.dtype, runtime)
