@@ -72,7 +72,8 @@ def main() -> None:
             timings, cold = time_callables(runners, batch, args.repeats, warmup=3, baseline="none")
         rows = []
         print(f"\nbatch {batch}\n\n| configuration | ideal (FLOPs) | first forward ms | p50 ms | p90 ms | p99 ms "
-              "| speed-up, paired | share of ideal gain | page faults per forward |\n|---|---|---|---|---|---|---|---|---|")
+              "| speed-up, paired | share of ideal gain | page faults per forward |\n"
+              "|---|---|---|---|---|---|---|---|---|")
         for label, t in timings.items():
             p50, p90, p99 = (1000 * float(v) for v in np.percentile(t.seconds, [50, 90, 99]))
             sp = t.speedup_adjacent or 1.0
@@ -81,8 +82,9 @@ def main() -> None:
             rows.append({"label": label, "ideal": ideal[label], "cold_ms": 1000 * cold[label], "p50_ms": p50,
                          "p90_ms": p90, "p99_ms": p99, "speedup_paired": sp, "share_of_ideal": share,
                          "page_faults_per_forward": faults})
+            shown = ["-" if share is None else f"{share:.0%}", "-" if faults is None else f"{faults:.0f}"]
             print(f"| {label} | x{ideal[label]:.3f} | {1000 * cold[label]:.0f} | {p50:.1f} | {p90:.1f} | {p99:.1f} | "
-                  f"x{sp:.3f} | {'-' if share is None else f'{share:.0%}'} | {'-' if faults is None else f'{faults:.0f}'} |")
+                  f"x{sp:.3f} | {' | '.join(shown)} |")
         out["tables"].append({"batch": batch, "rows": rows})
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

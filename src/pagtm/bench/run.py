@@ -228,7 +228,8 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
             f"{r['label']} {r['peak_mem_mb']:.0f}" for r in rows if r.get("peak_mem_mb"))
     meta = {"kind": "bench", "command": command, "env": env, "model": setup.model, "image_size": setup.image_size,
             "batch_size": setup.batch_size, "dtype": setup.dtype, "cast": setup.cast, "runtime": setup.runtime,
-            "compile": setup.compile, "cuda_graphs": setup.cuda_graphs, "allocator": allocator, "kernel_build": build.status(),
+            "compile": setup.compile, "cuda_graphs": setup.cuda_graphs, "allocator": allocator,
+            "kernel_build": build.status(),
             "kernels": policy.key(activations) if policy is not None else None,
             "setup": asdict(setup), "rows": rows}
     return BenchReport(setup, rows, title, text, warnings, meta)

@@ -157,8 +157,8 @@ def graph_runner(model: nn.Module, patch: Callable[[nn.Module], object], images:
                  autocast_dtype: torch.dtype | None = None, warmup: int = 3) -> Callable[[], dict]:
     """One ``forward_features`` of its own copy of ``model`` (patched first by ``patch(copy)``) on
     ``images`` (CUDA), captured once as a CUDA graph and replayed by each call: no Python, no
-    dispatch and no kernel launches per op, which at batch 1 is most of a merge step's cost on a
-    GPU. The schedule fixes every shape for the input, so one capture serves every call. The
+    dispatch and no kernel launch per op, the fixed costs a merge step's many small ops add at
+    batch 1. The schedule fixes every shape for the input, so one capture serves every call. The
     outputs are the graph's own tensors, rewritten by each replay.
 
     ``warmup`` eager forwards on a side stream come first (the merge plan is cached, cuBLAS and
@@ -190,7 +190,8 @@ def graph_runner(model: nn.Module, patch: Callable[[nn.Module], object], images:
         graph.replay()
         return out
 
-    run.build_s, run.model = build_s, m
+    run.build_s = build_s
+    run.model = m  # the graph reads m's weights where they lie: they must live as long as it
     return run
 
 
