@@ -20,6 +20,10 @@ merge steps:
   instrumented forwards apart from the timed ones. The profiler's self time of the step's ops
   undercounts it (it leaves out their Python, their dispatch and the ATen calls they make), which
   is why both are printed.
+
+``--compile`` makes the same split of compiled frames (every configuration through torch.compile
+with inductor freezing, as deployed), where Python and dispatch are gone from the blocks and the
+steps alike; the step timer then does not apply.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ import pagtm
 from pagtm.bench.flops import count_flops
 from pagtm.bench.report import environment, machine_label
 from pagtm.bench.run import load_model
+from pagtm.bench.runtimes import torch_runner
 from pagtm.bench.throughput import time_callables
 from pagtm.vpr.evaluate import equal_flops_size
 
@@ -98,6 +103,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--profiled", type=int, default=5, help="forwards under torch.profiler per configuration")
     ap.add_argument("--top", type=int, default=12, help="ops listed per configuration")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile every configuration (inductor freezing, as deployed): the split of a compiled "
+                         "frame; the step timer, which needs the eager step, is left out")
     ap.add_argument("--out", default="runs/profile_batch1.json")
     _timing.add_memory_flag(ap)
     args = ap.parse_args()
@@ -121,6 +129,9 @@ def main() -> None:
         configs[f"{method} attention, no step"] = (schedule_only(base, method, args.r, attention=True), full)
 
     def forward(m, x):
+        if args.compile:  # each configuration its own model (the two unreduced ones their own copies)
+            return torch_runner(m if m is not base else copy.deepcopy(base), x, compiled=True, freezing=True)
+
         def run():
             with torch.inference_mode():
                 return m.forward_features(x)
@@ -130,7 +141,7 @@ def main() -> None:
     ideal = full_gflops / count_flops(methods[first][0], torch.zeros(1, 3, args.size, args.size)).gflops()
     runners = {label: forward(m, x) for label, (m, x) in configs.items()}
     timings, cold = time_callables(runners, 1, args.repeats, warmup=3, baseline="unreduced")
-    print(f"{args.model}, batch 1, fp32 eager, malloc: {malloc}, {machine_label(env)}, {env['threads']} threads, "
+    print(f"{args.model}, batch 1, fp32 {'compiled' if args.compile else 'eager'}, malloc: {malloc}, {machine_label(env)}, {env['threads']} threads, "
           f"torch {env['torch']}; {load}\n")
     print(f"share: the part of {first}'s FLOP-ideal gain (x{ideal:.3f}) that became time\n")
     print("| configuration | p50 ms | speed-up, paired | share |\n|---|---|---|---|")
@@ -151,11 +162,10 @@ def main() -> None:
         split[method] = {"blocks": sched, "attention": att - sched, "steps": whole - att, "method": whole}
         print(f"| {method} | {100 * sched:.0f}% | {100 * (att - sched):+.0f} | {100 * (whole - att):+.0f} | "
               f"{100 * whole:.0f}% |")
-    step_ms = {}
-    for method, (m, x) in methods.items():
-        step_ms[method] = step_wall_ms(m, x, args.profiled)
-    print(f"\nwall time inside the merge steps (reduce), per forward, over {args.profiled} forwards:\n")
-    print("| method | step ms | share of the forward | ms in the step of block 1, 2, ... |\n|---|---|---|---|")
+    step_ms = {} if args.compile else {method: step_wall_ms(m, x, args.profiled) for method, (m, x) in methods.items()}
+    if step_ms:
+        print(f"\nwall time inside the merge steps (reduce), per forward, over {args.profiled} forwards:\n")
+        print("| method | step ms | share of the forward | ms in the step of block 1, 2, ... |\n|---|---|---|---|")
     for method, (ms, total, blocks) in step_ms.items():
         print(f"| {method} | {ms:.1f} | {100 * ms / total:.1f}% | {' '.join(f'{b:.2f}' for b in blocks)} |")
     from torch.profiler import ProfilerActivity, profile
@@ -178,7 +188,7 @@ def main() -> None:
             print(f"| {o['op']} | {o['self_ms_per_forward']:.2f} | {o['inclusive_ms_per_forward']:.2f} | "
                   f"{100 * o['share']:.1f}% | {o['calls_per_forward']:.0f} |")
     out = {"env": env, "uptime": load, "command": " ".join(sys.argv), "model": args.model, "size": args.size,
-           "r": args.r, "allocator": malloc, "equal_flops_size": side, "flop_ideal_speedup": ideal, "rows": rows,
+           "r": args.r, "compiled": args.compile, "allocator": malloc, "equal_flops_size": side, "flop_ideal_speedup": ideal, "rows": rows,
            "split": split, "ops": ops,
            "step_wall_ms": {k: {"ms_per_forward": ms, "forward_ms": total, "ms_per_block": blocks}
                             for k, (ms, total, blocks) in step_ms.items()}}

@@ -109,3 +109,30 @@ def test_graph_runner_replays_the_eager_forward(vits14_4blocks, method):
         torch.cuda.synchronize()
         for key in ("x_norm_clstoken", "x_norm_patchtokens"):
             torch.testing.assert_close(got[key], want[key], rtol=1e-4, atol=1e-4)
+
+
+def test_every_compiled_runner_gets_its_own_graph_past_dynamo_limit():
+    """Runners of different configurations all compile ``forward_features``; dynamo keeps only
+    ``recompile_limit`` graphs per code object and runs the rest eagerly, unnoticed. Lowered to 1
+    here, the second configuration must still get a graph of its own."""
+    import copy
+
+    import torch._dynamo.config as dynamo_config
+    from torch._dynamo.utils import counters
+
+    from pagtm.bench.runtimes import torch_runner
+
+    base = pagtm.models.create_model("dinov2_vits14", depth=2).eval()
+    x = torch.randn(1, 3, 112, 112)
+    with dynamo_config.patch(recompile_limit=1):
+        graphs = []
+        for r in (0.2, 0.4):
+            m = copy.deepcopy(base)
+            pagtm.apply(m, "tome", r=r)
+            before = counters["stats"]["unique_graphs"]
+            run = torch_runner(m, x, compiled=True)
+            graphs.append(counters["stats"]["unique_graphs"] - before)
+            with torch.inference_mode():
+                want = m.forward_features(x)["x_norm_patchtokens"]
+            torch.testing.assert_close(run()["x_norm_patchtokens"], want, rtol=1e-4, atol=1e-4)
+    assert graphs == [1, 1]

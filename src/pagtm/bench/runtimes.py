@@ -195,6 +195,18 @@ def graph_runner(model: nn.Module, patch: Callable[[nn.Module], object], images:
     return run
 
 
+def _room_for_one_more_graph():
+    """dynamo's per-code-object graph limit (``recompile_limit``; ``cache_size_limit`` before
+    torch 2.6) and its process-wide one, lifted for one build: the limits are checked only when a
+    graph is added, so lookups of the graphs built under it are unaffected."""
+    import torch._dynamo.config as dynamo_config
+
+    per_code = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
+    total = "accumulated_recompile_limit" if hasattr(dynamo_config, "accumulated_recompile_limit") \
+        else "accumulated_cache_size_limit"
+    return dynamo_config.patch(**{per_code: 1 << 20, total: 1 << 20})
+
+
 def torch_runner(model: nn.Module, images: Tensor, autocast_dtype: torch.dtype | None = None,
                  compiled: bool = False, freezing: bool = False) -> Callable[[], dict]:
     """A zero-argument callable running one ``forward_features`` of ``model`` (as patched now)
@@ -203,7 +215,12 @@ def torch_runner(model: nn.Module, images: Tensor, autocast_dtype: torch.dtype |
     Before compiling, one eager call caches the merge plan, so the compiled graph does not
     change on the second call (no recompile). ``freezing``: inductor's freezing (weights become
     constants, pre-packed for oneDNN; inference only), the usual CPU deployment setting; the
-    graph is built here, inside that setting, by a first compiled call."""
+    graph is built here, inside that setting, by a first compiled call.
+
+    Every runner compiles the same code (``forward_features``) for another model or input, and
+    dynamo keeps only so many graphs per code object (``recompile_limit``, 8) before it runs the
+    rest eagerly; the build lifts that limit, so the tenth configuration of a benchmark is
+    compiled like the first."""
     amp = dict(device_type=images.device.type, dtype=autocast_dtype or torch.float32,
                enabled=autocast_dtype is not None)
     fn = model.forward_features
@@ -214,7 +231,8 @@ def torch_runner(model: nn.Module, images: Tensor, autocast_dtype: torch.dtype |
         import torch._inductor.config as inductor_config
 
         start = time.perf_counter()
-        with inductor_config.patch(freezing=freezing), torch.inference_mode(), torch.autocast(**amp):
+        with (inductor_config.patch(freezing=freezing), _room_for_one_more_graph(), torch.inference_mode(),
+              torch.autocast(**amp)):
             fn(images)  # builds the graph now; run.build_s records how long that took
         build_s = time.perf_counter() - start
 
