@@ -141,7 +141,8 @@ def main() -> None:
     ideal = full_gflops / count_flops(methods[first][0], torch.zeros(1, 3, args.size, args.size)).gflops()
     runners = {label: forward(m, x) for label, (m, x) in configs.items()}
     timings, cold = time_callables(runners, 1, args.repeats, warmup=3, baseline="unreduced")
-    print(f"{args.model}, batch 1, fp32 {'compiled' if args.compile else 'eager'}, malloc: {malloc}, {machine_label(env)}, {env['threads']} threads, "
+    mode = "compiled" if args.compile else "eager"
+    print(f"{args.model}, batch 1, fp32 {mode}, malloc: {malloc}, {machine_label(env)}, {env['threads']} threads, "
           f"torch {env['torch']}; {load}\n")
     print(f"share: the part of {first}'s FLOP-ideal gain (x{ideal:.3f}) that became time\n")
     print("| configuration | p50 ms | speed-up, paired | share |\n|---|---|---|---|")
