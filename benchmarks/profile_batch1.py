@@ -189,8 +189,8 @@ def main() -> None:
             print(f"| {o['op']} | {o['self_ms_per_forward']:.2f} | {o['inclusive_ms_per_forward']:.2f} | "
                   f"{100 * o['share']:.1f}% | {o['calls_per_forward']:.0f} |")
     out = {"env": env, "uptime": load, "command": " ".join(sys.argv), "model": args.model, "size": args.size,
-           "r": args.r, "compiled": args.compile, "allocator": malloc, "equal_flops_size": side, "flop_ideal_speedup": ideal, "rows": rows,
-           "split": split, "ops": ops,
+           "r": args.r, "compiled": args.compile, "allocator": malloc, "equal_flops_size": side,
+           "flop_ideal_speedup": ideal, "rows": rows, "split": split, "ops": ops,
            "step_wall_ms": {k: {"ms_per_forward": ms, "forward_ms": total, "ms_per_block": blocks}
                             for k, (ms, total, blocks) in step_ms.items()}}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

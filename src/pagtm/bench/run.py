@@ -76,8 +76,6 @@ class BenchSetup:
             if self.compile:
                 raise InputError("--cuda-graphs and --compile: choose one (--cuda-graphs captures the eager forward "
                                  "as it runs)")
-            if self.runtime != "torch":
-                raise InputError(f"--cuda-graphs is for --runtime torch, not {self.runtime}")
         if self.dtype == "fp16" and dev.type != "cuda":
             raise InputError("--dtype fp16: float16 is for GPUs; on this CPU use --dtype bf16")
         if self.cast and self.dtype == "fp32":
