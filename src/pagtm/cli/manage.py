@@ -36,7 +36,7 @@ def _mb(n: int) -> str:
 @cache_group.command("info")
 def cache_info_cmd():
     """Where the cache is, what it holds and how big it is."""
-    from ..cache import cache_dir, cache_summary
+    from ..cache import MANIFEST, cache_dir, cache_summary
     from ..vpr.cache import CACHE_FORMAT, package_version
 
     s = cache_summary(cache_dir())
@@ -51,10 +51,15 @@ def cache_info_cmd():
         click.echo(f"  weights {w['file']}: {_mb(w['bytes'])}")
     for d in s["datasets"]:
         click.echo(f"  downloaded dataset {d['folder']}: {_mb(d['bytes'])}")
+    if s["partial"]:
+        click.echo(f"  temporary files of interrupted writes: {s['partial']}")
+    if s["changed"]:
+        click.echo(f"  files pagtm wrote that changed since (kept, never deleted): {len(s['changed'])}, e.g. "
+                   f"{s['changed'][0]}")
     if s["other_bytes"]:
         click.echo(f"  files pagtm did not write (never deleted): {_mb(s['other_bytes'])}")
-    click.echo(f"total: {_mb(s['total_bytes'])}; `pagtm cache clear` removes descriptors and converted weights "
-               "(--data also the downloaded datasets)")
+    click.echo(f"total: {_mb(s['total_bytes'])}; `pagtm cache clear` removes the descriptors and converted weights "
+               f"listed in {MANIFEST} (--data also the downloaded datasets)")
 
 
 @cache_group.command("clear")

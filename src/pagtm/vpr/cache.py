@@ -5,7 +5,8 @@ numbers, the pagtm version and the cache format. Entries are ``<key>.npy`` with 
 beside it that says what the key was made of (``pagtm cache info`` reads it) and what the array
 is: shape, dtype and the BLAKE2b digest of its bytes. An entry that does not match its record
 (damaged, zero-filled, cut, of another shape) or has none is reported with its path, removed and
-recomputed. Writes are atomic (:func:`pagtm.cache.atomic_write`).
+recomputed. Writes are atomic and listed in the cache's manifest (:func:`pagtm.cache.store`); a
+file at an entry's path that the manifest does not list is neither read nor replaced.
 """
 
 from __future__ import annotations
@@ -19,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import atomic_write, cache_summary, clear_cache, ensure_root  # noqa: F401 - re-exported
+from .. import cache as _files
+from ..cache import atomic_write, cache_summary, clear_cache, ensure_root, file_digest  # noqa: F401 - re-exported
 
 # Bump when the meaning of a cached array changes without any key part changing.
 CACHE_FORMAT = 3  # 3: every entry records its shape, dtype and digest
-_CHUNK = 1 << 20
 
 
 class CacheWarning(UserWarning):
@@ -40,15 +41,6 @@ def package_version() -> str:
         from .. import __version__
 
         return __version__
-
-
-def file_digest(path: str | Path) -> str:
-    """BLAKE2b-128 of a file's bytes (~1 GB/s: far cheaper than decoding the image)."""
-    h = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as f:
-        while chunk := f.read(_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def combine(digests: Sequence[str]) -> str:
@@ -93,6 +85,12 @@ class DescriptorCache:
     def __init__(self, root: str | Path | None):
         self.root = Path(root) if root else None
 
+    @property
+    def cache_root(self) -> Path:
+        """The cache folder whose manifest lists the entries (``root``'s parent for ``descriptors/``)."""
+        assert self.root is not None
+        return self.root.parent if self.root.name == "descriptors" else self.root
+
     @staticmethod
     def parts(**parts) -> dict:
         """The key parts plus the version stamps every key carries."""
@@ -109,8 +107,8 @@ class DescriptorCache:
 
     def _drop(self, path: Path, why: str) -> None:
         warnings.warn(f"damaged cache entry {path} ({why}); removed it and recomputing", CacheWarning, stacklevel=3)
-        path.unlink(missing_ok=True)
-        path.with_suffix(".json").unlink(missing_ok=True)
+        for p in (path, path.with_suffix(".json")):
+            _files.forget(self.cache_root, p)
 
     def get(self, key: str) -> np.ndarray | None:
         """The cached array, or None when absent. An entry that cannot be read, has no record
@@ -119,6 +117,11 @@ class DescriptorCache:
             return None
         path = self.path(key)
         if not path.is_file():
+            return None
+        if not _files.lists(self.cache_root, path):
+            warnings.warn(f"{path} is at a cache entry's place but the cache's manifest does not list it as pagtm's; "
+                          "not reading it (and not replacing it): move it away to let pagtm cache this entry",
+                          CacheWarning, stacklevel=2)
             return None
         try:
             record = json.loads(path.with_suffix(".json").read_text()).get("array")
@@ -149,13 +152,15 @@ class DescriptorCache:
         entry whose record is missing (a run killed between the two) is recomputed, never used."""
         if self.root is None:
             return
-        ensure_root(self.root.parent if self.root.name == "descriptors" else self.root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        root = self.cache_root
         path = self.path(key)
         value = np.ascontiguousarray(value)
         record = {"shape": list(value.shape), "dtype": str(value.dtype), "blake2b": array_digest(value)}
         text = json.dumps({**self.parts(**describe), "array": record}, default=str)
-        atomic_write(path, lambda f: np.save(f, value, allow_pickle=False))
-        atomic_write(path.with_suffix(".json"), lambda f: f.write(text.encode()))
+        try:
+            _files.store(root, path, lambda f: np.save(f, value, allow_pickle=False), "descriptors")
+            _files.store(root, path.with_suffix(".json"), lambda f: f.write(text.encode()), "descriptors")
+        except _files.CacheError as exc:  # a file of someone else's at the entry's place: left, not cached
+            warnings.warn(f"{exc}; this entry is not cached", CacheWarning, stacklevel=2)
 
 

@@ -275,4 +275,17 @@ def download(name: str, target: str | Path) -> Path:
     if not ds.is_complete(target):
         raise DownloadError(f"{name}: the download finished but {target} is incomplete")
     (target / MARKER).write_text(json.dumps({"name": name, "source": ds.source, "cite": ds.citation}))
+    _list_in_cache(target)
     return target
+
+
+def _list_in_cache(target: Path) -> None:
+    """A dataset downloaded into the cache folder goes into its manifest (``pagtm cache clear
+    --data`` deletes exactly those files); one downloaded elsewhere is the user's folder."""
+    from .. import cache
+
+    root = cache_dir().resolve()
+    where = target.resolve()
+    if root in where.parents and cache.is_pagtm_cache(root):
+        files = sorted(p for p in where.rglob("*") if p.is_file() and not p.is_symlink())
+        cache.record(root, files, f"dataset:{where.name}")
