@@ -143,7 +143,7 @@ def test_localize_gives_evals_recall_at_1(tmp_path, gardens):
         vi.localize(tmp_path / "idx", q, method="pagtm")
     # a query encoded differently is refused
     res = runner.invoke(main, ["localize", str(tmp_path / "idx"), str(q), "--method", "pagtm"])
-    assert res.exit_code == 1 and "encoded differently" in res.output
+    assert res.exit_code == 2 and "encoded differently" in res.output
     assert "method: index 'tome', asked 'pagtm'" in res.output
 
 

@@ -38,6 +38,9 @@ def download_cmd(name, folder):
 @click.option("--positions", default=None, type=click.Path(exists=True, dir_okay=False),
               help="CSV with path and utm_east,utm_north or lat,lon columns (default: read @east@north@ names)")
 @click.option("--append", is_flag=True, help="add the images of DB_DIR that the finished index does not hold")
+@click.option("--update", is_flag=True,
+              help="make the index match DB_DIR now: encode again the images that changed since they were indexed, "
+                   "drop those that are gone, repair damaged shards, add new images")
 @click.option("--strict", is_flag=True, help="stop at the first unreadable image instead of listing it")
 @click.option("--engine", default="local", show_default=True, type=click.Choice(["local", "ray"]),
               help="ray: Ray Data actors, one model each (local Ray, or RAY_ADDRESS's cluster)")
@@ -45,8 +48,8 @@ def download_cmd(name, folder):
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
               help="a config.json from `pagtm tune`: its method, r, options, input size and precision")
 def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size, batch_size, dtype, size_weighted,
-              threads, kind, nlist, pq_m, pq_bits, hnsw_m, shard_size, positions, append, strict, engine, workers,
-              config_path):
+              threads, kind, nlist, pq_m, pq_bits, hnsw_m, shard_size, positions, append, update, strict, engine,
+              workers, config_path):
     """Encode a database folder into an index folder (shards + metadata + faiss index); resumable."""
     from tqdm.auto import tqdm
 
@@ -64,17 +67,24 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
     if not Path(db_dir).is_dir():
         raise click.BadParameter(f"{db_dir} is not a folder of images", param_hint="DB_DIR")
     _check_trained([agg], weights)
+    vi.check_out(Path(db_dir), Path(out))
+    if positions:
+        vi.read_positions(positions)  # a bad row is named before any work
     _check_writable(Path(out), "index folder --out")
     warn_emulated("cpu", dtype)
     settings = vi.IndexSettings.make(model_name, weights, image_size, method, r, opts, agg, dtype, batch_size,
                                      size_weighted)
     knobs = vi.IndexKnobs(kind=kind, nlist=nlist, pq_m=pq_m, pq_bits=pq_bits, hnsw_m=hnsw_m)
-    done, todo = vi.pending(db_dir, out, settings, append)
-    click.echo(f"{out}: {done} images indexed, {todo} to encode "
-               f"({settings.method} r={settings.r:g}, {agg}, {image_size}px, {dtype}, engine {engine})", err=True)
+    done, plan = vi.pending(db_dir, out, settings, append, update)
+    fixes = [f"{len(plan.changed)} changed" if plan.changed else "", f"{len(plan.gone)} gone, dropped" if plan.gone
+             else "", f"{plan.lost} in damaged shards" if plan.lost else ""]
+    fixes = ", ".join(f for f in fixes if f)
+    todo = plan.to_encode + plan.lost
+    click.echo(f"{out}: {done} images indexed, {todo} to encode" + (f" ({fixes})" if fixes else "")
+               + f" ({settings.method} r={settings.r:g}, {agg}, {image_size}px, {dtype}, engine {engine})", err=True)
     with tqdm(total=todo, desc="indexing", unit="img", disable=not todo) as bar:
         built = vi.build(db_dir, out, settings, knobs, weights, threads, shard_size, positions, append, strict,
-                         engine, workers, bar.update)
+                         engine, workers, bar.update, update)
     if built["failed"]:
         warnings.warn(f"{len(built['failed'])} image(s) could not be read and are not in the index; see "
                       f"{built['report']}")
@@ -99,9 +109,10 @@ def localize_cmd(index_dir, query, top_k, out, nprobe, ef_search, rerank, method
     """Localize a query image (or a folder of them) against an index: one CSV row per query and rank."""
     from ..vpr import index as vi
 
-    vi.check_query_settings(vi.IndexStore.open(index_dir), weights, method, r)  # before any model loads
+    store = vi.open_index(index_dir, weights, method, r)  # checked whole, before any model loads
+    vi.check_search(store, nprobe, ef_search, rerank, top_k)
     _check_writable(Path(out).resolve().parent, "output folder")
-    matches = vi.localize(index_dir, query, top_k, nprobe, ef_search, rerank, weights, threads, method, r)
+    matches = vi.localize(store, query, top_k, nprobe, ef_search, rerank, weights, threads, method, r)
     vi.write_matches(matches, out)
     queries = len({m.query for m in matches})
     click.echo(f"wrote {out}: {queries} queries x top {max((m.rank for m in matches), default=0)}")

@@ -96,8 +96,8 @@ def read_images(root: Path, paths: Sequence[str], size: int, strict: bool = Fals
             ok.append(rel)
         except Exception as exc:  # PIL raises OSError, SyntaxError, ValueError, DecompressionBombError...
             if strict:
-                raise IndexError_(f"cannot read image {root / rel}: {exc} (without --strict it is listed in the "
-                                  "index's report and skipped)") from exc
+                said = str(exc) if str(root / rel) in str(exc) else f"cannot read image {root / rel}: {exc}"
+                raise IndexError_(f"{said} (without --strict it is listed in the index's report and skipped)") from exc
             failed[rel] = f"{type(exc).__name__}: {exc}"
     return tensors, ok, failed
 

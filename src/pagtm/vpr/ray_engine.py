@@ -13,13 +13,14 @@ each shard only once it is complete, so a driver that dies is resumed like a loc
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from .index import Encoder, IndexSettings, IndexStore, metadata_rows
+from .index import Encoder, IndexSettings, IndexStore, content_of, metadata_rows
 
 
 class _EncodeBatch:
@@ -31,6 +32,7 @@ class _EncodeBatch:
 
     def __call__(self, batch: dict) -> dict:
         paths = [str(p) for p in batch["path"]]
+        content = [json.dumps(content_of(self.db_dir / p)) if (self.db_dir / p).is_file() else "{}" for p in paths]
         desc, ok, failed = self.encoder(self.db_dir, paths, self.strict)
         by_path = dict(zip(ok, desc))
         dim = desc.shape[1] if len(ok) else 0
@@ -39,6 +41,7 @@ class _EncodeBatch:
             "desc": np.stack([by_path.get(p, np.zeros(dim, np.float32)) for p in paths]) if dim else
             np.zeros((len(paths), 0), np.float32),
             "error": np.array([failed.get(p, "") for p in paths], dtype=object),
+            "content": np.array(content, dtype=object),  # each file's record, taken before it was read
             "pid": np.full(len(paths), os.getpid()),
         }
 
@@ -69,24 +72,27 @@ def build_ray(store: IndexStore, db_dir: Path, settings: IndexSettings, weights:
     )
     pending_desc: list[np.ndarray] = []
     pending_paths: list[str] = []
+    pending_content: dict[str, dict] = {}
     failed: dict[str, str] = {}
 
     def flush() -> None:
         if pending_paths:
-            store.add_shard(np.stack(pending_desc), metadata_rows(pending_paths, positions))
+            store.add_shard(np.stack(pending_desc), metadata_rows(pending_paths, positions, pending_content))
             pending_desc.clear()
             pending_paths.clear()
+            pending_content.clear()
 
     seen = 0
     for batch in encoded.iter_batches(batch_size=None, batch_format="numpy"):
         if on_batch is not None:
             on_batch(batch)
-        for path, desc, error in zip(batch["path"], batch["desc"], batch["error"]):
+        for path, desc, error, content in zip(batch["path"], batch["desc"], batch["error"], batch["content"]):
             if error:
                 failed[str(path)] = str(error)
             else:
                 pending_desc.append(desc)
                 pending_paths.append(str(path))
+                pending_content[str(path)] = json.loads(content)
             seen += 1
             if seen % shard_size == 0:  # the local engine's shard boundaries: every shard_size images read
                 flush()

@@ -7,11 +7,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..errors import InputError
+
 INDEX_KINDS = ("flat", "ivf-flat", "ivf-pq", "hnsw")
 
 
-class IndexError_(ValueError):  # noqa: N801 - "IndexError" is a builtin
-    """An index folder that cannot be used as asked (settings mismatch, damage, bad knobs)."""
+class IndexError_(InputError):  # noqa: N801 - "IndexError" is a builtin
+    """An index folder, or a folder or file given for one, that cannot be used as asked (settings
+    mismatch, damage, bad knobs): the command line's exit code 2."""
 
 
 @dataclass
