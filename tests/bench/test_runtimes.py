@@ -78,7 +78,7 @@ def test_export_refuses_bad_names(tmp_path):
     res = CliRunner().invoke(main, ["export", str(tmp_path / "model.bin")])
     assert res.exit_code == 2 and "name the file *.onnx" in res.output
     res = CliRunner().invoke(main, ["export", str(tmp_path / "m.onnx"), "--r", "0.99"])
-    assert res.exit_code == 1 and "r <= " in res.output
+    assert res.exit_code == 2 and "r <= " in res.output
 
 
 def test_graph_runner_refuses_cpu_images(vits14_4blocks):

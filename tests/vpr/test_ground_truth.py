@@ -112,7 +112,7 @@ def test_cli_refuses_unmatched_queries_then_drops_them(folders, tmp_path, monkey
         AssertionError("encoded")))
     args = ["eval", "--data", data, "--method", "none", "--size", "28", "--agg", "cls", "--out", str(tmp_path / "o")]
     res = CliRunner().invoke(main, args)
-    assert res.exit_code == 1 and "1 of 4 queries have no true match" in res.output and "3 (3.png)" in res.output
+    assert res.exit_code == 2 and "1 of 4 queries have no true match" in res.output and "3 (3.png)" in res.output
     assert not calls
     monkeypatch.undo()
     monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))

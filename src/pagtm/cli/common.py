@@ -14,13 +14,48 @@ def command_line() -> str:
     return " ".join(["pagtm"] + sys.argv[1:])
 
 
+# the command's parameters a config sets, and the config field each compares with (None: any value given)
+_CONFIG_SETS = {"method": "method", "r": "r", "opts": "options", "image_size": "image_size", "dtype": "precision",
+                "model_name": "model", "weights": "weights", "methods": None, "rs": None}
+
+
+def _explicit(ctx: click.Context, name: str) -> bool:
+    from click.core import ParameterSource
+
+    return ctx.get_parameter_source(name) in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
+
+
+def check_against_config(cfg, path) -> None:
+    """Refuse options typed beside ``--config`` that disagree with what the config sets, naming both
+    (the same value typed again is fine)."""
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        return
+    clashes = []
+    for name, field in _CONFIG_SETS.items():
+        if name not in ctx.params or not _explicit(ctx, name):
+            continue
+        given = ctx.params[name]
+        if field is not None and given == getattr(cfg, field):
+            continue
+        option = next(p for p in ctx.command.params if p.name == name).opts[0]
+        shown = ",".join(map(str, given)) if isinstance(given, (list, tuple)) else given
+        wanted = f"the config's {getattr(cfg, field)!r}" if field else "the config's method and r"
+        clashes.append(f"{option} {shown} (against {wanted})")
+    if clashes:
+        raise click.BadParameter(f"{path} sets the configuration, and " + "; ".join(clashes) + " disagree: drop "
+                                 "those options, or drop --config", param_hint="--config")
+
+
 def from_config(path, kw: dict) -> tuple[str, float, dict]:
     """(method, r, options) of a `pagtm tune` config; its input size, precision, model and weights
-    are put in ``kw`` (each named on stderr), replacing the command's. Its quality was measured in
-    eager torch whatever its runtime, so only ``pagtm bench`` follows the runtime (:func:`tuned_runtime`)."""
+    are put in ``kw`` (each named on stderr). Options typed beside it must agree with it
+    (:func:`check_against_config`). Its quality was measured in eager torch whatever its runtime,
+    so only ``pagtm bench`` follows the runtime (:func:`tuned_runtime`)."""
     from ..vpr.tune import TunedConfig
 
     cfg = TunedConfig.load(path)
+    check_against_config(cfg, path)
     kw.update(image_size=cfg.image_size, dtype=cfg.precision, model_name=cfg.model, weights=cfg.weights)
     opts = "".join(f" {k}={v}" for k, v in cfg.options.items())
     click.echo(f"--config {path}: {cfg.method} r={cfg.r:g}{opts} at {cfg.image_size}px, {cfg.precision}, "

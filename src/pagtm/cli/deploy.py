@@ -9,8 +9,8 @@ from pathlib import Path
 import click
 
 from .common import command_line, from_config, tuned_runtime, warn_emulated
-from .options import (POSITIVE, _check_configs, _check_model, _check_writable, _method_cb, _methods_cb, _opts_cb,
-                      _ratio_cb, _ratios_cb, _size_cb, _weights_cb, METHODS_DEFAULT_HELP)
+from .options import (POSITIVE, _check_configs, _check_method_options, _check_model, _check_writable, _method_cb,
+                      _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _size_cb, _weights_cb, METHODS_DEFAULT_HELP)
 
 
 @click.command("bench")
@@ -130,6 +130,7 @@ def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_s
     if not output.endswith(".onnx"):
         raise click.BadParameter(f"{output}: name the file *.onnx", param_hint="OUTPUT")
     _check_model(model_name, image_size, batch_size)
+    _check_method_options(method, opts)
     _check_configs([method], [r], opts, image_size, models.get_config(model_name).depth)
     _check_writable(Path(output).resolve().parent, "output folder")
     model = models.load(model_name, weights)

@@ -9,8 +9,8 @@ from pathlib import Path
 import click
 
 from .common import from_config, warn_emulated
-from .options import (POSITIVE, _check_configs, _check_model, _check_trained, _check_writable, _encoding_options,
-                      _weights_cb)
+from .options import (POSITIVE, _check_configs, _check_method_options, _check_model, _check_trained, _check_writable,
+                      _encoding_options, _weights_cb)
 
 
 @click.command("download")
@@ -62,8 +62,8 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
         image_size, dtype, model_name, weights = kw["image_size"], kw["dtype"], kw["model_name"], kw["weights"]
 
     _check_model(model_name, image_size, batch_size)
-    if method != "none":
-        _check_configs([method], [r], opts, image_size, models.get_config(model_name).depth)
+    _check_method_options(method, opts)
+    _check_configs([method], [r], opts, image_size, models.get_config(model_name).depth)
     if not Path(db_dir).is_dir():
         raise click.BadParameter(f"{db_dir} is not a folder of images", param_hint="DB_DIR")
     _check_trained([agg], weights)

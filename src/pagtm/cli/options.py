@@ -174,6 +174,23 @@ def _kernels_cb(ctx, param, value):
     return value
 
 
+def _check_kernels(kernels: str | None, dtypes) -> None:
+    """The kernel request (``--kernels``, else ``$PAGTM_KERNELS``) runs each precision asked
+    (``--dtype`` names) on this CPU: refused now, naming both, never at the first forward."""
+    from ..kernels import resolve
+    from ..vpr.encode import DTYPES, weight_dtype
+
+    try:
+        policy = resolve(kernels)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--kernels") from None
+    for name in dtypes:
+        act = DTYPES.get(name) or weight_dtype(name)
+        if act in policy.refused:
+            raise click.BadParameter(f"{policy.request} cannot run --dtype {name} here: {policy.refused[act]}; use "
+                                     "--kernels auto, or another --dtype", param_hint="--kernels")
+
+
 def _weights_cb(ctx, param, value):
     if value is None or value == "hub":
         return value
@@ -226,6 +243,13 @@ def _check_model(model_name: str, image_size: int | None = None, batch_size: int
             raise click.BadParameter(str(exc), param_hint="--size") from None
 
 
+def _check_method_options(method: str, options: dict) -> None:
+    """``--opt`` is for a reduction method: the unreduced model takes none (never silently ignored)."""
+    if method == "none" and options:
+        raise click.BadParameter(f"--method none (the unreduced model) takes no options; drop "
+                                 f"{', '.join(f'{k}={v}' for k, v in options.items())}", param_hint="--opt")
+
+
 def _check_configs(methods: list[str], rs: list[float], options: dict, image_size: int, depth: int) -> None:
     """Every (method, r) is a valid config the schedule can run at this size, before any work."""
     from ..merging import MergeConfig, check_feasible
@@ -242,7 +266,15 @@ def _check_configs(methods: list[str], rs: list[float], options: dict, image_siz
             except ValueError as exc:
                 raise click.BadParameter(str(exc), param_hint="--opt") from None
         for r in rs:
-            check_feasible(MergeConfig.from_options(m, r, **options), n, depth)
+            try:
+                config = MergeConfig.from_options(m, r, **options)
+            except (TypeError, ValueError, KeyError) as exc:
+                raise click.BadParameter(str(exc).strip("'\""), param_hint="--opt") from None
+            try:
+                check_feasible(config, n, depth)
+            except ValueError as exc:
+                raise click.BadParameter(str(exc), param_hint="--opt" if "tokens_per_layer" in options else "--r"
+                                         ) from None
 
 
 # -- shared options --------------------------------------------------------------------------------

@@ -9,8 +9,9 @@ import click
 
 from ..merging import registry
 from .common import command_line, from_config, warn_emulated
-from .options import (POSITIVE, _check_configs, _check_model, _check_trained, _check_writable, _method_cb,
-                      _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _weights_cb, METHODS_DEFAULT_HELP, common_options)
+from .options import (POSITIVE, _check_configs, _check_kernels, _check_method_options, _check_model, _check_trained,
+                      _check_writable, _method_cb, _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _weights_cb, METHODS_DEFAULT_HELP,
+                      common_options)
 
 
 def _experiment(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
@@ -31,6 +32,7 @@ def _experiment(data, model_name, weights, image_size, batch_size, aggregators, 
         raise click.BadParameter("float16 autocast is for GPUs and pagtm eval runs on the CPU; use --dtype bf16",
                                  param_hint="--dtype")
     _check_configs(methods, rs, options, image_size, models.get_config(model_name).depth)
+    _check_kernels(kernels, [dtype])
     _check_trained(aggregators, weights)
     _check_writable(Path(out), "output folder --out")
     if not no_cache:
@@ -84,6 +86,12 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, config_p
 
     if config_path:
         method, r, opts = from_config(config_path, kw)
+    _check_method_options(method, opts)
+    if nprobe is not None and not index_kind.startswith("ivf"):
+        raise click.BadParameter(f"sets the IVF cells searched, and --index {index_kind} has none; drop it or use "
+                                 "--index ivf-flat / ivf-pq", param_hint="--nprobe")
+    if nprobe is not None and nlist is not None and nprobe > nlist:
+        click.echo(f"note: --nprobe {nprobe} is more than --nlist {nlist}: all {nlist} cells are searched", err=True)
     exp = _experiment(**kw, methods=[method], rs=[r], options=opts)
     if index_kind != "flat":
         for e in exp.evaluators:

@@ -8,8 +8,8 @@ from pathlib import Path
 import click
 
 from .common import command_line, echo_written
-from .options import (POSITIVE, _check_model, _check_writable, _kernels_cb, _methods_cb, _ratios_cb, _size_cb, _split,
-                      _weights_cb)
+from .options import (POSITIVE, _check_kernels, _check_model, _check_writable, _kernels_cb, _methods_cb, _ratios_cb,
+                      _size_cb, _split, _weights_cb)
 
 
 @click.command("tune")
@@ -51,10 +51,12 @@ def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budg
     from ..vpr import tune as T
 
     _check_model(model_name, image_size, batch_size)
+    T.check_goal(budget_ms, max_drop)
     _check_writable(Path(out), "output folder --out")
     space = T.Space(methods=[m for m in (methods or []) if m != "none"], rs=rs, size_steps=size_steps,
                     precisions=_split(precisions) if precisions else T.default_precisions(environment()),
                     runtimes=_split(runtimes))
+    _check_kernels(kernels, space.precisions)
     bar = None
 
     def plan(count: int, seconds: float, machine: str) -> None:

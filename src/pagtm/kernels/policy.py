@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..errors import InputError
 from . import build
 from .switches import env_enabled
 
@@ -215,8 +216,11 @@ def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | t
             spec = {"attention": request, "select": fused, "merge": fused}
             if request == "torch":
                 spec["pad_keys"] = False
+        elif kernels is None:
+            raise InputError(f"{ENV_REQUEST}={request!r} (the environment's kernel request): choose 'auto' or one of "
+                             f"{', '.join(ATTENTION_PATHS)}, or unset {ENV_REQUEST}")
         else:
-            raise ValueError(f"kernels={request!r}: choose 'auto' or one of {', '.join(ATTENTION_PATHS)}, or a dict "
+            raise InputError(f"kernels={request!r}: choose 'auto' or one of {', '.join(ATTENTION_PATHS)}, or a dict "
                              "of attention, select and pad_keys")
     elif isinstance(request, Mapping):
         unknown = set(request) - {"attention", "select", "merge", "pad_keys"}

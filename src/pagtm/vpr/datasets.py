@@ -10,11 +10,15 @@ Three layouts:
 
 from __future__ import annotations
 
+import itertools
+
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ..errors import InputError
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -31,7 +35,7 @@ class VPRDataset:
 
     def __post_init__(self) -> None:
         if len(self.positives) != len(self.queries):
-            raise ValueError(f"{self.name}: {len(self.positives)} positive lists for {len(self.queries)} queries")
+            raise InputError(f"{self.name}: {len(self.positives)} positive lists for {len(self.queries)} queries")
 
     def unmatched(self) -> list[int]:
         """Queries without any positive in the database (Recall would count them as misses)."""
@@ -46,14 +50,21 @@ class VPRDataset:
             return self
         if not allow_unmatched:
             shown = ", ".join(f"{q} ({self.queries[q].name})" for q in bad[:5]) + (", ..." if len(bad) > 5 else "")
-            raise ValueError(
+            cut = self.info.get("limit_unmatched", 0)
+            if cut:
+                raise InputError(
+                    f"{self.name}: with --limit {self.info['limit']} the database keeps its first "
+                    f"{self.info['limit']} images, and {cut} of the {len(self.queries)} queries kept (queries {shown}) "
+                    "have all their true matches beyond them; raise --limit, or pass --allow-unmatched to leave "
+                    "those queries out of Recall")
+            raise InputError(
                 f"{self.name}: {len(bad)} of {len(self.queries)} queries have no true match in the database "
                 f"(queries {shown}), so Recall would count them as misses; fix the ground truth, or pass "
                 "--allow-unmatched (Python: require_matches(allow_unmatched=True)) to leave them out of Recall "
                 "(their number is reported)")
         keep = [q for q in range(len(self.queries)) if len(self.positives[q])]
         if not keep:
-            raise ValueError(f"{self.name}: none of the {len(self.queries)} queries has a true match in the database; "
+            raise InputError(f"{self.name}: none of the {len(self.queries)} queries has a true match in the database; "
                              "check the ground truth")
         info = {**self.info, "unmatched_dropped": self.info.get("unmatched_dropped", 0) + len(bad)}
         return VPRDataset(self.name, list(self.database), [self.queries[q] for q in keep],
@@ -81,7 +92,9 @@ class VPRDataset:
         if not limit:
             return self
         pos = [p[p < limit] for p in self.positives[:limit]]
-        return VPRDataset(self.name, self.database[:limit], self.queries[:limit], pos, {**self.info, "limit": limit})
+        cut = sum(1 for p, kept in zip(self.positives, pos) if len(p) and not len(kept))  # matches all cut off
+        return VPRDataset(self.name, self.database[:limit], self.queries[:limit], pos,
+                          {**self.info, "limit": limit, "limit_unmatched": cut})
 
 
 def _natural_key(path: Path):
@@ -97,7 +110,7 @@ def list_images(folder: str | Path, role: str = "image") -> list[Path]:
         raise NotADirectoryError(f"{role} folder {folder} is not a directory")
     files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS), key=_natural_key)
     if not files:
-        raise ValueError(f"{role} folder {folder} holds no images ({', '.join(sorted(IMAGE_EXTS))})")
+        raise InputError(f"{role} folder {folder} holds no images ({', '.join(sorted(IMAGE_EXTS))})")
     return files
 
 
@@ -105,12 +118,12 @@ def index_aligned(database: str | Path, queries: str | Path, tolerance: int = 2,
     """Two traversals of one route, frame i of each showing the same place."""
     db, qs = list_images(database, "database"), list_images(queries, "query")
     if len(db) != len(qs):
-        raise ValueError(
+        raise InputError(
             f"index-aligned traversals need as many database as query images: {database} has {len(db)}, "
             f"{queries} has {len(qs)}; use a ground-truth file for other layouts"
         )
     if tolerance < 0:
-        raise ValueError(f"tolerance must be >= 0 frames, got {tolerance}")
+        raise InputError(f"tolerance must be >= 0 frames, got {tolerance}")
     idx = np.arange(len(db))
     positives = [idx[np.abs(idx - i) <= tolerance] for i in range(len(qs))]
     return VPRDataset(name or Path(queries).parent.name, db, qs, positives, {"tolerance": tolerance})
@@ -128,7 +141,7 @@ def utm_from_name(path: Path) -> tuple[float, float]:
     try:
         return float(parts[1]), float(parts[2])
     except (IndexError, ValueError):
-        raise ValueError(
+        raise InputError(
             f"{path.name}: no UTM coordinates; expected the VPR-datasets-downloader naming '@easting@northing@...'"
         ) from None
 
@@ -155,9 +168,9 @@ def utm_layout(root: str | Path, split: str = "test", radius: float = 25.0) -> V
 def _gt_index(value, gt: Path, what: str) -> int:
     """One integer index of a ground-truth row, or an error naming the file."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer, float, np.floating)):
-        raise ValueError(f"{gt}: {what} {value!r} is not an integer index")
-    if float(value) != int(value):
-        raise ValueError(f"{gt}: {what} {value!r} is not an integer index")
+        raise InputError(f"{gt}: {what} {value!r} is not an integer index; fix that row")
+    if not np.isfinite(float(value)) or float(value) != int(value):
+        raise InputError(f"{gt}: {what} {float(value):g} is not an integer index; fix that row")
     return int(value)
 
 
@@ -173,30 +186,30 @@ def read_ground_truth(gt: str | Path, n_queries: int, n_database: int) -> list[n
     try:
         rows = np.load(gt, allow_pickle=True)  # VPR-Bench stores ragged rows as a pickled object array
     except Exception as exc:  # numpy: ValueError, UnpicklingError, OSError, EOFError...
-        raise ValueError(f"cannot read ground-truth file {gt} ({type(exc).__name__}: {exc}); {expected}") from None
+        raise InputError(f"cannot read ground-truth file {gt} ({type(exc).__name__}: {exc}); {expected}") from None
     if not isinstance(rows, np.ndarray) or rows.ndim != 2 or rows.shape[1] != 2:
         shape = getattr(rows, "shape", type(rows).__name__)
-        raise ValueError(f"ground-truth file {gt} holds an array of shape {shape}; {expected}")
+        raise InputError(f"ground-truth file {gt} holds an array of shape {shape}; {expected}")
     if rows.shape[0] == 0:
-        raise ValueError(f"ground-truth file {gt} lists no query; {expected}")
+        raise InputError(f"ground-truth file {gt} lists no query; {expected}")
     if rows.dtype != object and rows.dtype.kind not in "iuf":
-        raise ValueError(f"ground-truth file {gt} holds {rows.dtype} values; {expected}")
+        raise InputError(f"ground-truth file {gt} holds {rows.dtype} values; {expected}")
     pairs = rows.dtype != object  # [M, 2] (query, database) pairs: a query may repeat
     found: dict[int, list[int]] = {}
     first_row: dict[int, int] = {}
     for i, row in enumerate(rows):
         q = _gt_index(row[0], gt, f"row {i}: query index")
         if not 0 <= q < n_queries:
-            raise ValueError(f"{gt}: row {i}: query index {q} out of range for {n_queries} query images")
+            raise InputError(f"{gt}: row {i}: query index {q} out of range for {n_queries} query images")
         if q in found and not pairs:
-            raise ValueError(f"{gt}: query {q} is listed twice (rows {first_row[q]} and {i}); list each "
+            raise InputError(f"{gt}: query {q} is listed twice (rows {first_row[q]} and {i}); list each "
                              "query once with all its database indices")
         raw = row[1]
         items = list(np.ravel(np.asarray(raw, dtype=object))) if not np.isscalar(raw) else [raw]
-        refs = [_gt_index(v, gt, f"query {q}: database index") for v in items]
+        refs = [_gt_index(v, gt, f"row {i}: query {q}: database index") for v in items]
         bad = [j for j in refs if not 0 <= j < n_database]
         if bad:
-            raise ValueError(f"{gt}: query {q} lists database index {bad[0]}, but there are {n_database} images "
+            raise InputError(f"{gt}: query {q} lists database index {bad[0]}, but there are {n_database} images "
                              f"(indices 0..{n_database - 1})")
         found.setdefault(q, []).extend(refs)
         first_row.setdefault(q, i)
@@ -211,6 +224,19 @@ def ground_truth_file(database: str | Path, queries: str | Path, gt: str | Path)
     db, qs = list_images(database, "database"), list_images(queries, "query")
     gt = Path(gt)
     return VPRDataset(gt.parent.name, db, qs, read_ground_truth(gt, len(qs), len(db)), {"ground_truth": str(gt)})
+
+
+def split_spec(spec: str) -> list[str]:
+    """``DB_DIR:QUERY_DIR[:GT.npy]`` into its parts; a folder whose name holds ``:`` is found by
+    trying every split for existing folders (and file), else the plain split on ``:``."""
+    cuts = [i for i, c in enumerate(spec) if c == ":"]
+    for k in (1, 2):
+        for chosen in itertools.combinations(cuts, k):
+            bounds = [-1, *chosen, len(spec)]
+            parts = [spec[a + 1 : b] for a, b in zip(bounds, bounds[1:])]
+            if all(Path(p).is_dir() for p in parts[:2]) and (k == 1 or Path(parts[2]).is_file()):
+                return parts
+    return spec.split(":")
 
 
 def open_dataset(spec: str, **kwargs) -> VPRDataset:
@@ -228,7 +254,7 @@ def open_dataset(spec: str, **kwargs) -> VPRDataset:
         return utm_layout(path, **kwargs)
     if path.is_dir() and (path / "day_left").is_dir() and (path / "day_right").is_dir():
         return gardens_point(path, **kwargs)
-    parts = spec.split(":")
+    parts = split_spec(spec)
     if len(parts) in (2, 3) and all(parts):
         if len(parts) == 3:
             return ground_truth_file(parts[0], parts[1], parts[2])
@@ -239,7 +265,7 @@ def open_dataset(spec: str, **kwargs) -> VPRDataset:
             "(--data gardens-point uses a copy under $PAGTM_DATA or in the cache when present and downloads it otherwise; "
             "`pagtm download gardens-point DIR` fetches it into DIR)"
         )
-    raise ValueError(
+    raise InputError(
         f"cannot tell the layout of {spec}: give a folder with day_left/ and day_right/, a "
         "VPR-datasets-downloader folder (images/test/database, images/test/queries), a VPR-Bench folder "
         "(ref/, query/, ground_truth_new.npy), DB_DIR:QUERY_DIR[:GT.npy], or a name (gardens-point, corridor)"

@@ -151,6 +151,16 @@ def pareto_front(points: Iterable[Point]) -> list[Point]:
     return front
 
 
+def check_goal(budget_ms: float | None, max_drop: float | None) -> None:
+    """Exactly one goal, a finite number in its range: ``budget_ms`` > 0, ``max_drop`` >= 0."""
+    if (budget_ms is None) == (max_drop is None):
+        raise InputError("give one of --budget-ms and --max-drop")
+    if budget_ms is not None and not (math.isfinite(budget_ms) and budget_ms > 0):
+        raise InputError(f"--budget-ms must be a finite number of milliseconds > 0, got {budget_ms:g}")
+    if max_drop is not None and not (math.isfinite(max_drop) and max_drop >= 0):
+        raise InputError(f"--max-drop must be a finite number of points >= 0, got {max_drop:g}")
+
+
 def to_evaluate_for_budget(points: Sequence[Point], budget_ms: float) -> list[Point]:
     """Within the budget: the smallest r of every chain (a larger r of the same method, size and
     precision is taken to be no better) and, per precision, the unreduced model's largest input
@@ -356,6 +366,41 @@ def self_retrieval_agreement(reference: np.ndarray, desc: np.ndarray) -> tuple[f
 
 # -- the written configuration -------------------------------------------------------------
 
+def _field_problem(name: str, value) -> str | None:
+    """Why ``value`` cannot be the config field ``name`` (its type and range), or None."""
+    from ..models import MODEL_CONFIGS
+    from .encode import DTYPES
+
+    def integer(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    if name == "method":
+        allowed = ("none",) + tuple(merging.registry.names())
+        return None if value in allowed else f"is not a method; choose from {', '.join(allowed)}"
+    if name == "r":
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value < 1
+        return None if ok else "is not a fraction in [0, 1) (0.5 removes half the patch tokens)"
+    if name in ("options", "measured"):
+        return None if isinstance(value, dict) else "is not a JSON object"
+    if name == "image_size":
+        if not integer(value):
+            return "is not a whole number of pixels (write it without quotes, e.g. 322)"
+        return None if value >= 14 and value % 14 == 0 else "is not a positive multiple of the patch size 14"
+    if name == "precision":
+        return None if value in DTYPES else f"is not a precision; choose from {', '.join(DTYPES)}"
+    if name == "model":
+        return None if value in MODEL_CONFIGS else f"is not a model; choose from {', '.join(MODEL_CONFIGS)}"
+    if name == "weights":
+        return None if value is None or isinstance(value, str) else "is not a checkpoint path or null"
+    if name == "batch_size":
+        return None if integer(value) and value >= 1 else "is not a whole number >= 1"
+    if name == "runtime":
+        return None if value in RUNTIMES else f"is not a runtime; choose from {', '.join(RUNTIMES)}"
+    if name == "chosen_because":
+        return None if isinstance(value, str) else "is not text"
+    return None
+
+
 @dataclass
 class TunedConfig:
     """What :func:`tune` chose, as written to ``config.json`` and read by ``pagtm.apply(model,
@@ -397,6 +442,11 @@ class TunedConfig:
         unknown = set(raw) - known
         if unknown:
             raise InputError(f"--config {path}: unknown field(s) {', '.join(sorted(unknown))}")
+        for name, value in raw.items():
+            problem = _field_problem(name, value)
+            if problem:
+                raise InputError(f"--config {path}, field {name!r}: {value!r} {problem}; fix it, or write the file "
+                                 "again with `pagtm tune`")
         cfg = cls(**raw)
         if cfg.method != "none":
             try:  # an unknown method or option, or a value out of range: named now
@@ -478,10 +528,7 @@ def tune(model: nn.Module, quality: Callable[[Candidate], tuple[float, tuple[flo
     host = find_host(model)
     patch = host.patch_size()
     depth = len(host.blocks())
-    if budget_ms is not None and budget_ms <= 0:
-        raise InputError(f"--budget-ms must be positive, got {budget_ms:g}")
-    if max_drop is not None and max_drop < 0:
-        raise InputError(f"--max-drop must be >= 0 points, got {max_drop:g}")
+    check_goal(budget_ms, max_drop)
     reference = Candidate("none", 0.0, size, "fp32")
     cands = [c for c in candidates(space, size, patch) if c != reference and _feasible(c, patch, depth)]
     cached = _read_latency(latency_cache, machine, batch)
@@ -652,8 +699,7 @@ def run(model_name: str, weights: str | None, size: int, batch: int, *, data: st
 
     if (data is None) == (images is None):
         raise InputError("give --data (with ground truth) or --images (a folder, no labels)")
-    if (budget_ms is None) == (max_drop is None):
-        raise InputError("give one of --budget-ms and --max-drop")
+    check_goal(budget_ms, max_drop)
     env = environment()
     space = space or Space(precisions=default_precisions(env))
     bad = [p for p in space.precisions if p not in TUNE_PRECISIONS]
