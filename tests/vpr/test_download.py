@@ -186,3 +186,41 @@ def test_named_data_offline_says_where_it_looked(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(dl.DownloadError, match="No local copy of gardens-point was found either .* set PAGTM_DATA"):
         dl.resolve("gardens-point")
+
+
+def _serve_github(server, repo, commit, files):
+    """GitHub's contents API and raw files for ``files`` (repository path -> bytes)."""
+    folders = {"/".join(p.split("/")[:i]) for p in files for i in range(1, p.count("/") + 1)}
+    for folder in folders:
+        entries = []
+        for sub in sorted({p[len(folder) + 1:].split("/")[0] for p in files if p.startswith(folder + "/")}):
+            path = f"{folder}/{sub}"
+            entries.append({"type": "file", "path": path, "sha": _git_sha(files[path]), "size": len(files[path])}
+                           if path in files else {"type": "dir", "path": path})
+        server.files[f"/gh/repos/{repo}/contents/{folder}?ref={commit}"] = json.dumps(entries).encode()
+    for path, data in files.items():
+        server.files[f"/raw/{repo}/{commit}/{path}"] = data
+
+
+def test_nordland_downloads_into_the_cache_listed_and_cleared_with_data(server, tmp_path, monkeypatch):
+    from pagtm import cache
+
+    local = dl.DATASETS["nordland"]
+    here = next(r / local.folder for r in dl.data_roots() if (r / local.folder).is_dir())
+    names = sorted(p.name for p in (here / "summer").iterdir())[:4]  # real frames of the local copy
+    files = {f"datasets/nordland_trimmed/{s}/{n}": (here / s / n).read_bytes() for s in ("summer", "winter")
+             for n in names}
+    _serve_github(server, dl.SEQSLAM_REPO, dl.SEQSLAM_COMMIT, files)
+    monkeypatch.setenv("PAGTM_DATA", str(tmp_path / "nothing"))
+    root = tmp_path / "cache"
+    monkeypatch.setenv("PAGTM_CACHE", str(root))
+    got = dl.resolve("nordland")  # no local copy: downloaded into the cache
+    assert got == str(root / "data" / "nordland_64")
+    ds = open_dataset(got)
+    assert [p.name for p in ds.database] == names and ds.name == "nordland:winter->summer"
+    assert (root / "data" / "nordland_64" / "summer" / names[0]).read_bytes() == (here / "summer" / names[0]).read_bytes()
+    listed = {r.path for r in cache.manifest(root).values() if r.kind == "dataset:nordland_64"}
+    assert f"data/nordland_64/winter/{names[1]}" in listed and len(listed) == 9  # 8 frames and the marker
+    (root / "data" / "nordland_64" / "mine.txt").write_text("the user's")
+    assert CliRunner().invoke(main, ["cache", "clear", "--data"]).exit_code == 0
+    assert sorted(p.name for p in (root / "data" / "nordland_64").rglob("*")) == ["mine.txt"]

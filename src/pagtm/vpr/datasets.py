@@ -135,6 +135,31 @@ def gardens_point(root: str | Path, database: str = "day_left", queries: str = "
     return index_aligned(root / database, root / queries, tolerance=2, name=f"gardens_point:{queries}->{database}")
 
 
+NORDLAND_FRAME = re.compile(r"(\d+)\D*$")
+NORDLAND_TOLERANCE = 10  # frames: the trimmed set keeps every 10th, so the neighbouring frame counts
+
+
+def frame_number(path: Path) -> int:
+    """The frame number of a Nordland file name (``images-01230.png`` -> 1230)."""
+    m = NORDLAND_FRAME.search(path.stem)
+    if m is None:
+        raise InputError(f"{path}: no frame number in the name; Nordland frames are named like images-01230.png")
+    return int(m.group(1))
+
+
+def nordland(root: str | Path, database: str = "summer", queries: str = "winter",
+             tolerance: int = NORDLAND_TOLERANCE) -> VPRDataset:
+    """Nordland (the trimmed, every-10th-frame set): database summer, queries winter by default;
+    a query matches every database frame whose number differs by at most ``tolerance`` (10: the
+    same place and its neighbouring frames). Positives go by frame number, so frames left out of
+    either season (tunnels, dark stretches) shift nothing."""
+    root = Path(root)
+    db, qs = list_images(root / database, "database"), list_images(root / queries, "query")
+    db_frames = np.array([frame_number(p) for p in db])
+    positives = [np.flatnonzero(np.abs(db_frames - frame_number(q)) <= tolerance).astype(np.int64) for q in qs]
+    return VPRDataset(f"nordland:{queries}->{database}", db, qs, positives, {"tolerance_frames": tolerance})
+
+
 def utm_from_name(path: Path) -> tuple[float, float]:
     """(easting, northing) from a VPR-datasets-downloader name ``@easting@northing@...``."""
     parts = path.name.split("@")
@@ -254,6 +279,8 @@ def open_dataset(spec: str, **kwargs) -> VPRDataset:
         return utm_layout(path, **kwargs)
     if path.is_dir() and (path / "day_left").is_dir() and (path / "day_right").is_dir():
         return gardens_point(path, **kwargs)
+    if path.is_dir() and (path / "summer").is_dir() and (path / "winter").is_dir():
+        return nordland(path, **kwargs)
     parts = split_spec(spec)
     if len(parts) in (2, 3) and all(parts):
         if len(parts) == 3:
@@ -266,7 +293,8 @@ def open_dataset(spec: str, **kwargs) -> VPRDataset:
             "`pagtm download gardens-point DIR` fetches it into DIR)"
         )
     raise InputError(
-        f"cannot tell the layout of {spec}: give a folder with day_left/ and day_right/, a "
+        f"cannot tell the layout of {spec}: give a folder with day_left/ and day_right/, one with summer/ and "
+        "winter/ (Nordland), a "
         "VPR-datasets-downloader folder (images/test/database, images/test/queries), a VPR-Bench folder "
-        "(ref/, query/, ground_truth_new.npy), DB_DIR:QUERY_DIR[:GT.npy], or a name (gardens-point, corridor)"
+        "(ref/, query/, ground_truth_new.npy), DB_DIR:QUERY_DIR[:GT.npy], or a name (gardens-point, nordland, corridor)"
     )

@@ -5,8 +5,12 @@
   archive is streamed (resumable with HTTP Range), verified and unpacked into
   ``DIR/day_left``, ``DIR/day_right`` (and ``DIR/night_right``), the layout ``--data`` reads.
 - ``corridor``: Corridor (Milford 2013) as committed in VPR-Bench (MIT), at a pinned commit:
-  ``DIR/ref``, ``DIR/query``, ``DIR/ground_truth_new.npy``. Every file is checked against its
-  git blob hash; files already present and intact are not fetched again.
+  ``DIR/ref``, ``DIR/query``, ``DIR/ground_truth_new.npy``.
+- ``nordland``: Nordland's trimmed set (every 10th frame, 64x32 PNG; footage NRK, CC BY) as
+  committed in TimQuelch/seqslam, at a pinned commit: ``DIR/summer``, ``DIR/winter``.
+
+Files from GitHub are checked against their git blob hash; files already present and intact are
+not fetched again.
 
 Base URLs can be pointed at a mirror with ``PAGTM_ZENODO_API``, ``PAGTM_GITHUB_API`` and
 ``PAGTM_GITHUB_RAW`` (the tests serve a small archive from 127.0.0.1 this way).
@@ -32,6 +36,8 @@ GITHUB_API = "https://api.github.com"
 GITHUB_RAW = "https://raw.githubusercontent.com"
 VPR_BENCH_REPO = "MubarizZaffar/VPR-Bench"
 VPR_BENCH_COMMIT = "1f78cf83661886840ba4ef9ac3d66a01db2f1458"
+SEQSLAM_REPO = "TimQuelch/seqslam"
+SEQSLAM_COMMIT = "ea9ca6f6e5f7c5181357c5f649f0a3e0a6a6a8d0"
 from ..cache import DATASET_MARKER as MARKER, cache_dir, ensure_root
 _TIMEOUT = 30
 
@@ -50,6 +56,8 @@ class NamedDataset:
     def is_complete(self, root: Path) -> bool:
         if self.name == "gardens-point":
             return (root / "day_left").is_dir() and (root / "day_right").is_dir()
+        if self.name == "nordland":
+            return (root / "summer").is_dir() and (root / "winter").is_dir()
         return (root / "ref").is_dir() and (root / "query").is_dir() and (root / "ground_truth_new.npy").is_file()
 
 
@@ -58,6 +66,9 @@ DATASETS = {
                                   "Glover, 'Day and Night, Left and Right', Zenodo 2014", "https://doi.org/10.5281/zenodo.4590133"),
     "corridor": NamedDataset("corridor", "corridor", "Milford, 'Vision-based place recognition: how low can you go?', "
                              "IJRR 2013", f"https://github.com/{VPR_BENCH_REPO} (datasets/corridor)"),
+    "nordland": NamedDataset("nordland", "nordland_64", "Suenderhauf, Neubert, Protzel, 'Are we there yet? "
+                             "Challenging SeqSLAM on a 3000 km journey across all four seasons', ICRA 2013 workshop; "
+                             "footage NRK (CC BY)", f"https://github.com/{SEQSLAM_REPO} (datasets/nordland_trimmed)"),
 }
 
 
@@ -234,30 +245,42 @@ def _download_gardens_point(target: Path) -> None:
 
 
 # -- Corridor (VPR-Bench on GitHub) --------------------------------------------------------------------
-def _github_listing(path: str) -> list[dict]:
+def _github_listing(repo: str, commit: str, path: str) -> list[dict]:
     api = _env("PAGTM_GITHUB_API", GITHUB_API)
-    entries = _json(f"{api}/repos/{VPR_BENCH_REPO}/contents/{path}?ref={VPR_BENCH_COMMIT}")
+    entries = _json(f"{api}/repos/{repo}/contents/{path}?ref={commit}")
     if not isinstance(entries, list):
-        raise DownloadError(f"GitHub did not list the folder {path} of {VPR_BENCH_REPO}")
+        raise DownloadError(f"GitHub did not list the folder {path} of {repo}")
     files = []
     for e in entries:
         if e.get("type") == "dir":
-            files += _github_listing(e["path"])
+            files += _github_listing(repo, commit, e["path"])
         elif e.get("type") == "file":
             files.append(e)
     return files
 
 
-def _download_corridor(target: Path) -> None:
+def _download_github(target: Path, repo: str, commit: str, folder: str, desc: str) -> None:
+    """Every file under ``folder`` of ``repo`` at ``commit`` into ``target``, each checked against
+    its git blob hash (intact files already there are kept)."""
     raw = _env("PAGTM_GITHUB_RAW", GITHUB_RAW)
-    prefix = "datasets/corridor/"
-    files = _github_listing(prefix.rstrip("/"))
-    for e in tqdm(files, desc="corridor", unit="file", leave=False):
+    prefix = folder.rstrip("/") + "/"
+    files = _github_listing(repo, commit, folder.rstrip("/"))
+    for e in tqdm(files, desc=desc, unit="file", leave=False):
         rel = e["path"][len(prefix):]
         dest = target / rel
         dest.parent.mkdir(parents=True, exist_ok=True)
-        url = f"{raw}/{VPR_BENCH_REPO}/{VPR_BENCH_COMMIT}/{e['path']}"
+        url = f"{raw}/{repo}/{commit}/{e['path']}"
         _fetch_verified(url, dest, e.get("size"), f"gitsha1:{e['sha']}", rel)
+
+
+def _download_corridor(target: Path) -> None:
+    _download_github(target, VPR_BENCH_REPO, VPR_BENCH_COMMIT, "datasets/corridor", "corridor")
+
+
+def _download_nordland(target: Path) -> None:
+    for season in ("summer", "winter"):
+        _download_github(target / season, SEQSLAM_REPO, SEQSLAM_COMMIT, f"datasets/nordland_trimmed/{season}",
+                         f"nordland {season}")
 
 
 def download(name: str, target: str | Path) -> Path:
@@ -271,7 +294,8 @@ def download(name: str, target: str | Path) -> Path:
     from .cache import check_writable
 
     check_writable(target, "dataset folder")
-    (_download_gardens_point if name == "gardens-point" else _download_corridor)(target)
+    {"gardens-point": _download_gardens_point, "corridor": _download_corridor,
+     "nordland": _download_nordland}[name](target)
     if not ds.is_complete(target):
         raise DownloadError(f"{name}: the download finished but {target} is incomplete")
     (target / MARKER).write_text(json.dumps({"name": name, "source": ds.source, "cite": ds.citation}))
