@@ -71,7 +71,12 @@ def test_table_reports_intervals_paired_tests_and_fidelity(gardens, vits14, tmp_
     same = [t for t in tests if t["r"] == 0.0 and {t["a"], t["b"]} == {"baseline", "tome"}]
     assert same and all(t["p"] == 1.0 for t in same)  # identical hits: no evidence of a difference
     assert all(0 <= t["p"] <= 1 for t in tests)
-    assert "Paired exact McNemar tests on R@1" in evidence_markdown(results, ["cls", "mean"], tests)
+    text = evidence_markdown(results, ["cls", "mean"], tests)
+    assert "Recall@1, exact McNemar on per-query hits" in text and "Holm-corrected" in text
+    assert "top-1 agreement with the unreduced model" in text and "Wilcoxon signed-rank on per-image drift" in text
+    fid = [t for t in tests if t["family"] == "drift"]
+    assert fid and all(t["n"] == len(ds.database) + len(ds.queries) for t in fid)  # every image once
+    assert {t["family_size"] for t in fid} == {len(fid)} and all(t["p_holm"] >= t["p"] for t in tests)
 
 
 def test_both_directions_pool_their_queries_in_the_command_and_in_python(gardens, tmp_path, monkeypatch):

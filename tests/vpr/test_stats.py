@@ -52,3 +52,62 @@ def test_fidelity_is_exact_at_no_change_and_moves_with_it():
     assert descriptor_drift(d, -d) == pytest.approx(2.0)
     assert top1_agreement(np.arange(10), np.arange(10)) == 1.0
     assert top1_agreement(np.arange(10), np.r_[np.arange(5), np.zeros(5, int)]) == pytest.approx(0.5)
+
+
+def test_holm_against_a_hand_computed_case():
+    from pagtm.vpr.stats import holm
+
+    # sorted: 0.005 x4 = 0.02, 0.01 x3 = 0.03, 0.03 x2 = 0.06, 0.04 x1 = 0.04 -> kept monotone: 0.06
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])  # 0.5 x 2 capped at 1; 0.9 raised to it (monotone)
+    assert holm([]) == [] and holm([0.2]) == [0.2]
+    # three raw p < 0.05, one survives: the correction changes the answer
+    raw = [0.001, 0.02, 0.04, 0.3]
+    assert [p < 0.05 for p in holm(raw)] == [True, False, False, False]
+
+
+def test_wilcoxon_signed_rank_on_constructed_cases():
+    from pagtm.vpr.stats import wilcoxon_signed_rank
+
+    a = np.linspace(0.0, 1.0, 50)
+    assert wilcoxon_signed_rank(a, a) == 1.0  # every pair equal: dropped, nothing to test
+    # 10 pairs, all differences positive with distinct sizes: W+ = 55, mean 27.5, var 96.25
+    x, y = np.arange(1, 11) / 10 + 1.0, np.ones(10)
+    z = (55 - 27.5 - 0.5) / math.sqrt(96.25)
+    assert wilcoxon_signed_rank(x, y) == pytest.approx(math.erfc(z / math.sqrt(2)))
+    assert wilcoxon_signed_rank(x, y) == wilcoxon_signed_rank(y, x)
+    # symmetric differences: no evidence either way
+    assert wilcoxon_signed_rank(np.array([1.0, -1.0, 2.0, -2.0]), np.zeros(4)) == pytest.approx(1.0)
+    # a consistent shift on a thousand images is found; noise around zero is not
+    rng = np.random.default_rng(0)
+    base = rng.random(1000)
+    assert wilcoxon_signed_rank(base + 0.01 + 0.05 * rng.standard_normal(1000), base) < 1e-6
+    assert wilcoxon_signed_rank(base + 0.05 * rng.standard_normal(1000), base) > 0.01
+
+
+def test_fidelity_tests_on_a_constructed_case():
+    """Two reduced rows over the same 400 images: B drifts more on every image and agrees less;
+    the tests find both, Holm-corrected, and a row identical to A is not different."""
+    from pagtm.vpr.evaluate import Result, paired_tests
+
+    rng = np.random.default_rng(1)
+
+    def row(label, drift, agree):
+        hits = {1: rng.random(200) < 0.5}
+        res = Result("tome", 0.5, {}, {"gem": {1: 50.0}}, 0.0, label)
+        res.hits, res.ci95 = {"gem": hits}, {"gem": {1: (40.0, 60.0)}}
+        res.drift_images, res.agreement = {"gem": drift}, {"gem": agree}
+        res.drift, res.top1_agreement = {"gem": float(drift.mean())}, {"gem": float(agree.mean())}
+        return res
+
+    d = rng.random(400) * 0.1
+    agree = rng.random(200) < 0.9
+    worse = agree & (rng.random(200) < 0.6)
+    rows = [row("A", d, agree), row("B", d + 0.02, worse), row("A again", d.copy(), agree.copy())]
+    tests = paired_tests(rows, ["gem"])
+    fid = {(t["family"], t["a"], t["b"]): t for t in tests if t["family"] != "recall"}
+    assert fid[("drift", "A", "B")]["significant"] and fid[("agreement", "A", "B")]["significant"]
+    assert fid[("drift", "A", "A again")]["p"] == 1.0 and not fid[("agreement", "A", "A again")]["significant"]
+    assert {t["family_size"] for t in fid.values()} == {3} and fid[("drift", "A", "B")]["n"] == 400
+    for t in fid.values():
+        assert t["p_holm"] == pytest.approx(min(1.0, t["p_holm"])) and t["p_holm"] >= t["p"]

@@ -28,7 +28,8 @@ from .datasets import VPRDataset
 from .cache import DescriptorCache, array_digest, combine, file_digest
 from .encode import DTYPES, WEIGHT_DTYPES, encode_images, weight_dtype
 from .retrieval import RECALL_VALUES, recall_at_n, search
-from .stats import ALPHA, bootstrap_ci, descriptor_drift, hits_at_n, mcnemar_exact, top1_agreement
+from .stats import (ALPHA, agreement_hits, bootstrap_ci, bootstrap_mean_ci, hits_at_n, holm, image_drift, mcnemar_exact,
+                    wilcoxon_signed_rank)
 
 # One attention rule for all methods (Table I in both settings): the published defaults differ.
 ATTENTION_RULES = {"published": {}, "on": {"prop_attn": True, "size_weighted": True},
@@ -78,6 +79,8 @@ class Result:
     top1: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # top-1 database index per query
     drift: dict[str, float] = field(default_factory=dict)  # mean 1 - cos to the unreduced descriptors
     top1_agreement: dict[str, float] = field(default_factory=dict)  # share of queries with the same top-1
+    drift_images: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # per image, for paired tests
+    agreement: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # per query: the same top-1
     image_size: int | None = None  # the input side of this row where it is not the setup's
     timing: dict[int, dict[str, float]] = field(default_factory=dict)  # batch -> ms per image, paired speed-up
     backbone: str | None = None  # the architecture of a BACKBONE row
@@ -105,6 +108,13 @@ class Result:
         if self.drift:
             out["drift"] = {a: round(v, 6) for a, v in self.drift.items()}
             out["top1_agreement"] = {a: round(v, 4) for a, v in self.top1_agreement.items()}
+            if self.drift_images:
+                out["drift_ci95"] = {a: [round(x, 6) for x in bootstrap_mean_ci(v)]
+                                     for a, v in self.drift_images.items()}
+                out["top1_agreement_ci95"] = {a: [round(x / 100, 4) for x in bootstrap_ci(v)]
+                                              for a, v in self.agreement.items()}
+                out["fidelity_images"] = len(next(iter(self.drift_images.values())))
+                out["fidelity_queries"] = len(next(iter(self.agreement.values())))
         return out
 
 
@@ -353,8 +363,10 @@ class Evaluator:
             base, _ = self.descriptors("none", 0.0, "baseline")
             ref_top1 = self._baseline_top1(base, n_db)
             for name, d in desc.items():
-                res.drift[name] = descriptor_drift(base[name], d)
-                res.top1_agreement[name] = top1_agreement(ref_top1[name], res.top1[name])
+                res.drift_images[name] = image_drift(base[name], d)
+                res.agreement[name] = agreement_hits(ref_top1[name], res.top1[name])
+                res.drift[name] = float(res.drift_images[name].mean())
+                res.top1_agreement[name] = float(res.agreement[name].mean())
         return res
 
 
@@ -410,7 +422,9 @@ def table(evaluator: Evaluator, methods: list[str], rs: list[float], options: di
 def pool(a: list[Result], b: list[Result]) -> list[Result]:
     """Two runs of the same configurations on disjoint query sets (e.g. both GardensPoint
     directions) as one: per-query hits concatenated, so Recall, its interval and the paired
-    tests count every query once; drift averaged (the same images, described twice)."""
+    tests count every query once; top-1 agreement over both directions' queries; drift over the
+    images once (both directions describe the same images: the first direction's per-image drift,
+    so no image counts twice in its test)."""
     out = []
     for x, y in zip(a, b, strict=True):
         if (x.method, x.r, x.label) != (y.method, y.r, y.label):
@@ -426,15 +440,27 @@ def pool(a: list[Result], b: list[Result]) -> list[Result]:
             if agg in x.drift:
                 res.drift[agg] = (x.drift[agg] + y.drift[agg]) / 2
                 res.top1_agreement[agg] = (nx * x.top1_agreement[agg] + ny * y.top1_agreement[agg]) / (nx + ny)
+            if agg in x.drift_images:
+                res.drift_images[agg] = x.drift_images[agg]
+                res.drift[agg] = float(x.drift_images[agg].mean())
+                res.agreement[agg] = np.concatenate([x.agreement[agg], y.agreement[agg]])
         out.append(res)
     return out
 
 
 def paired_tests(results: list[Result], aggregators: list[str], n: int = 1) -> list[dict]:
-    """Exact McNemar tests on Recall@n hits: every pair of reduction rows at the same r, and
-    each of them against the baseline; a smaller backbone's row (BACKBONE) against the baseline and
-    every row at every r. ``significant`` is p < 0.05 (no multiple-test correction: read it as a
-    screen, the p-values are given)."""
+    """Every paired test of a table, in three families, each Holm-Bonferroni corrected on its own
+    (:func:`holm`; ``p_holm``, and ``significant`` only after the correction):
+
+    - ``recall``: exact McNemar on Recall@n hits, every pair of reduction rows at the same r, each
+      of them against the baseline, and a smaller backbone's row (BACKBONE) against the baseline
+      and every row at every r;
+    - ``agreement``: exact McNemar on top-1 agreement with the unreduced model (per query), and
+    - ``drift``: Wilcoxon's signed-rank test on per-image descriptor drift, both between every
+      pair of rows that have them (any r: methods, the equal-FLOPs input; not the baseline or a
+      smaller backbone, whose descriptors are the reference or live in another space).
+
+    Every aggregator's tests belong to its measure's family."""
     base = next((x for x in results if x.method == "none"), None)
     backbones = [x for x in results if x.method == BACKBONE]
     out = []
@@ -449,28 +475,88 @@ def paired_tests(results: list[Result], aggregators: list[str], n: int = 1) -> l
         for a, b in pairs:
             for agg in aggregators:
                 p = mcnemar_exact(a.hits[agg][n], b.hits[agg][n])
-                out.append({"r": r, "aggregator": agg, "metric": f"R@{n}", "a": a.label or a.method,
-                            "b": b.label or b.method, "a_recall": a.recalls[agg][n], "b_recall": b.recalls[agg][n],
-                            "p": p, "significant": p < ALPHA})
+                out.append({"family": "recall", "r": r, "aggregator": agg, "metric": f"R@{n}",
+                            "a": a.label or a.method, "b": b.label or b.method, "a_r": a.r, "b_r": b.r,
+                            "a_recall": a.recalls[agg][n], "b_recall": b.recalls[agg][n],
+                            "a_value": a.recalls[agg][n], "b_value": b.recalls[agg][n], "n": len(a.hits[agg][n]),
+                            "p": p})
+    faithful = [x for x in results if x.drift_images]
+    for i, a in enumerate(faithful):
+        for b in faithful[i + 1:]:
+            for agg in aggregators:
+                if agg not in a.drift_images or agg not in b.drift_images:
+                    continue
+                common = {"r": a.r if a.r == b.r else None, "aggregator": agg, "a": a.label or a.method,
+                          "b": b.label or b.method, "a_r": a.r, "b_r": b.r}
+                out.append({"family": "agreement", **common, "metric": "top-1 agreement %",
+                            "a_value": 100 * a.top1_agreement[agg], "b_value": 100 * b.top1_agreement[agg],
+                            "n": len(a.agreement[agg]), "p": mcnemar_exact(a.agreement[agg], b.agreement[agg])})
+                out.append({"family": "drift", **common, "metric": "drift",
+                            "a_value": a.drift[agg], "b_value": b.drift[agg], "n": len(a.drift_images[agg]),
+                            "p": wilcoxon_signed_rank(a.drift_images[agg], b.drift_images[agg])})
+    for family in ("recall", "agreement", "drift"):
+        members = [t for t in out if t["family"] == family]
+        for t, adjusted in zip(members, holm([t["p"] for t in members])):
+            t.update(p_holm=adjusted, family_size=len(members), significant=adjusted < ALPHA,
+                     significant_uncorrected=t["p"] < ALPHA)
     return out
 
 
+FAMILY_TITLES = {"recall": "Recall@1, exact McNemar on per-query hits",
+                 "agreement": "top-1 agreement with the unreduced model, exact McNemar on per-query agreement",
+                 "drift": "descriptor drift, Wilcoxon signed-rank on per-image drift"}
+
+
+def _where(t: dict) -> str:
+    return f"r={t['r']:g}" if t.get("r") is not None else f"r={t['a_r']:g} vs {t['b_r']:g}"
+
+
+def _value(t: dict) -> str:
+    fmt = "{:.4f}" if t["family"] == "drift" else "{:.1f}"
+    return f"{fmt.format(t['a_value'])} vs {fmt.format(t['b_value'])}"
+
+
+def tests_markdown(tests: list[dict]) -> str:
+    """Each family of paired tests: how many, how many significant after Holm's correction, and
+    those (with the raw and the adjusted p)."""
+    lines = []
+    for family, title in FAMILY_TITLES.items():
+        members = [t for t in tests if t["family"] == family]
+        if not members:
+            continue
+        sig = [t for t in members if t["significant"]]
+        raw = sum(t["significant_uncorrected"] for t in members)
+        head = (f"{title} ({len(members)} tests, n = {members[0]['n']} per test; Holm-corrected): {len(sig)} "
+                f"significant at {ALPHA} ({raw} before the correction)")
+        lines.append(head + (":" if sig else "."))
+        lines += [f"- {t['a']} vs {t['b']} at {_where(t)}, {t['aggregator']}: {_value(t)}, p={t['p']:.3g}, "
+                  f"Holm p={t['p_holm']:.3g}" for t in sorted(sig, key=lambda t: t["p"])]
+    return "\n".join(lines)
+
+
 def evidence_markdown(results: list[Result], aggregators: list[str], tests: list[dict], n: int = 1) -> str:
-    """R@n with its 95% interval, drift and top-1 agreement per row, and the paired tests."""
+    """R@n with its 95% interval, drift and top-1 agreement (with their intervals) per row, and
+    the paired tests by family."""
     lines = ["| Method | r | " + " | ".join(f"{a.upper()} R@{n} [95% CI]" for a in aggregators)
-             + " | " + " | ".join(f"{a.upper()} drift / top-1 agr." for a in aggregators) + " |",
+             + " | " + " | ".join(f"{a.upper()} drift / top-1 agr. [95% CI]" for a in aggregators) + " |",
              "|---|---|" + "---|" * (2 * len(aggregators))]
     for x in results:
         cells = [f"{x.recalls[a][n]:.1f} [{x.ci95[a][n][0]:.1f}, {x.ci95[a][n][1]:.1f}]" for a in aggregators]
-        fid = [f"{x.drift[a]:.4f} / {100 * x.top1_agreement[a]:.1f}%" if a in x.drift else "-" for a in aggregators]
+        fid = [_fidelity_cell(x, a) for a in aggregators]
         lines.append(f"| {x.label or x.method} | {x.r:g} | " + " | ".join(cells + fid) + " |")
-    sig = [t for t in tests if t["significant"]]
     lines.append("")
-    lines.append(f"Paired exact McNemar tests on R@{n} ({len(tests)} pairs): "
-                 + (f"{len(sig)} with p < {ALPHA}: " + "; ".join(
-                     f"{t['a']} vs {t['b']} at r={t['r']:g}, {t['aggregator']}: {t['a_recall']:.1f} vs "
-                     f"{t['b_recall']:.1f}, p={t['p']:.3g}" for t in sig) if sig else f"none with p < {ALPHA}."))
+    lines.append(tests_markdown(tests))
     return "\n".join(lines)
+
+
+def _fidelity_cell(x: Result, agg: str) -> str:
+    if agg not in x.drift:
+        return "-"
+    if agg not in x.drift_images:
+        return f"{x.drift[agg]:.4f} / {100 * x.top1_agreement[agg]:.1f}%"
+    lo, hi = bootstrap_mean_ci(x.drift_images[agg])
+    alo, ahi = bootstrap_ci(x.agreement[agg])
+    return f"{x.drift[agg]:.4f} [{lo:.4f}, {hi:.4f}] / {100 * x.top1_agreement[agg]:.1f}% [{alo:.1f}, {ahi:.1f}]"
 
 
 def ablation_configs(method: str, readings: bool = False) -> list[tuple[str, str, dict]]:

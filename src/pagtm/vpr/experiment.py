@@ -22,11 +22,14 @@ NOTE = ("R@N: share of queries (%) whose N nearest database images include a tru
         "too); '(merges nothing)': the "
         "schedule removes no token at this size.")
 
-EVIDENCE_NOTE = ("95% CI: percentile bootstrap over queries (10,000 resamples). drift: mean 1 - cosine between "
-                 "each image's descriptor and the unreduced model's; top-1 agr.: share of queries whose top-1 "
-                 "database match is the unreduced model's (neither needs ground truth). Paired tests: exact "
-                 "McNemar on per-query hits, every pair at the same r and each against the baseline (a smaller "
-                 "backbone against every row), no multiple-test correction.")
+EVIDENCE_NOTE = ("95% CI: percentile bootstrap (10,000 resamples) over queries, and for drift over images. drift: "
+                 "1 - cosine between each image's descriptor and the unreduced model's, averaged; top-1 agr.: share "
+                 "of queries whose top-1 database match is the unreduced model's (neither needs ground truth). "
+                 "Paired tests, three families each corrected on its own (Holm-Bonferroni, significant: adjusted "
+                 "p < 0.05): Recall@1, exact McNemar on per-query hits, every pair at the same r and each against "
+                 "the baseline (a smaller backbone against every row); top-1 agreement, exact McNemar on per-query "
+                 "agreement, and drift, Wilcoxon signed-rank on per-image drift, both between every pair of reduced "
+                 "rows at any r.")
 
 
 @dataclass
