@@ -49,16 +49,17 @@ def _reference(cfg, layer, m, k, x, extras, state, depth):
         def cos(i, j):
             return float(keys[i] @ keys[j] / (keys[i].norm() * keys[j].norm()))
 
+        d = {(a, c): math.dist(rc[a], rc[c]) for a in src for c in dst}
+        dmin, dmax = min(d.values()), max(d.values())
+        imin, imax = min(imp), max(imp)
+
         def score(i, j):
             if cfg.method != "pagtm":
                 return cos(i, j)
-            d = {(a, c): math.dist(rc[a], rc[c]) for a in src for c in dst}
-            dmin, dmax = min(d.values()), max(d.values())
             s = cfg.lambda_feat * cos(i, j) if cfg.use_feat else 0.0
             if cfg.use_pos:
                 s += cfg.lambda_pos * (1 - (d[i, j] - dmin) / (dmax - dmin + cfg.eps))
             if attn_on and cfg.use_att_penalty:
-                imin, imax = min(imp), max(imp)
                 s += cfg.lambda_att * (1 - ((imp[i] + imp[j]) / 2 - imin) / (imax - imin + cfg.eps))
             return s
 
@@ -283,3 +284,33 @@ def test_new_references_are_not_trivial():
     d = _topk_reference(MergeConfig(method="topk", r=0.5, importance="mean"), 7, x, extras)
     e = _topk_reference(MergeConfig(method="topk", r=0.5, fuse=True), 7, x, extras)
     assert not torch.allclose(c, d) and not torch.allclose(c, e)
+
+
+# --- every method against a float64 reference of its rule, on real ViT-S/14 tokens -----------------
+
+def _double(real_case):
+    x, extras, state = real_case
+    probs = extras.probs.double()  # importance taken again from them in float64, as the loops take it
+    ex = AttentionExtras(keys=extras.keys.double(), probs=probs, importance=probs.mean(dim=(1, 2)),
+                         cls_probs=probs[:, :, 0])
+    st = TokenState(size=state.size.double(), pos=state.pos.clone(), assign=state.assign.clone(), grid=state.grid,
+                    num_prefix=1)
+    return x.double(), ex, st
+
+
+@pytest.mark.parametrize("method,options,layer", CASES + NEW_CASES)
+def test_every_method_merges_as_a_float64_reference_of_its_rule_on_real_tokens(method, options, layer, real_case):
+    """In float64 near-ties cannot flip a decision, so the merges must be the rule's exactly (in
+    float32 a few pairs may go the other way: docs/results.md measures how many)."""
+    x, extras, state = _double(real_case)
+    n, m, k = x.shape[1] - P, 24, 20
+    cfg = MergeConfig(method=method, r=0.5, **options)
+    if method in ("pitome", "topk"):
+        want = (_pitome_reference(cfg, layer, m, x, extras, state, 12) if method == "pitome"
+                else _topk_reference(cfg, m, x, extras))
+        k = 0
+    else:
+        want = _reference(cfg, layer, m, k, x, extras, state, 12)
+    got = method_class(method)(cfg, 12).reduce(x.clone(), extras, state, layer, m, k)
+    assert got.dtype == torch.float64 and got.shape == (x.shape[0], P + n - m, x.shape[2])
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)

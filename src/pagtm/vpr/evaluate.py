@@ -270,7 +270,8 @@ class Evaluator:
                 paths = self.dataset.database + self.dataset.queries
                 what = (f"unreduced at {side}px" if size else "baseline (unreduced)") if method == "none" else \
                     f"{label or method} r={r:g}"
-                desc = encode_images(self.model, paths, aggregators, side, self.setup.batch_size, desc=what,
+                desc = encode_images(self.model, paths, aggregators, side, self.setup.batch_size,
+                                     desc=f"{self.dataset.name}: {what}",
                                      autocast_dtype=DTYPES[self.setup.dtype])
             for name, k in keys.items():
                 self.cache.put(k, desc[name], **parts[name])

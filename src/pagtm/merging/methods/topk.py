@@ -9,6 +9,7 @@ booked to its most similar kept token by key cosine, as ToFu's pruning layers bo
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
 from ..base import ReductionMethod
@@ -50,4 +51,4 @@ class TopK(ReductionMethod):
 
     def merge_weights(self, layer: int, state: TokenState, importance: Tensor | None) -> Tensor:
         # EViT fuses with the tokens' attention as weights; pruning ignores the weights.
-        return importance.float() if self.cfg.fuse else state.size
+        return importance.to(torch.promote_types(importance.dtype, torch.float32)) if self.cfg.fuse else state.size
