@@ -369,7 +369,7 @@ def self_retrieval_agreement(reference: np.ndarray, desc: np.ndarray) -> tuple[f
 def _field_problem(name: str, value) -> str | None:
     """Why ``value`` cannot be the config field ``name`` (its type and range), or None."""
     from ..models import MODEL_CONFIGS
-    from .encode import DTYPES
+    from .encode import PRECISIONS
 
     def integer(v) -> bool:
         return isinstance(v, int) and not isinstance(v, bool)
@@ -387,7 +387,7 @@ def _field_problem(name: str, value) -> str | None:
             return "is not a whole number of pixels (write it without quotes, e.g. 322)"
         return None if value >= 14 and value % 14 == 0 else "is not a positive multiple of the patch size 14"
     if name == "precision":
-        return None if value in DTYPES else f"is not a precision; choose from {', '.join(DTYPES)}"
+        return None if value in PRECISIONS else f"is not a precision; choose from {', '.join(PRECISIONS)}"
     if name == "model":
         return None if value in MODEL_CONFIGS else f"is not a model; choose from {', '.join(MODEL_CONFIGS)}"
     if name == "weights":
