@@ -23,6 +23,27 @@ def test_front_keeps_only_points_nothing_beats_on_both():
                                                                  "unreduced @322px"]
 
 
+def test_the_front_is_tested_against_the_unreduced_model_with_holm():
+    import numpy as np
+
+    ref = P("none", 0, 322, 10, 60)
+    ref.hits = np.array([True] * 120 + [False] * 80)
+    near, far = P("tome", 0.5, 322, 7, 59.5), P("tome", 0.7, 322, 5, 45)
+    near.hits = ref.hits.copy()
+    near.hits[0] = False  # one query lost: no evidence
+    far.hits = ref.hits.copy()
+    far.hits[:30] = False  # thirty lost, none gained: p = 2 / 2^30
+    dominated = P("pagtm", 0.7, 322, 6, 40)
+    dominated.hits = far.hits.copy()
+    res = T.TuneResult([near, far, dominated], ref, near, "", 3, "Recall@1 (gem)")
+    res.test_front()
+    assert near.p == 1.0 and far.p == pytest.approx(2 * 0.5**30)
+    assert far.p_holm == pytest.approx(2 * far.p) and near.p_holm == 1.0  # two tests in the family
+    assert dominated.p is None  # off the front: not in the family
+    text = res.markdown()
+    assert "2 tests, Holm-corrected; 1 significant at 0.05" in text and far.row()["significant"]
+
+
 def test_budget_evaluates_the_smallest_r_of_each_chain_that_fits():
     pts = [P("tome", 0.3, 322, 9), P("tome", 0.5, 322, 7), P("tome", 0.7, 322, 5), P("tome", 0.3, 294, 6.5),
            P("none", 0, 294, 7.5), P("none", 0, 280, 6.9), P("none", 0, 266, 6)]

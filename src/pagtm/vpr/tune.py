@@ -88,13 +88,18 @@ class Point:
     quality: float | None = None
     ci95: tuple[float, float] | None = None
     drift: float | None = None
+    hits: np.ndarray | None = field(default=None, repr=False, compare=False)  # per query, for the paired test
+    p: float | None = None  # exact McNemar against the unreduced model (the front's points)
+    p_holm: float | None = None  # the same, Holm-corrected over the front
 
     def row(self) -> dict:
         return {"label": self.candidate.label, **asdict(self.candidate), "options": dict(self.candidate.options),
                 "ms_per_image": round(self.ms, 3), "speedup": round(self.speedup, 4), "gflops": round(self.gflops, 3),
                 "quality": None if self.quality is None else round(self.quality, 2),
                 "ci95": None if self.ci95 is None else [round(v, 2) for v in self.ci95],
-                "drift": None if self.drift is None else round(self.drift, 6)}
+                "drift": None if self.drift is None else round(self.drift, 6),
+                **({} if self.p is None else {"p_vs_reference": self.p, "p_holm": self.p_holm,
+                                              "significant": self.p_holm < 0.05})}
 
 
 @dataclass
@@ -479,15 +484,33 @@ class TuneResult:
     def front(self) -> list[Point]:
         return pareto_front(self.points + [self.reference])
 
+    def test_front(self) -> None:
+        """Each point of the front (the choice among them) against the unreduced model: exact McNemar
+        on the per-query hits of its quality, Holm-corrected over the front (one family)."""
+        from .stats import holm, mcnemar_exact
+
+        ref = self.reference.hits
+        tested = [p for p in self.front if p is not self.reference and p.hits is not None and ref is not None]
+        for p in tested:
+            p.p = mcnemar_exact(ref, p.hits)
+        for p, adjusted in zip(tested, holm([p.p for p in tested])):
+            p.p_holm = adjusted
+
     def markdown(self) -> str:
         front = {id(p) for p in self.front}
-        lines = [f"| configuration | ms/image | speed-up | GFLOPs | {self.quality_kind} | 95% CI | front |",
-                 "|---|---|---|---|---|---|---|"]
+        lines = [f"| configuration | ms/image | speed-up | GFLOPs | {self.quality_kind} | 95% CI | front | "
+                 "vs unreduced: p (Holm) |", "|---|---|---|---|---|---|---|---|"]
         for p in sorted([self.reference] + self.points, key=lambda p: p.ms):
             q = "pruned" if p.quality is None else f"{p.quality:.1f}"
             ci = "" if p.ci95 is None else f"{p.ci95[0]:.1f}-{p.ci95[1]:.1f}"
             mark = "chosen" if p is self.choice else ("yes" if id(p) in front else "")
-            lines.append(f"| {p.candidate.label} | {p.ms:.1f} | x{p.speedup:.2f} | {p.gflops:.1f} | {q} | {ci} | {mark} |")
+            test = "" if p.p is None else f"{p.p:.3g} ({p.p_holm:.3g}{', significant' if p.p_holm < 0.05 else ''})"
+            lines.append(f"| {p.candidate.label} | {p.ms:.1f} | x{p.speedup:.2f} | {p.gflops:.1f} | {q} | {ci} | {mark} "
+                         f"| {test} |")
+        tested = [p for p in self.front if p.p is not None]
+        if tested:
+            lines += ["", f"Front against the unreduced model: exact McNemar on per-query hits, {len(tested)} tests, "
+                          f"Holm-corrected; {sum(p.p_holm < 0.05 for p in tested)} significant at 0.05."]
         return "\n".join(lines)
 
 
@@ -563,7 +586,8 @@ def tune(model: nn.Module, quality: Callable[[Candidate], tuple[float, tuple[flo
         if twin not in measured:
             measured[twin] = quality(twin)
             evaluated += 1
-        p.quality, p.ci95, p.drift = measured[twin]
+        p.quality, p.ci95, p.drift, *rest = measured[twin]
+        p.hits = rest[0] if rest else None
 
     def refine(pick: Point) -> list[Point]:
         c = pick.candidate
@@ -572,7 +596,9 @@ def tune(model: nn.Module, quality: Callable[[Candidate], tuple[float, tuple[flo
         return measure([n for n in new if _feasible(n, patch, depth)])
 
     pick, why, points = search(points, ref_point, evaluate, budget_ms, max_drop, exhaustive, refine)
-    return TuneResult(points, ref_point, pick, why, evaluated, quality_kind)
+    result = TuneResult(points, ref_point, pick, why, evaluated, quality_kind)
+    result.test_front()
+    return result
 
 
 def _feasible(c: Candidate, patch: int, depth: int) -> bool:
@@ -634,7 +660,7 @@ def recall_quality(model: nn.Module, dataset, setup, aggregator: str = "gem"):
         res = ev.score(c.method, c.r, desc, removed, label, **dict(c.options))
         ref, _ = evaluator(setup.image_size, "fp32").descriptors("none", 0.0, "baseline")  # kept by that evaluator
         drift = descriptor_drift(ref[aggregator], desc[aggregator])
-        return res.recalls[aggregator][1], res.ci95[aggregator][1], drift
+        return res.recalls[aggregator][1], res.ci95[aggregator][1], drift, res.hits[aggregator][1]
 
     return quality
 
@@ -668,7 +694,8 @@ def agreement_quality(model: nn.Module, images: Sequence[Path], size: int, batch
     def quality(c: Candidate):
         ref, desc = describe(reference), describe(c)
         value, ci = self_retrieval_agreement(ref, desc)
-        return value, ci, descriptor_drift(ref, desc)
+        hits = self_retrieval_top1(ref) == self_retrieval_top1(desc)
+        return value, ci, descriptor_drift(ref, desc), hits
 
     return quality
 
