@@ -13,6 +13,6 @@ from . import kernels, merging, models
 from .merging import MergeConfig, apply, context, last_state, patched, remove, unmerge, unmerge_to_grid
 from .models.warmup import warm_up
 
-__version__ = "0.18.0"
+__version__ = "0.19.0"
 __all__ = ["MergeConfig", "apply", "context", "kernels", "last_state", "merging", "models", "patched", "remove",
            "unmerge", "unmerge_to_grid", "warm_up"]
