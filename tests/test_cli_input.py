@@ -119,7 +119,7 @@ def test_a_kernel_the_cpu_cannot_run_for_the_dtype_is_refused_up_front(runner, f
     monkeypatch.setattr(build, "brgemm_runs", lambda dtype: dtype == torch.float32)  # ... no bf16 packing
     res = runner.invoke(main, ["eval", "--data", f"{folders[0]}:{folders[1]}", "--kernels", "brgemm", "--dtype",
                                "bf16", "--out", str(tmp_path / "o")])
-    assert res.exit_code == 2 and "brgemm cannot run --dtype bf16 here: this CPU does not pack bf16" in res.output, \
+    assert res.exit_code == 2 and "brgemm cannot run --dtype bf16 here: oneDNN's brgemm does not pack bf16" in res.output, \
         res.output
 
 

@@ -269,7 +269,7 @@ def test_16bit_brgemm_request_fails_at_the_forward_where_the_cpu_emulates_it(vit
     why = attention_unavailable("brgemm", torch.bfloat16)
     if why is None or attention_unavailable("brgemm", torch.float32) is not None:
         pytest.skip("this CPU packs bf16 for brgemm (or runs no brgemm at all)")
-    with pytest.raises(RuntimeError, match="kernels='brgemm': this CPU does not pack bf16"):
+    with pytest.raises(RuntimeError, match="kernels='brgemm': oneDNN's brgemm does not pack bf16"):
         _forward(vits14, image, "brgemm", torch.bfloat16)
     _forward(vits14, image, "brgemm", torch.float32)  # float32 runs it
 

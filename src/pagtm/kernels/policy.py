@@ -89,8 +89,8 @@ def attention_unavailable(path: str, dtype: torch.dtype, device: str = "cpu") ->
         return f"per-head runs float32 only ({name} takes fused, brgemm or brgemm-fp32)"
     if path == "brgemm" and not build.brgemm_runs(dtype):
         why = ("oneDNN's float32 brgemm does not run on this CPU" if dtype == torch.float32 else
-               f"this CPU does not pack {name} for oneDNN's brgemm (it needs AMX or AVX512-BF16/FP16; "
-               f"{name} matmuls are emulated here: use brgemm-fp32)")
+               f"oneDNN's brgemm does not pack {name} on this CPU (on the CPUs measured it packs with AMX only, "
+               f"not with AVX512-BF16 alone): use brgemm-fp32 or fused")
         return why
     if path == "brgemm-fp32":
         if dtype == torch.float32:

@@ -248,7 +248,7 @@ def ground_truth_file(database: str | Path, queries: str | Path, gt: str | Path)
     """VPR-Bench style: ``gt`` is a .npy of rows ``[query_index, [database indices]]``."""
     db, qs = list_images(database, "database"), list_images(queries, "query")
     gt = Path(gt)
-    return VPRDataset(gt.parent.name, db, qs, read_ground_truth(gt, len(qs), len(db)), {"ground_truth": str(gt)})
+    return VPRDataset(gt.resolve().parent.name, db, qs, read_ground_truth(gt, len(qs), len(db)), {"ground_truth": str(gt)})
 
 
 def split_spec(spec: str) -> list[str]:
