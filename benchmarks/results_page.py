@@ -56,6 +56,7 @@ def main() -> None:
                     cmd = "pagtm " + cmd.split(" ", 1)[1]
                 seconds = sum(r.get("seconds", 0) for r in meta.get("rows", []))
                 made = f"pagtm {meta['pagtm_version']}; " if meta.get("pagtm_version") else ""
+                made += f"{meta['machine']}; " if meta.get("machine") else ""
                 tables[cmd] = (f"## `{cmd}`\n\n({made}{meta['queries']} queries, {meta['database']} database images; "
                                f"{seconds:.0f} s of encoding and retrieval on this machine; rows read from the descriptor cache count only their retrieval)\n\n"
                                + md.read_text().strip() + "\n")

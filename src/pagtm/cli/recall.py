@@ -59,7 +59,10 @@ def _experiment(data, model_name, weights, image_size, batch_size, aggregators, 
 
 
 def _write(exp, out, stem: str, results, meta: dict, text: str) -> None:
-    exp.write(out, stem, results, meta, text)
+    from ..bench.report import environment, machine_label
+
+    env = environment()  # every result names the CPU it was made on: float32 near-ties differ by CPU
+    exp.write(out, stem, results, {**meta, "machine": machine_label(env), "env": env}, text)
     click.echo(f"wrote {Path(out) / stem}.md, .csv, .json", err=True)
 
 
