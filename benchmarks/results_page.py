@@ -27,6 +27,8 @@ def main() -> None:
     ap.add_argument("--notes", default="docs/reports/results_notes.md")
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--update", action="store_true", help="keep the tables of --out whose commands are not rerun")
+    ap.add_argument("--machine", default=None, help="the CPU of runs whose JSON names none (written before the JSON "
+                    "carried it): e.g. the output of `pagtm kernel`'s first line")
     ap.add_argument("--drop", action="append", default=[], help="with --update: a command whose table goes (one "
                     "a new command replaces), repeatable")
     args = ap.parse_args()
@@ -56,7 +58,8 @@ def main() -> None:
                     cmd = "pagtm " + cmd.split(" ", 1)[1]
                 seconds = sum(r.get("seconds", 0) for r in meta.get("rows", []))
                 made = f"pagtm {meta['pagtm_version']}; " if meta.get("pagtm_version") else ""
-                made += f"{meta['machine']}; " if meta.get("machine") else ""
+                machine = meta.get("machine") or args.machine
+                made += f"{machine}; " if machine else ""
                 tables[cmd] = (f"## `{cmd}`\n\n({made}{meta['queries']} queries, {meta['database']} database images; "
                                f"{seconds:.0f} s of encoding and retrieval on this machine; rows read from the descriptor cache count only their retrieval)\n\n"
                                + md.read_text().strip() + "\n")

@@ -304,11 +304,18 @@ def test_corrupt_image_in_a_dataset_is_named(runner, gardens, tmp_path):
 
 
 def test_kernel_command_builds_or_says_why(monkeypatch):
+    import shutil
+
+    from torch.utils.cpp_extension import is_ninja_available
+
     from pagtm.kernels import availability, build
 
     monkeypatch.setattr(build, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
     monkeypatch.setattr(build, "_PACKS", {})
     res = CliRunner().invoke(main, ["kernel"])
+    # where a compiler and ninja are present the build must succeed; only without them may it fail
+    can_build = bool(shutil.which("c++") or shutil.which("g++")) and is_ninja_available()
+    assert (res.exit_code == 0) == can_build, res.output
     if res.exit_code == 0:
         assert f"C++ kernels: ready for {build.capability()}" in res.output
         assert build.status()["available"]

@@ -241,10 +241,16 @@ def test_torch_request_runs_no_cpp_kernel(vits14, image):
     KERNEL_PATHS["torch (reference)"] = "ran"
 
 
-def test_auto_takes_the_first_path_that_runs():
+def test_auto_takes_the_first_path_that_runs(monkeypatch):
+    from pagtm.kernels import policy as policy_mod
+
+    for var in ("PAGTM_KERNELS", "PAGTM_FUSED_SOFTMAX", "PAGTM_BRGEMM_ATTENTION", "PAGTM_FUSED_SELECT",
+                "PAGTM_FUSED_MERGE", "PAGTM_PAD_KEYS"):
+        monkeypatch.delenv(var, raising=False)  # the defaults alone, whatever the caller's environment says
     policy = resolve("auto")
     for d in DTYPES:
-        prefs = {torch.float32: ("brgemm", "per-head", "torch")}.get(d, ("brgemm", "brgemm-fp32", "fused", "torch"))
+        prefs = policy_mod._PREFERENCE[d]
+        assert prefs[-1] == "torch"  # the reference is always the last resort
         assert policy.attention[d] == next(p for p in prefs if attention_unavailable(p, d) is None)
     assert policy.select == ("fused" if select_unavailable("fused") is None else "torch")
     assert policy.merge == ("fused" if merge_unavailable("fused") is None else "torch")

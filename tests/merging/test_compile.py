@@ -22,6 +22,7 @@ def test_compiled_patched_model_merges_like_eager(method):
             torch._dynamo.reset()
             explain = torch._dynamo.explain(model.forward_features)(x)
             assert explain.graph_break_count == 0, explain.break_reasons
+            pagtm.context(model).state = None  # explain ran eagerly: the state below must be the compiled run's
             got = torch.compile(model.forward_features, dynamic=False)(x)["x_norm_patchtokens"]
         assert got.shape == (2, 64 - 24, 384)
         assert torch.equal(pagtm.last_state(model).assign, ref_assign)
