@@ -33,17 +33,11 @@ def main() -> None:
                     "a new command replaces), repeatable")
     args = ap.parse_args()
     parts = ["# Results\n\n" "Every table below was written by the command above it (numbers copied by "
-             "`benchmarks/results_page.py`, never by hand). GardensPoint Walking, Recall@N in %, positives "
-             "within +-2 frames, 322x322, embedded DINOv2 ViT-S/14 (no VPR training). `--data gardens-point` is "
-             "day_right -> day_left (queries -> database), `--reverse` the other direction. What the tables say "
-             "comes first. Tables without PiToMe and Top-K rows were made by pagtm 0.2.0, whose `--methods` "
-             "defaulted to the paper's three (add `--methods none,tome,tofu,pagtm` to make exactly them now); "
-             "the maths of those methods did not change in 0.3.0: the first table's baseline, ToMe, ToFu and "
-             "PAGTM rows, re-made by 0.3.0, are identical to 0.2.0's to the last digit. Each table names the "
-             "release that made it; tables that name none were made by 0.12.0 or earlier, whose ToMe and ToFu kept "
-             "the tokens' original order and whose PiToMe ran the paper's reading (`--opt token_order=original`; "
-             "`--opt energy=paper --opt bsm_fraction=0 --opt margin=0.9 --opt prop_attn=true` make them now; "
-             "docs/methods.md).\n"]
+             "`benchmarks/results_page.py`, never by hand), and names the pagtm release and the CPU that made it. "
+             "Embedded DINOv2 ViT-S/14 (no VPR training). GardensPoint Walking: Recall@N in %, positives within "
+             "+-2 frames, 322x322, `--data gardens-point` is day_right -> day_left (queries -> database), "
+             "`--reverse` the other direction. Nordland: winter -> summer, positives within one neighbouring "
+             "frame, 64x32 frames upsampled. What is decided comes first, then what the tables say.\n"]
     tables = {}  # command -> section, in page order
     if args.update and Path(args.out).is_file():
         tables = {cmd: text for cmd, text in _sections(Path(args.out).read_text()) if cmd not in args.drop}
