@@ -512,6 +512,11 @@ def _where(t: dict) -> str:
     return f"r={t['r']:g}" if t.get("r") is not None else f"r={t['a_r']:g} vs {t['b_r']:g}"
 
 
+def _p(p: float) -> str:
+    """A p-value as printed; below float64's range (thousands of images, a clear shift) as a bound."""
+    return f"{p:.3g}" if p > 0 else "<1e-300"
+
+
 def _value(t: dict) -> str:
     fmt = "{:.4f}" if t["family"] == "drift" else "{:.1f}"
     return f"{fmt.format(t['a_value'])} vs {fmt.format(t['b_value'])}"
@@ -530,8 +535,8 @@ def tests_markdown(tests: list[dict]) -> str:
         head = (f"{title} ({len(members)} tests, n = {members[0]['n']} per test; Holm-corrected): {len(sig)} "
                 f"significant at {ALPHA} ({raw} before the correction)")
         lines.append(head + (":" if sig else "."))
-        lines += [f"- {t['a']} vs {t['b']} at {_where(t)}, {t['aggregator']}: {_value(t)}, p={t['p']:.3g}, "
-                  f"Holm p={t['p_holm']:.3g}" for t in sorted(sig, key=lambda t: t["p"])]
+        lines += [f"- {t['a']} vs {t['b']} at {_where(t)}, {t['aggregator']}: {_value(t)}, p={_p(t['p'])}, "
+                  f"Holm p={_p(t['p_holm'])}" for t in sorted(sig, key=lambda t: t["p"])]
     return "\n".join(lines)
 
 
