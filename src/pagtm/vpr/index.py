@@ -299,8 +299,8 @@ class IndexStore:
             return " and ".join(missing) + (" are" if len(missing) > 1 else " is") + " missing"
         try:
             arr = np.load(npy, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
-            return f"{name}.npy is damaged ({str(exc).splitlines()[0][:80]})"
+        except (OSError, ValueError, EOFError):
+            return f"{name}.npy is damaged (no readable NumPy array header: cut, zero-filled or overwritten)"
         if arr.ndim != 2 or arr.dtype != np.float32 or (self.dim is not None and arr.shape[1] != self.dim):
             return f"{name}.npy holds {arr.dtype} {tuple(arr.shape)}, not float32 rows of dimension {self.dim}"
         try:
