@@ -25,7 +25,7 @@ import torch
 
 import _timing
 import pagtm
-from pagtm.bench.machine import emulation_warning
+from pagtm.kernels.cpu import emulation_warning
 from pagtm.bench.report import environment, machine_label
 from pagtm.bench.runtimes import export_onnx, exported_runner, torch_runner
 from pagtm.bench.throughput import time_callables

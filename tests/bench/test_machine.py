@@ -1,7 +1,7 @@
 import torch
 
-from pagtm.bench import machine
-from pagtm.bench.machine import CpuInfo, cpu_info, emulation_warning
+from pagtm.kernels import cpu as machine
+from pagtm.kernels.cpu import CpuInfo, cpu_info, emulation_warning
 from pagtm.bench.report import environment, machine_label
 
 SKYLAKE = CpuInfo(model="Xeon Skylake", isa="AVX512", amx_bf16=False, amx_fp16=False, avx512_bf16=False)

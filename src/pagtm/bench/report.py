@@ -11,7 +11,7 @@ import torch
 from .. import merging
 from ..merging.hosts import find_host
 from .flops import count_flops, salad_head_gmacs
-from .machine import cpu_info
+from ..kernels.cpu import cpu_info
 from .runtimes import torch_runner
 from .throughput import Config, peak_memory, time_configs
 

@@ -73,7 +73,7 @@ def tuned_runtime(path) -> str:
 
 def warn_emulated(device, dtype: str, runtime: str = "torch") -> None:
     """Say so when the asked precision is emulated on this CPU (slower than fp32, not faster)."""
-    from ..bench.machine import emulation_warning
+    from ..kernels.cpu import emulation_warning
     from ..vpr.encode import DTYPES, weight_dtype
 
     # the activations' dtype, as the evaluator derives it: autocast's, else the weights'

@@ -16,7 +16,7 @@ def machine_report(build: bool = True) -> list[str]:
     first, raising RuntimeError with the cause when they cannot be built."""
     from torch.utils.cpp_extension import get_default_build_root
 
-    from ..bench.machine import cpu_info, emulation_warning
+    from .cpu import cpu_info, emulation_warning
 
     lines = [f"CPU: {cpu_info().summary()}"]
     for dtype, name in ((torch.bfloat16, "bf16"), (torch.float16, "fp16")):
