@@ -10,8 +10,20 @@
 """
 
 from . import kernels, merging, models
-from .merging import MergeConfig, apply, context, last_state, patched, remove, unmerge, unmerge_to_grid
+from .merging import MergeConfig, context, last_state, patched, remove, unmerge, unmerge_to_grid
 from .models.warmup import warm_up
+
+
+def apply(model, method: str = "pagtm", r: float | None = 0.5, kernels=None, config=None, **options):
+    """:func:`pagtm.merging.apply`; ``config``: instead, the path of a ``config.json`` written by
+    ``pagtm tune``, whose method, r and options are applied (its input side and precision are the
+    caller's to use: ``pagtm.vpr.tune.TunedConfig.load``). Read here, above merging and vpr, so that
+    merging knows nothing of the tuner."""
+    if config is not None:
+        from .vpr.tune import TunedConfig
+
+        return TunedConfig.load(config).apply(model, kernels)
+    return merging.apply(model, method, r, kernels, **options)
 
 __version__ = "0.19.0"
 __all__ = ["MergeConfig", "apply", "context", "kernels", "last_state", "merging", "models", "patched", "remove",

@@ -57,8 +57,7 @@ def patched(model: nn.Module, method: str = "pagtm", r: float | None = 0.5, kern
         remove(model)
 
 
-def apply(model: nn.Module, method: str = "pagtm", r: float | None = 0.5, kernels=None, config=None,
-          **options) -> nn.Module:
+def apply(model: nn.Module, method: str = "pagtm", r: float | None = 0.5, kernels=None, **options) -> nn.Module:
     """Patch ``model`` in place to reduce tokens with ``method`` at ratio ``r``; returns it.
 
     ``options`` are the fields of :class:`MergeConfig` (e.g. ``lambda_pos=0.3``,
@@ -66,12 +65,7 @@ def apply(model: nn.Module, method: str = "pagtm", r: float | None = 0.5, kernel
     undoes it. Works on pagtm's ViT and facebookresearch/dinov2's, also inside a wrapper.
     ``kernels``: which fast paths run, resolved once here (``pagtm.kernels.resolve``: "auto",
     "torch" for the plain reference, a path name such as "brgemm", a dict, or a policy; None:
-    ``$PAGTM_KERNELS`` or "auto"); ``pagtm.context(model).kernels`` reports it. ``config``: the
-    path of a ``config.json`` written by ``pagtm tune``, whose method, r and options replace these
-    (its input side and precision are the caller's to use: ``pagtm.vpr.tune.TunedConfig.load``).
+    ``$PAGTM_KERNELS`` or "auto"); ``pagtm.context(model).kernels`` reports it. (``pagtm.apply``
+    also takes a ``config.json`` of ``pagtm tune``.)
     """
-    if config is not None:
-        from ..vpr.tune import TunedConfig
-
-        return TunedConfig.load(config).apply(model, kernels)
     return apply_config(model, MergeConfig.from_options(method, r, **options), kernels)
