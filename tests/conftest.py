@@ -50,6 +50,15 @@ def _cache(tmp_path_factory):
     os.environ.setdefault("PAGTM_CACHE", str(tmp_path_factory.mktemp("pagtm-cache")))
 
 
+@pytest.fixture()
+def runner(tmp_path, monkeypatch):
+    """A click test runner whose commands use this test's own cache folder."""
+    from click.testing import CliRunner
+
+    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
+    return CliRunner()
+
+
 @pytest.fixture(scope="module")
 def kernel():
     """pagtm's compiled ops (``torch.ops.pagtm_kernels``), built if need be; skips, saying why,

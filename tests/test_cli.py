@@ -15,12 +15,6 @@ IMG = "day_right/Image010.jpg"
 
 
 @pytest.fixture()
-def runner(tmp_path, monkeypatch):
-    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
-    return CliRunner()
-
-
-@pytest.fixture()
 def no_encoding(monkeypatch):
     """Fails the test if any image is encoded: bad arguments must stop before the work."""
 

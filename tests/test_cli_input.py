@@ -7,17 +7,10 @@ import json
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 from PIL import Image
 
 import pagtm.vpr.evaluate as evaluate_mod
 from pagtm.cli import main
-
-
-@pytest.fixture()
-def runner(tmp_path, monkeypatch):
-    monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
-    return CliRunner()
 
 
 @pytest.fixture()

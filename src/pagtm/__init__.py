@@ -25,6 +25,7 @@ def apply(model, method: str = "pagtm", r: float | None = 0.5, kernels=None, con
         return TunedConfig.load(config).apply(model, kernels)
     return merging.apply(model, method, r, kernels, **options)
 
+
 __version__ = "0.19.0"
 __all__ = ["MergeConfig", "apply", "context", "kernels", "last_state", "merging", "models", "patched", "remove",
            "unmerge", "unmerge_to_grid", "warm_up"]

@@ -20,7 +20,7 @@ import contextlib
 import hashlib
 import json
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -160,8 +160,12 @@ def _locked(root: Path):
                 fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def _lines(records) -> bytes:
+    return "".join(json.dumps(r.__dict__, sort_keys=True) + "\n" for r in records).encode()
+
+
 def _append(root: Path, records: list[Written]) -> None:
-    lines = "".join(json.dumps(r.__dict__, sort_keys=True) + "\n" for r in records).encode()
+    lines = _lines(records)
     with _locked(root) as f:
         f.seek(0, os.SEEK_END)
         f.write(lines)
@@ -286,17 +290,6 @@ def cache_summary(root: str | Path) -> dict:
     return out
 
 
-def owned_files(root: str | Path, include_data: bool = False) -> Iterator[Path]:
-    """The files under ``root`` that the manifest lists and that are still as pagtm wrote them
-    (temporary files of killed writes included); datasets only with ``include_data``."""
-    root = Path(root)
-    for rec in sorted(manifest(root).values(), key=lambda r: r.path):
-        if rec.kind.startswith("dataset:") and not include_data:
-            continue
-        if rec.state(root) in ("same", "partial"):
-            yield root / rec.path
-
-
 def clear_cache(root: str | Path, include_data: bool = False) -> int:
     """Delete the files the manifest of ``root`` lists and that are unchanged (descriptor entries,
     converted weights; datasets pagtm downloaded only with ``include_data``), then the folders that
@@ -324,10 +317,9 @@ def clear_cache(root: str | Path, include_data: bool = False) -> int:
                 freed += p.stat().st_size
                 p.unlink()
                 _remove_empty_parents(root, p.parent)
-        text = "".join(json.dumps(r.__dict__, sort_keys=True) + "\n" for r in keep).encode()
         f.seek(0)
         f.truncate()
-        f.write(text)
+        f.write(_lines(keep))
         f.flush()
         os.fsync(f.fileno())
     return freed

@@ -165,25 +165,26 @@ def _kernels_cb(ctx, param, value):
     """``--kernels``: resolved now, so a path this machine cannot run is refused before any work."""
     if value is None:
         return None
+    _resolve_kernels(value)
+    return value
+
+
+def _resolve_kernels(value: str | None):
+    """The kernel policy of ``--kernels`` (None: ``$PAGTM_KERNELS``), or the option's error."""
     from ..kernels import resolve
 
     try:
-        resolve(value)
+        return resolve(value)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--kernels") from None
-    return value
 
 
 def _check_kernels(kernels: str | None, dtypes) -> None:
     """The kernel request (``--kernels``, else ``$PAGTM_KERNELS``) runs each precision asked
     (``--dtype`` names) on this CPU: refused now, naming both, never at the first forward."""
-    from ..kernels import resolve
     from ..vpr.encode import DTYPES, weight_dtype
 
-    try:
-        policy = resolve(kernels)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--kernels") from None
+    policy = _resolve_kernels(kernels)
     for name in dtypes:
         act = DTYPES.get(name) or weight_dtype(name)
         if act in policy.refused:

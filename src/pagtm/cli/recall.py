@@ -10,8 +10,8 @@ import click
 from ..merging import registry
 from .common import command_line, from_config, warn_emulated
 from .options import (POSITIVE, _check_configs, _check_kernels, _check_method_options, _check_model, _check_trained,
-                      _check_writable, _method_cb, _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _weights_cb, METHODS_DEFAULT_HELP,
-                      common_options)
+                      _check_writable, _method_cb, _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _weights_cb,
+                      METHODS_DEFAULT_HELP, common_options)
 
 
 def _experiment(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,

@@ -81,9 +81,17 @@ class Result:
     top1_agreement: dict[str, float] = field(default_factory=dict)  # share of queries with the same top-1
     drift_images: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # per image, for paired tests
     agreement: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # per query: the same top-1
+    fidelity_ci95: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)  # agg -> drift, agreement
     image_size: int | None = None  # the input side of this row where it is not the setup's
     timing: dict[int, dict[str, float]] = field(default_factory=dict)  # batch -> ms per image, paired speed-up
     backbone: str | None = None  # the architecture of a BACKBONE row
+
+    def set_fidelity(self, agg: str) -> None:
+        """The means and 95% bootstrap intervals of ``agg``'s per-image drift and per-query agreement."""
+        self.drift[agg] = float(self.drift_images[agg].mean())
+        self.top1_agreement[agg] = float(self.agreement[agg].mean())
+        self.fidelity_ci95[agg] = {"drift": bootstrap_mean_ci(self.drift_images[agg]),
+                                   "agreement": bootstrap_ci(self.agreement[agg])}
 
     @property
     def merges_nothing(self) -> bool:
@@ -108,11 +116,10 @@ class Result:
         if self.drift:
             out["drift"] = {a: round(v, 6) for a, v in self.drift.items()}
             out["top1_agreement"] = {a: round(v, 4) for a, v in self.top1_agreement.items()}
-            if self.drift_images:
-                out["drift_ci95"] = {a: [round(x, 6) for x in bootstrap_mean_ci(v)]
-                                     for a, v in self.drift_images.items()}
-                out["top1_agreement_ci95"] = {a: [round(x / 100, 4) for x in bootstrap_ci(v)]
-                                              for a, v in self.agreement.items()}
+            if self.fidelity_ci95:
+                out["drift_ci95"] = {a: [round(x, 6) for x in ci["drift"]] for a, ci in self.fidelity_ci95.items()}
+                out["top1_agreement_ci95"] = {a: [round(x / 100, 4) for x in ci["agreement"]]
+                                              for a, ci in self.fidelity_ci95.items()}
                 out["fidelity_images"] = len(next(iter(self.drift_images.values())))
                 out["fidelity_queries"] = len(next(iter(self.agreement.values())))
         return out
@@ -366,8 +373,7 @@ class Evaluator:
             for name, d in desc.items():
                 res.drift_images[name] = image_drift(base[name], d)
                 res.agreement[name] = agreement_hits(ref_top1[name], res.top1[name])
-                res.drift[name] = float(res.drift_images[name].mean())
-                res.top1_agreement[name] = float(res.agreement[name].mean())
+                res.set_fidelity(name)
         return res
 
 
@@ -443,8 +449,8 @@ def pool(a: list[Result], b: list[Result]) -> list[Result]:
                 res.top1_agreement[agg] = (nx * x.top1_agreement[agg] + ny * y.top1_agreement[agg]) / (nx + ny)
             if agg in x.drift_images:
                 res.drift_images[agg] = x.drift_images[agg]
-                res.drift[agg] = float(x.drift_images[agg].mean())
                 res.agreement[agg] = np.concatenate([x.agreement[agg], y.agreement[agg]])
+                res.set_fidelity(agg)
         out.append(res)
     return out
 
@@ -558,10 +564,9 @@ def evidence_markdown(results: list[Result], aggregators: list[str], tests: list
 def _fidelity_cell(x: Result, agg: str) -> str:
     if agg not in x.drift:
         return "-"
-    if agg not in x.drift_images:
+    if agg not in x.fidelity_ci95:
         return f"{x.drift[agg]:.4f} / {100 * x.top1_agreement[agg]:.1f}%"
-    lo, hi = bootstrap_mean_ci(x.drift_images[agg])
-    alo, ahi = bootstrap_ci(x.agreement[agg])
+    (lo, hi), (alo, ahi) = x.fidelity_ci95[agg]["drift"], x.fidelity_ci95[agg]["agreement"]
     return f"{x.drift[agg]:.4f} [{lo:.4f}, {hi:.4f}] / {100 * x.top1_agreement[agg]:.1f}% [{alo:.1f}, {ahi:.1f}]"
 
 

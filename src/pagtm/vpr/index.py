@@ -414,10 +414,9 @@ class IndexStore:
         if self.index_knobs is None or self.index_knobs.get("rows") != sum(s.rows for s in self.shards):
             raise IndexError_(f"{self.root}: the faiss index is missing or older than the shards; rebuild it with "
                               f"pagtm index {self.source or 'DB_DIR'} --out {self.root} (encodes nothing)")
-        index = getattr(self, "_faiss", None)
-        if index is None:
+        if self._faiss is None:
             self.verify()
-            index = self._faiss
+        index = self._faiss
         if nprobe is not None and hasattr(index, "nprobe"):
             index.nprobe = nprobe
         if ef_search is not None and hasattr(index, "hnsw"):
@@ -479,8 +478,9 @@ def plan(store: IndexStore, db_dir: Path, append: bool, update: bool = False) ->
     db_dir = Path(db_dir)
     store.check_source(db_dir)
     all_paths = list_images(db_dir)
-    healthy = [s for s in store.shards if not store._shard_problem(s)]
-    damaged = store.damaged_shards()
+    problems = {s.id: store._shard_problem(s) for s in store.shards}  # each shard read once
+    healthy = [s for s in store.shards if problems[s.id] is None]
+    damaged = [p for p in problems.values() if p is not None]
     changed, gone, indexed = [], [], set()
     for s in healthy:
         for row in store._shard_rows(s):

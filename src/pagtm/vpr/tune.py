@@ -363,10 +363,14 @@ def self_retrieval_agreement(reference: np.ndarray, desc: np.ndarray) -> tuple[f
     over the user's own images) is the one the unreduced model at full size retrieves, with a 95%
     bootstrap interval. It promises that a configuration retrieves what the full model would; it
     says nothing of whether the full model itself retrieves the right place."""
+    return _agreement_score(self_retrieval_top1(reference) == self_retrieval_top1(desc))
+
+
+def _agreement_score(hits: np.ndarray) -> tuple[float, tuple[float, float]]:
+    """(agreement %, its 95% bootstrap interval) of per-image agreement hits: bool [N]."""
     from .stats import bootstrap_ci
 
-    hits = (self_retrieval_top1(reference) == self_retrieval_top1(desc)).astype(np.float64)
-    return 100 * float(hits.mean()), bootstrap_ci(hits)
+    return 100 * float(np.mean(hits)), bootstrap_ci(hits)
 
 
 # -- the written configuration -------------------------------------------------------------
@@ -691,10 +695,15 @@ def agreement_quality(model: nn.Module, images: Sequence[Path], size: int, batch
 
     reference = Candidate("none", 0.0, size, "fp32")
 
+    ref_top1: np.ndarray | None = None  # the reference's leave-one-out matches, found once
+
     def quality(c: Candidate):
+        nonlocal ref_top1
         ref, desc = describe(reference), describe(c)
-        value, ci = self_retrieval_agreement(ref, desc)
-        hits = self_retrieval_top1(ref) == self_retrieval_top1(desc)
+        if ref_top1 is None:
+            ref_top1 = self_retrieval_top1(ref)
+        hits = ref_top1 == self_retrieval_top1(desc)  # what self_retrieval_agreement scores
+        value, ci = _agreement_score(hits)
         return value, ci, descriptor_drift(ref, desc), hits
 
     return quality
