@@ -109,6 +109,35 @@ def test_both_directions_pool_their_queries_in_the_command_and_in_python(gardens
         open_experiment(str(gardens), reverse=True, both_directions=True)
 
 
+def test_the_reverse_direction_reuses_the_forward_backbone_pass(gardens, vits14, tmp_path):
+    """Both directions encode the same images in one order (the forward one), so the reverse
+    evaluator reads the forward pass's CLS/GeM descriptors from the cache; they equal a pass
+    made in the reverse order without the cache, database first."""
+    import numpy as np
+
+    import pagtm.vpr.evaluate as evaluate_mod
+    from pagtm import merging
+
+    ds = gardens_point(gardens).subset(6)
+    setup = Setup(aggregators=["cls", "gem"], image_size=112, batch_size=4, cache_dir=tmp_path)
+    forward, _ = Evaluator(vits14, ds, setup).descriptors("pagtm", 0.5)
+    back = Evaluator(vits14, ds.reversed(), setup)
+    real, calls = evaluate_mod.encode_images, []
+    evaluate_mod.encode_images = lambda *a, **k: calls.append(a) or real(*a, **k)
+    try:
+        shared, _ = back.descriptors("pagtm", 0.5)
+    finally:
+        evaluate_mod.encode_images = real
+    assert not calls  # no backbone pass for the second direction
+    for agg in ("cls", "gem"):  # [reversed database (= forward queries) + reversed queries]
+        np.testing.assert_array_equal(shared[agg], np.concatenate([forward[agg][6:], forward[agg][:6]]))
+    rev = ds.reversed()
+    with merging.patched(vits14, "pagtm", 0.5):  # the reverse direction's own order, other batches
+        fresh = real(vits14, rev.database + rev.queries, back._aggregators(), 112, 4)
+    for agg in ("cls", "gem"):
+        np.testing.assert_allclose(fresh[agg], shared[agg], rtol=0, atol=1e-5)
+
+
 def test_bf16_weights_evaluation(gardens, tmp_path, monkeypatch):
     """``--dtype bf16-weights`` evaluates the model cast with model.to(torch.bfloat16), cached apart
     from fp32; an Evaluator whose Setup says otherwise than its model's weights refuses."""

@@ -137,7 +137,11 @@ class Evaluator:
         # Image identity is content: a replaced file never returns the old descriptors.
         db = [file_digest(p) for p in dataset.database]
         qs = [file_digest(p) for p in dataset.queries]
-        self.db_fingerprint, self.fingerprint = combine(db), combine(db + qs)
+        # A reversed dataset encodes its images in the forward order (queries first), so both
+        # directions share one backbone pass per configuration: same images, same batches.
+        self._queries_first = bool(dataset.info.get("reversed"))
+        self.db_fingerprint = combine(db)
+        self.fingerprint = combine(qs + db) if self._queries_first else combine(db + qs)
         self._vocab: np.ndarray | None = None
         self._baseline: dict[str, np.ndarray] | None = None
         self._policies: dict[bool, KernelPolicy] = {}
@@ -274,7 +278,7 @@ class Evaluator:
         cached = {name: self.cache.get(k) for name, k in keys.items()}
         if any(v is None for v in cached.values()):
             with merging.patched(self.model, method, r, kernels=kernels, **options), self._runtime():
-                paths = self.dataset.database + self.dataset.queries
+                paths = self._encode_order()
                 what = (f"unreduced at {side}px" if size else "baseline (unreduced)") if method == "none" else \
                     f"{label or method} r={r:g}"
                 desc = encode_images(self.model, paths, aggregators, side, self.setup.batch_size,
@@ -283,9 +287,22 @@ class Evaluator:
             for name, k in keys.items():
                 self.cache.put(k, desc[name], **parts[name])
                 cached[name] = desc[name]
+        cached = {name: self._database_first(d) for name, d in cached.items()}
         if method == "none" and size is None:
             self._baseline = cached
         return cached, removed
+
+    def _encode_order(self) -> list[Path]:
+        """The images in the order one backbone pass encodes them (and the cache stores them)."""
+        d = self.dataset
+        return d.queries + d.database if self._queries_first else d.database + d.queries
+
+    def _database_first(self, desc: np.ndarray) -> np.ndarray:
+        """``desc`` in encode order -> ``[database + queries, D]``."""
+        if not self._queries_first:
+            return desc
+        nq = len(self.dataset.queries)
+        return np.concatenate([desc[nq:], desc[:nq]])
 
     @contextmanager
     def _runtime(self):
