@@ -26,7 +26,7 @@ import pagtm
 from pagtm.bench.flops import count_flops
 from pagtm.bench.report import environment, machine_label
 from pagtm.bench.throughput import time_callables
-from pagtm.vpr.evaluate import equal_flops_size
+from pagtm.bench.flops import equal_flops_size
 
 
 def main() -> None:

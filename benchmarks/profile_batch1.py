@@ -45,7 +45,7 @@ from pagtm.bench.report import environment, machine_label
 from pagtm.bench.run import load_model
 from pagtm.bench.runtimes import torch_runner
 from pagtm.bench.throughput import time_callables
-from pagtm.vpr.evaluate import equal_flops_size
+from pagtm.bench.flops import equal_flops_size
 
 
 def schedule_only(model: torch.nn.Module, method: str, r: float, attention: bool = False) -> torch.nn.Module:

@@ -90,7 +90,7 @@ def test_bench_equal_flops_rows_run_the_unreduced_model_at_their_own_input(tmp_p
     """--equal-flops: the unreduced model at the input of r's FLOPs is a row of its own, counted and
     timed at that input (not the benchmark's), paired against the unreduced model at full size."""
     from pagtm.bench.run import BenchSetup, run
-    from pagtm.vpr.evaluate import equal_flops_size
+    from pagtm.bench.flops import equal_flops_size
 
     model = pagtm.models.create_model("dinov2_vits14")
     report = run(BenchSetup(methods=["none", "tome"], rs=[0.5], image_size=112, batch_size=1, repeats=2,
@@ -112,8 +112,10 @@ def test_bench_equal_flops_rows_run_the_unreduced_model_at_their_own_input(tmp_p
 def test_paper_salad_row_exactly(vitb):
     """Table III's SALAD row: backbone (no merge step) + SALAD's head on the kept tokens gives the
     paper's -15.19 / -25.71 / -35.07 % for PAGTM on ViT-B/14 at 322x322."""
+    from pagtm.vpr.aggregators import salad_head_gmacs
+
     rows = bench(vitb, [Config("none", 0.0)] + [Config("pagtm", r) for r in (0.3, 0.5, 0.7)],
-                 torch.randn(1, 3, 322, 322), measure_time=False, salad_head=True)
+                 torch.randn(1, 3, 322, 322), measure_time=False, salad_head=salad_head_gmacs)
     # per patch token: score and cluster MLPs; the CLS MLP; the aggregation (128 x n) @ (n x 64)
     head = 529 * (768 * 512 + 512 * 128 + 768 * 512 + 512 * 64) + (768 * 512 + 512 * 256) + 128 * 529 * 64
     assert rows[0]["salad_head_gmacs"] == pytest.approx(head / 1e9, rel=1e-6)

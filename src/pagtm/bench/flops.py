@@ -10,7 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
+from torch import nn
 from torch.utils.flop_counter import FlopCounterMode, flop_registry, register_flop_formula, sdpa_flop_count
+
+from .. import merging
+from ..merging.hosts import find_host
 
 aten = torch.ops.aten
 _CPU_FLASH = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu", None)
@@ -68,18 +72,6 @@ class FlopReport:
         return self.merge / 2 / self.batch / 1e9
 
 
-@torch.no_grad()
-def salad_head_gmacs(num_tokens: int, channels: int = 768) -> float:
-    """GMACs of SALAD's head (1x1-conv score and cluster MLPs on every patch token, MLP on the
-    CLS token) for ``num_tokens`` patch tokens: what the paper's SALAD row adds to the backbone."""
-    from ..vpr.aggregators import SALAD
-
-    head = SALAD(num_channels=channels).eval()
-    with FlopCounterMode(display=False) as counter:
-        head.aggregate(torch.zeros(1, num_tokens, channels), torch.zeros(1, channels))
-    return counter.get_total_flops() / 2 / 1e9
-
-
 def _op_name(op) -> str:
     return str(op).split(".")[1] if "." in str(op) else str(op)
 
@@ -125,3 +117,17 @@ def count_flops(model: torch.nn.Module, images: torch.Tensor) -> FlopReport:
     conv = sum(by_op.get(k, 0) for k in _CONV_OPS)
     return FlopReport(total=total, linear=linear, patch_embed=conv, attention=total - linear - conv - merge,
                       merge=merge, batch=images.shape[0], by_op=by_op)
+
+
+def equal_flops_size(model: nn.Module, size: int, method: str, r: float, **options) -> int:
+    """The input side on the patch grid, at most ``size``, at which the unreduced ``model`` costs
+    the FLOPs closest to ``method`` at ``r`` and ``size`` (full count, attention included)."""
+    host = find_host(model)
+    patch = host.patch_size()
+    device = next(model.parameters()).device
+    with merging.patched(model, method, r, **options):
+        target = count_flops(model, torch.zeros(1, 3, size, size, device=device)).gflops()
+    merging.remove(model)
+    sides = range(patch, size + 1, patch)
+    cost = {s: count_flops(model, torch.zeros(1, 3, s, s, device=device)).gflops() for s in sides}
+    return min(sides, key=lambda s: (abs(cost[s] - target), -s))

@@ -30,12 +30,12 @@ def peak_rss_mb(model_name: str, method: str, r: float, size: int, batch: int) -
 def _main(argv: list[str]) -> None:
     import torch
 
-    import pagtm
+    from .. import merging, models
 
     name, method, r, size, batch = argv[0], argv[1], float(argv[2]), int(argv[3]), int(argv[4])
-    model = pagtm.models.create_model(name)
+    model = models.create_model(name)
     if method != "none" and r > 0:
-        pagtm.apply(model, method, r=r)
+        merging.apply(model, method, r=r)
     x = torch.randn(batch, 3, size, size)
     with torch.inference_mode():
         model.forward_features(x[:1])  # one small warm-up so lazy allocations are not counted

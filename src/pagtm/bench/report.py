@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import platform
+from collections.abc import Callable
 import statistics
 
 import numpy as np
@@ -10,7 +11,7 @@ import torch
 
 from .. import merging
 from ..merging.hosts import find_host
-from .flops import count_flops, salad_head_gmacs
+from .flops import count_flops
 from ..kernels.cpu import cpu_info
 from .runtimes import torch_runner
 from .throughput import Config, peak_memory, time_configs
@@ -30,10 +31,12 @@ def tokens_per_layer(model: torch.nn.Module, cfg: Config, images: torch.Tensor) 
 
 def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
           measure_time: bool = True, autocast_dtype: torch.dtype | None = None,
-          runners: dict | None = None, salad_head: bool = False,
+          runners: dict | None = None, salad_head: Callable[[int, int], float] | None = None,
           backbones: dict[str, torch.nn.Module] | None = None) -> list[dict]:
     """One row per config with FLOPs (full and paper convention), tokens, latency, throughput.
-    ``backbones``: architecture -> model, for the configs that run another (smaller) backbone."""
+    ``backbones``: architecture -> model, for the configs that run another (smaller) backbone.
+    ``salad_head``: GMACs of SALAD's head for (patch tokens, channels), for the paper's SALAD row
+    (:func:`pagtm.vpr.aggregators.salad_head_gmacs`)."""
     rows = []
     backbones = backbones or {}
 
@@ -52,8 +55,8 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
             "merge_gmacs": f.merge_gmacs(), "paper_gmacs_backbone": f.paper_gmacs(include_merge=False),
             "tokens_per_layer": tokens_per_layer(model_of(cfg), cfg, images), "backbone": cfg.backbone,
         })
-        if salad_head:  # the paper's SALAD row: backbone without the merge step + head on the kept tokens
-            head = salad_head_gmacs(rows[-1]["tokens_per_layer"][-1], _width(model_of(cfg)))
+        if salad_head is not None:  # the paper's SALAD row: backbone without the merge step + head on the kept tokens
+            head = salad_head(rows[-1]["tokens_per_layer"][-1], _width(model_of(cfg)))
             rows[-1].update({"salad_head_gmacs": head, "paper_gmacs_salad": rows[-1]["paper_gmacs_backbone"] + head})
     if measure_time:
         cold: dict[str, float] = {}

@@ -8,6 +8,8 @@ returns its rows, title and table (``pagtm bench`` prints and writes what this r
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import copy
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -100,7 +102,7 @@ class BenchSetup:
 
     @property
     def autocast_dtype(self) -> torch.dtype | None:
-        from ..vpr.encode import DTYPES
+        from ..models.precision import DTYPES
 
         return DTYPES[self.dtype]
 
@@ -157,9 +159,13 @@ def slower_rows(rows: list[dict]) -> list[dict]:
 
 
 def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str = "glibc default",
-        command: str = "") -> BenchReport:
+        command: str = "", salad_head: Callable[[int, int], float] | None = None) -> BenchReport:
     """Check ``setup``, then FLOPs, tokens per layer and (``measure_time``) paired timings of every
-    configuration; ``model`` defaults to :func:`load_model` of ``setup.model``."""
+    configuration; ``model`` defaults to :func:`load_model` of ``setup.model``. ``salad_head``:
+    GMACs of SALAD's head for (patch tokens, channels), needed with ``setup.salad_head``
+    (:func:`pagtm.vpr.aggregators.salad_head_gmacs`; bench knows no aggregator)."""
+    if setup.salad_head and salad_head is None:
+        raise ValueError("setup.salad_head needs salad_head=pagtm.vpr.aggregators.salad_head_gmacs")
     from ..kernels import build
     from ..kernels.policy import resolve as resolve_kernels
     from .report import bench, environment, machine_label, markdown_table
@@ -173,7 +179,7 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
     for r in setup.rs:
         configs += [Config(m, r) for m in reduced]
         if setup.equal_flops:
-            from ..vpr.evaluate import equal_flops_size
+            from .flops import equal_flops_size
 
             configs.append(Config(RESIZE, r, size=equal_flops_size(model, setup.image_size, reduced[0], r)))
     torch_dtype = setup.autocast_dtype
@@ -192,7 +198,8 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
     if setup.measure_time and (setup.runtime != "torch" or setup.compile or setup.cuda_graphs):
         runners = _runners(model, configs, images, setup, backbones)
     rows = bench(model, configs, images, repeats=setup.repeats, measure_time=setup.measure_time,
-                 autocast_dtype=None if setup.cast else torch_dtype, runners=runners, salad_head=setup.salad_head,
+                 autocast_dtype=None if setup.cast else torch_dtype, runners=runners,
+                 salad_head=salad_head if setup.salad_head else None,
                  backbones=backbones)
     if setup.memory and dev.type == "cpu":
         from .memory import peak_rss_mb

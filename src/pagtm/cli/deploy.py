@@ -92,7 +92,9 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
         import torch
 
         torch.set_num_threads(threads)
-    report = run(setup, allocator=allocator, command=command_line())
+    from ..vpr.aggregators import salad_head_gmacs
+
+    report = run(setup, allocator=allocator, command=command_line(), salad_head=salad_head_gmacs)
     for w in report.warnings:  # merging that does not pay here must not look like a speed-up
         click.echo(f"warning: {w}", err=True)
     click.echo(report.text)

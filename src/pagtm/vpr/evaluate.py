@@ -15,6 +15,7 @@ from torch import nn
 
 from .. import merging
 # the equal-compute rows: the unreduced model at a smaller input, and a smaller backbone unreduced
+from ..bench.flops import equal_flops_size  # noqa: F401  (re-exported)
 from ..bench.throughput import BACKBONE, RESIZE
 from ..kernels.policy import KernelPolicy, resolve as resolve_kernels
 from ..merging import MergeConfig
@@ -392,22 +393,6 @@ class Evaluator:
                 res.agreement[name] = agreement_hits(ref_top1[name], res.top1[name])
                 res.set_fidelity(name)
         return res
-
-
-def equal_flops_size(model: nn.Module, size: int, method: str, r: float, **options) -> int:
-    """The input side on the patch grid, at most ``size``, at which the unreduced ``model`` costs
-    the FLOPs closest to ``method`` at ``r`` and ``size`` (full count, attention included)."""
-    from ..bench.flops import count_flops
-
-    host = find_host(model)
-    patch = host.patch_size()
-    device = next(model.parameters()).device
-    with merging.patched(model, method, r, **options):
-        target = count_flops(model, torch.zeros(1, 3, size, size, device=device)).gflops()
-    merging.remove(model)
-    sides = range(patch, size + 1, patch)
-    cost = {s: count_flops(model, torch.zeros(1, 3, s, s, device=device)).gflops() for s in sides}
-    return min(sides, key=lambda s: (abs(cost[s] - target), -s))
 
 
 def resize_row(evaluator: Evaluator, r: float, method: str, fidelity: bool = True, **options) -> Result:

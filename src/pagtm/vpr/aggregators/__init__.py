@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from .boq import BoQ
 from .pooling import CLS, GeM, MeanPool
-from .salad import SALAD
+from .salad import SALAD, salad_head_gmacs
 from .vlad import VLAD, fit_vocabulary
 from .vlad_buff import BurstVLAD, soft_counts
 from .vlad_buff_trained import VLADBuFF
@@ -13,7 +13,7 @@ TRAINING_FREE = ("cls", "mean", "gem", "vlad", "vlad-buff")
 NEEDS_VOCABULARY = ("vlad", "vlad-buff")
 # Trained heads loaded from the checkpoint given as --weights (the backbone comes from the same file).
 TRAINED = {"vlad-buff-trained": VLADBuFF}
-__all__ = ["BoQ", "BurstVLAD", "CLS", "NEEDS_VOCABULARY", "GeM", "MeanPool", "SALAD", "TRAINED", "TRAINING_FREE", "VLAD",
+__all__ = ["BoQ", "BurstVLAD", "CLS", "NEEDS_VOCABULARY", "GeM", "MeanPool", "SALAD", "salad_head_gmacs", "TRAINED", "TRAINING_FREE", "VLAD",
            "VLADBuFF", "build", "fit_vocabulary", "soft_counts"]
 
 

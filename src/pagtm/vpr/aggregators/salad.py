@@ -9,6 +9,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.flop_counter import FlopCounterMode
 
 from ..tokens import TokenSet
 
@@ -86,3 +87,13 @@ class SALAD(nn.Module):
 
     def forward(self, tokens: TokenSet) -> Tensor:
         return self.aggregate(tokens.patches, tokens.cls)
+
+
+@torch.no_grad()
+def salad_head_gmacs(num_tokens: int, channels: int = 768) -> float:
+    """GMACs of SALAD's head (1x1-conv score and cluster MLPs on every patch token, MLP on the
+    CLS token) for ``num_tokens`` patch tokens: what the paper's SALAD row adds to the backbone."""
+    head = SALAD(num_channels=channels).eval()
+    with FlopCounterMode(display=False) as counter:
+        head.aggregate(torch.zeros(1, num_tokens, channels), torch.zeros(1, channels))
+    return counter.get_total_flops() / 2 / 1e9
