@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 
@@ -105,7 +105,7 @@ SHARED = {
                           "then the destination set)", choices=("original", "tome")),
 }
 # Options every method reads.
-SHARED_OPTIONS = frozenset(SHARED) | {"tokens_per_layer", "record"}
+SHARED_OPTIONS = frozenset(SHARED) | {"tokens_per_layer", "record", "schedule", "stages"}
 
 
 @dataclass(init=False)
@@ -115,6 +115,9 @@ class MergeConfig:
     Schedule (paper III-E): ``r`` is the fraction of the N input patch tokens removed in
     total; every one of the L blocks removes floor(floor(N * r) / L). ToMe's own form is
     ``tokens_per_layer``: a constant per block, or a list with one entry per block.
+    ``schedule="stages"`` reduces at a few blocks only (``stages``, 1-based; default EViT's 4, 7,
+    10 of 12, scaled to the depth) with the per-block schedule's FLOPs at that r
+    (:func:`pagtm.merging.schedule.stage_removals`): a single frame pays 3 merge steps, not 12.
     ``size_weighted`` / ``prop_attn`` / ``token_order`` (:data:`SHARED`): None takes the
     method's default. Other keyword
     arguments are the method's options (``pagtm.merging.registry.method_class(m).options``),
@@ -129,10 +132,13 @@ class MergeConfig:
     token_order: str | None
     record: bool  # keep per-layer importance and protection for figures (small cost)
     options: dict = field(default_factory=dict)
+    schedule: str = "blocks"  # "blocks" (every block, the paper's) or "stages"
+    stages: tuple[int, ...] | None = None  # the stage blocks (1-based); None: the depth's default
 
     def __init__(self, method: str = "pagtm", r: float | None = 0.5, tokens_per_layer=None,
                  size_weighted: bool | None = None, prop_attn: bool | None = None,
-                 token_order: str | None = None, record: bool = False, **options: Any):
+                 token_order: str | None = None, record: bool = False, schedule: str = "blocks",
+                 stages: Sequence[int] | None = None, **options: Any):
         from .registry import method_class, names
 
         cls = method_class(method)  # raises for an unknown name
@@ -165,6 +171,7 @@ class MergeConfig:
         elif (r is None or isinstance(r, bool) or not isinstance(r, (int, float))
               or math.isnan(r) or not 0 <= r < 1):
             raise ValueError(f"r must be a fraction in [0, 1) (0.5 removes half the patch tokens), got {r!r}")
+        self.schedule, self.stages = _check_schedule(schedule, stages, tokens_per_layer)
         self.method, self.r, self.tokens_per_layer, self.record = method, r, tokens_per_layer, record
         self.size_weighted, self.prop_attn = shared["size_weighted"], shared["prop_attn"]
         self.token_order = shared["token_order"]
@@ -183,10 +190,41 @@ class MergeConfig:
         """A copy with some values changed (``tokens_per_layer=...`` switches to the per-layer form)."""
         values = dict(method=self.method, r=self.r, tokens_per_layer=self.tokens_per_layer,
                       size_weighted=self.size_weighted, prop_attn=self.prop_attn, token_order=self.token_order,
-                      record=self.record, **self.options)
+                      record=self.record, schedule=self.schedule, stages=self.stages, **self.options)
         values.update(changes)
         return MergeConfig(**values)
 
     @classmethod
     def from_options(cls, method: str, r: float | None, **options: Any) -> "MergeConfig":
         return cls(method=method, r=r, **options)
+
+    def key(self) -> dict:
+        """The fields as a dict for cache keys and reports; the schedule only where it is not the
+        paper's per-block one (so per-block keys are those of releases before stage schedules)."""
+        out = asdict(self)
+        if self.schedule == "blocks":
+            del out["schedule"], out["stages"]
+        return out
+
+
+def _check_schedule(schedule: Any, stages: Any, tokens_per_layer: Any) -> tuple[str, tuple[int, ...] | None]:
+    """(schedule, stages) checked: a known schedule; stages only with ``schedule="stages"``, as
+    increasing block numbers from 1; no ``tokens_per_layer`` beside a stage schedule."""
+    from .schedule import SCHEDULES
+
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be " + " or ".join(repr(s) for s in SCHEDULES) + f", got {schedule!r}")
+    if schedule == "stages" and tokens_per_layer is not None:
+        raise ValueError("tokens_per_layer sets every block's removals itself; drop it or schedule='stages'")
+    if stages is None:
+        return schedule, None
+    if schedule != "stages":
+        raise ValueError(f"stages={stages!r} is for schedule='stages' (got schedule={schedule!r}); pass "
+                         "schedule='stages' too (CLI: --schedule stages)")
+    if isinstance(stages, int) or not isinstance(stages, Sequence) or isinstance(stages, str):
+        raise ValueError(f"stages must be a sequence of block numbers, e.g. (4, 7, 10), got {stages!r}")
+    blocks = tuple(stages)
+    if (not blocks or any(not isinstance(b, int) or isinstance(b, bool) or b < 1 for b in blocks)
+            or list(blocks) != sorted(set(blocks))):
+        raise ValueError(f"stages must be increasing block numbers from 1, e.g. (4, 7, 10), got {stages!r}")
+    return schedule, blocks

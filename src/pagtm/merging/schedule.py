@@ -3,11 +3,57 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+
 from .config import MergeConfig
 
 
+SCHEDULES = ("blocks", "stages")
+
+# Per token, a block's linear layers cost 4 C^2 MACs before the merge step (qkv and the output
+# projection) and 8 C^2 after it (the MLP, ratio 4): the weights of the stage schedule's match.
+_BEFORE_MERGE, _AFTER_MERGE = 4, 8
+
+
+def default_stages(depth: int) -> tuple[int, ...]:
+    """EViT's reduction blocks 4, 7 and 10 of 12, at the same fractions of any depth (1-based):
+    (8, 14, 20) for 24 blocks, (13, 23, 33) for 40."""
+    return tuple(sorted({min(depth, max(1, round(depth * f))) for f in (1 / 3, 7 / 12, 5 / 6)}))
+
+
+def stage_blocks(cfg: MergeConfig, depth: int) -> tuple[int, ...]:
+    """The blocks (1-based) a stage schedule reduces at: ``cfg.stages`` or the depth's default."""
+    stages = tuple(cfg.stages) if cfg.stages is not None else default_stages(depth)
+    if stages[-1] > depth:
+        raise ValueError(f"stages={stages}: block {stages[-1]} is beyond the model's {depth} blocks; use block "
+                         f"numbers 1..{depth} (the default for {depth} blocks is {default_stages(depth)})")
+    return stages
+
+
+def linear_saving(plan: Sequence[int]) -> int:
+    """Token-weights of linear-layer work a plan (tokens removed per block) saves: a token
+    removed in block l skips that block's MLP and both parts of every later block."""
+    depth = len(plan)
+    return sum(m * (_AFTER_MERGE + (_BEFORE_MERGE + _AFTER_MERGE) * (depth - 1 - layer)) for layer, m in enumerate(plan))
+
+
+def stage_removals(num_patches: int, depth: int, r: float, stages: Sequence[int]) -> list[int]:
+    """Stage schedule: the same m removed at each stage block and none elsewhere, m the integer
+    whose linear-layer work is closest to the per-block schedule's at ``r`` (so both cost the
+    same FLOPs; attention's quadratic term leaves them within 3% over DINOv2 S to g, 224-518 px,
+    r 0.3-0.7). Three stages of 12 blocks at 322 px, r = 0.5: 96 at blocks 4, 7, 10 instead of 22
+    in each block."""
+    per_block = [math.floor(num_patches * r) // depth] * depth
+    unit = linear_saving([1 if layer + 1 in stages else 0 for layer in range(depth)])
+    m = (2 * linear_saving(per_block) + unit - 1) // (2 * unit)  # nearest integer, the smaller on a tie
+    return [m if layer + 1 in stages else 0 for layer in range(depth)]
+
+
 def removals_per_layer(cfg: MergeConfig, num_patches: int, depth: int) -> list[int]:
-    """Tokens each block removes. Ratio form: M = floor(N r), m = floor(M / L) in every block."""
+    """Tokens each block removes. Ratio form: M = floor(N r), m = floor(M / L) in every block
+    (``schedule="blocks"``, the paper's), or ``schedule="stages"``: :func:`stage_removals`."""
+    if cfg.schedule == "stages":
+        return stage_removals(num_patches, depth, cfg.r, stage_blocks(cfg, depth))
     if cfg.tokens_per_layer is not None:
         per = cfg.tokens_per_layer
         if isinstance(per, int):

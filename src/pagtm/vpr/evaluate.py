@@ -262,7 +262,7 @@ class Evaluator:
                 f"{self.num_patches} patch tokens and {self.depth} blocks, so the schedule removes 0 tokens per "
                 "block: this row is the unreduced model (marked in the table). Use a larger r or --size.",
                 NothingMergedWarning, stacklevel=3)
-        cfg_dict = {} if cfg is None else asdict(cfg)
+        cfg_dict = {} if cfg is None else cfg.key()
         kernels, kernel_key = self.kernels_for(cfg)
         aggregators = self._aggregators()
         vocab_id = None if self._vocab is None else array_digest(self._vocab)
