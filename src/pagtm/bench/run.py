@@ -46,6 +46,9 @@ class BenchSetup:
     salad_head: bool = False
     equal_flops: bool = False  # also the unreduced model at the input of each r's FLOPs (for the first method)
     smaller_backbone: bool = False  # also the next smaller DINOv2, unreduced at the full input (models.smaller_backbone)
+    # one dict of method options per schedule, rows side by side: {} the per-block schedule,
+    # {"schedule": "stages"[, "stages": (4, 7, 10)]} a stage schedule (pagtm.merging.MergeConfig)
+    schedules: list[dict] = field(default_factory=lambda: [{}])
     out: str = "runs/bench"  # exported ONNX graphs go under it (--runtime onnxruntime/openvino)
 
     def normalized(self) -> "BenchSetup":
@@ -177,7 +180,7 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
     configs = [Config("none", 0.0)] if "none" in setup.methods else []
     reduced = [m for m in setup.methods if m != "none"]
     for r in setup.rs:
-        configs += [Config(m, r) for m in reduced]
+        configs += [Config(m, r, options=dict(sched)) for sched in setup.schedules for m in reduced]
         if setup.equal_flops:
             from .flops import equal_flops_size
 

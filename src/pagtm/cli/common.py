@@ -16,7 +16,8 @@ def command_line() -> str:
 
 # the command's parameters a config sets, and the config field each compares with (None: any value given)
 _CONFIG_SETS = {"method": "method", "r": "r", "opts": "options", "image_size": "image_size", "dtype": "precision",
-                "model_name": "model", "weights": "weights", "methods": None, "rs": None}
+                "model_name": "model", "weights": "weights", "methods": None, "rs": None,
+                "schedule_names": None, "stages": None}
 
 
 def _explicit(ctx: click.Context, name: str) -> bool:
@@ -40,7 +41,7 @@ def check_against_config(cfg, path) -> None:
             continue
         option = next(p for p in ctx.command.params if p.name == name).opts[0]
         shown = ",".join(map(str, given)) if isinstance(given, (list, tuple)) else given
-        wanted = f"the config's {getattr(cfg, field)!r}" if field else "the config's method and r"
+        wanted = f"the config's {getattr(cfg, field)!r}" if field else "what the config sets"
         clashes.append(f"{option} {shown} (against {wanted})")
     if clashes:
         raise click.BadParameter(f"{path} sets the configuration, and " + "; ".join(clashes) + " disagree: drop "

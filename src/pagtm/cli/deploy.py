@@ -10,7 +10,8 @@ import click
 
 from .common import command_line, from_config, tuned_runtime, warn_emulated
 from .options import (POSITIVE, _check_configs, _check_method_options, _check_model, _check_writable, _method_cb,
-                      _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _size_cb, _weights_cb, METHODS_DEFAULT_HELP)
+                      _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _size_cb, _weights_cb, METHODS_DEFAULT_HELP,
+                      schedule_options)
 
 
 @click.command("bench")
@@ -50,9 +51,10 @@ from .options import (POSITIVE, _check_configs, _check_method_options, _check_mo
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
               help="a config.json from `pagtm tune`: that configuration (and its input size, precision) against the "
                    "unreduced model")
+@schedule_options(many=True)
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled,
               cuda_graphs, no_time, memory, equal_flops, smaller_backbone, salad_head, threads, keep_freed_memory, out,
-              config_path):
+              config_path, schedules):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from ..bench.allocator import choose_allocator
     from ..bench.run import BenchSetup, run
@@ -61,9 +63,11 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     if config_path:  # the tuned configuration against the unreduced model
         kw: dict = {}
         method, r, opts = from_config(config_path, kw)
+        schedule = {k: opts.pop(k) for k in ("schedule", "stages") if k in opts}
         if opts:
             raise click.BadParameter("pagtm bench runs each method's published defaults; this config sets options "
                                      f"{opts}", param_hint="--config")
+        schedules = [schedule]
         methods, rs = ["none"] + ([method] if method != "none" else []), [r if method != "none" else 0.5]
         image_size, dtype, model_name = kw["image_size"], kw["dtype"], kw["model_name"]
         tuned = tuned_runtime(config_path)  # timed as tune timed it: compiled, or exported to that runtime
@@ -84,8 +88,10 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
     setup = BenchSetup(model=model_name, methods=methods, rs=rs, image_size=image_size, batch_size=batch_size,
                        repeats=repeats, device=device, dtype=dtype, cast=cast, runtime=runtime, compile=compiled,
                        cuda_graphs=cuda_graphs, measure_time=not no_time, memory=memory, salad_head=salad_head,
-                       equal_flops=equal_flops, smaller_backbone=smaller_backbone, out=out).normalized()
-    _check_configs(methods, rs, {}, image_size, models.get_config(model_name).depth)
+                       equal_flops=equal_flops, smaller_backbone=smaller_backbone, schedules=schedules,
+                       out=out).normalized()
+    for sched in schedules:
+        _check_configs(methods, rs, sched, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
     warn_emulated(setup.device, setup.dtype, runtime)
     if threads:
@@ -118,7 +124,8 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
               help="run the file in onnxruntime and compare with torch")
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
               help="a config.json from `pagtm tune`: its method, r, options and input size")
-def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_size, check, config_path):
+@schedule_options()
+def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_size, check, config_path, schedules):
     """Write the patched model as ONNX (opset 18: onnxruntime and OpenVINO read it).
 
     Outputs cls [B, C], patch_tokens [B, n, C] and token_size [B, n]."""
@@ -126,6 +133,7 @@ def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_s
         kw: dict = {}
         method, r, opts = from_config(config_path, kw)
         image_size, model_name, weights = kw["image_size"], kw["model_name"], kw["weights"]
+    opts = {**opts, **schedules}
     from .. import merging, models
     from ..bench.runtimes import EXPORT_TOLERANCE, OPSET, check_export, export_onnx
 

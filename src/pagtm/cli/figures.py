@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from .options import (PATCH, POSITIVE, _check_model, _check_writable, _figure_path_cb, _layers_cb, _method_list_cb, _opts_cb,
-                      _ratio_cb, _size_cb, _weights_cb)
+                      _ratio_cb, _size_cb, _weights_cb, schedule_options)
 
 
 @click.group("plot")
@@ -81,8 +81,10 @@ def curves_cmd(table_path, bench_path, metric, convention, latency_batch, out):
 @click.option("--weights", default=None, callback=_weights_cb)
 @click.option("--opt", "opts", multiple=True, callback=_opts_cb, help="method option KEY=VALUE, repeatable")
 @click.option("--out", default="runs/show.png", show_default=True, callback=_figure_path_cb)
-def show_cmd(image, methods, r, layers, image_size, square, model_name, weights, opts, out):
+@schedule_options()
+def show_cmd(image, methods, r, layers, image_size, square, model_name, weights, opts, out, schedules):
     """Merge groups, intact tokens and importance maps of one image (Fig. 4, 5, 6)."""
+    opts = {**opts, **schedules}
     from .. import models
     from ..viz import show
     from ..viz.merge_map import input_size, open_image

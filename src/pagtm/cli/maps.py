@@ -10,7 +10,7 @@ import click
 
 from .common import from_config, warn_emulated
 from .options import (POSITIVE, _check_configs, _check_method_options, _check_model, _check_trained, _check_writable,
-                      _encoding_options, _weights_cb)
+                      _encoding_options, _weights_cb, schedule_options)
 
 
 @click.command("download")
@@ -47,9 +47,10 @@ def download_cmd(name, folder):
 @click.option("--workers", default=2, show_default=True, type=POSITIVE, help="Ray actors (--engine ray)")
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
               help="a config.json from `pagtm tune`: its method, r, options, input size and precision")
+@schedule_options()
 def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size, batch_size, dtype, size_weighted,
               threads, kind, nlist, pq_m, pq_bits, hnsw_m, shard_size, positions, append, update, strict, engine,
-              workers, config_path):
+              workers, config_path, schedules):
     """Encode a database folder into an index folder (shards + metadata + faiss index); resumable."""
     from tqdm.auto import tqdm
 
@@ -60,6 +61,7 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
         kw = {}
         method, r, opts = from_config(config_path, kw)
         image_size, dtype, model_name, weights = kw["image_size"], kw["dtype"], kw["model_name"], kw["weights"]
+    opts = {**opts, **schedules}
 
     _check_model(model_name, image_size, batch_size)
     _check_method_options(method, opts)

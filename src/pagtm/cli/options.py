@@ -4,6 +4,7 @@ option and the fix."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -129,6 +130,8 @@ def _opt_value(key: str, text: str):
         if not ok:
             raise ValueError(f"option tokens_per_layer={text!r} must be an int or a list of ints, e.g. [8,8,8]")
         return value
+    if key in ("schedule", "stages"):
+        raise ValueError(f"the schedule has its own options: use --{key} instead of --opt {key}=...")
     if key == "record":
         return Option(False, "bool").parse(key, text)
     if key in SHARED:
@@ -159,6 +162,55 @@ def _opts_cb(ctx, param, pairs):
         except ValueError as exc:
             raise click.BadParameter(str(exc), param_hint="--opt") from None
     return out
+
+
+def _stages_cb(ctx, param, value):
+    """``--stages 4,7,10``: the stage blocks (1-based), checked as MergeConfig checks them."""
+    if value is None:
+        return None
+    try:
+        blocks = tuple(int(v) for v in _split(value))
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: expected comma-separated block numbers, e.g. 4,7,10",
+                                 param_hint="--stages") from None
+    from ..merging.config import _check_schedule
+
+    try:
+        _check_schedule("stages", blocks, None)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--stages") from None
+    return blocks
+
+
+def schedule_options(many: bool = False):
+    """``--schedule`` (blocks: the paper's, every block; stages: a few blocks, the same FLOPs) and
+    ``--stages``. The command gets ``schedules``: one dict of method options per schedule asked
+    (``{}`` for blocks), a list where ``many`` (rows side by side), else one dict."""
+    from ..merging.schedule import SCHEDULES
+
+    def decorate(f):
+        @click.option("--schedule", "schedule_names", default="blocks", show_default=True,
+                      help="where tokens are removed: blocks (every block, the paper's) or stages (at --stages "
+                           "only, the same FLOPs: 3 merge steps instead of 12)"
+                           + ("; comma-separated for rows side by side, e.g. blocks,stages" if many else ""))
+        @click.option("--stages", default=None, callback=_stages_cb,
+                      help="the stage schedule's blocks, 1-based (default: 4,7,10 of 12, the same fractions of "
+                           "deeper models)")
+        @functools.wraps(f)
+        def wrapper(*args, schedule_names, stages, **kw):
+            names = _names("--schedule", schedule_names, SCHEDULES)
+            if len(names) > 1 and not many:
+                raise click.BadParameter("takes one schedule here", param_hint="--schedule")
+            if stages is not None and "stages" not in names:
+                raise click.BadParameter("sets the stage schedule's blocks; add --schedule stages",
+                                         param_hint="--stages")
+            dicts = [{} if n == "blocks" else {"schedule": "stages", **({"stages": stages} if stages else {})}
+                     for n in names]
+            return f(*args, schedules=dicts if many else dicts[0], **kw)
+
+        return wrapper
+
+    return decorate
 
 
 def _kernels_cb(ctx, param, value):

@@ -11,13 +11,14 @@ from ..merging import registry
 from .common import command_line, from_config, warn_emulated
 from .options import (POSITIVE, _check_configs, _check_kernels, _check_method_options, _check_model, _check_trained,
                       _check_writable, _method_cb, _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _weights_cb,
-                      METHODS_DEFAULT_HELP, common_options)
+                      METHODS_DEFAULT_HELP, common_options, schedule_options)
 
 
 def _experiment(data, model_name, weights, image_size, batch_size, aggregators, vlad_clusters, size_weighted, limit,
                 reverse, both_directions, allow_unmatched, no_cache, threads, dtype, compiled, kernels, out, methods,
                 rs, options, smaller_backbone=None, smaller_weights=None):
-    """Check everything that can be checked, then open the experiment (hashes the images)."""
+    """Check everything that can be checked, then open the experiment (hashes the images).
+    ``options``: the method options of every row, or a list of them (e.g. one per schedule)."""
     import torch
 
     from .. import models
@@ -31,7 +32,8 @@ def _experiment(data, model_name, weights, image_size, batch_size, aggregators, 
     if dtype == "fp16":
         raise click.BadParameter("float16 autocast is for GPUs and pagtm eval runs on the CPU; use --dtype bf16",
                                  param_hint="--dtype")
-    _check_configs(methods, rs, options, image_size, models.get_config(model_name).depth)
+    for opts in options if isinstance(options, list) else [options]:
+        _check_configs(methods, rs, opts, image_size, models.get_config(model_name).depth)
     _check_kernels(kernels, [dtype])
     _check_trained(aggregators, weights)
     _check_writable(Path(out), "output folder --out")
@@ -82,13 +84,15 @@ def _write(exp, out, stem: str, results, meta: dict, text: str) -> None:
 @click.option("--pq-bits", default=8, show_default=True, type=click.IntRange(1, 16))
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
               help="a config.json from `pagtm tune`: its method, r, options, input size and precision")
-def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, config_path, **kw):
+@schedule_options()
+def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, config_path, schedules, **kw):
     """Recall@N of one configuration."""
     from ..vpr.evaluate import markdown
     from ..vpr.index import IndexKnobs
 
     if config_path:
         method, r, opts = from_config(config_path, kw)
+    opts = {**opts, **schedules}
     _check_method_options(method, opts)
     if nprobe is not None and not index_kind.startswith("ivf"):
         raise click.BadParameter(f"sets the IVF cells searched, and --index {index_kind} has none; drop it or use "
@@ -128,7 +132,9 @@ def eval_cmd(method, r, opts, index_kind, nlist, nprobe, pq_m, pq_bits, config_p
                    "paired-tested against every other (its weights: --smaller-weights, default embedded ViT-S/14)")
 @click.option("--smaller-weights", default=None, callback=_weights_cb,
               help="checkpoint of the smaller backbone (default: embedded, for ViT-S/14)")
-def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, smaller_backbone, smaller_weights, **kw):
+@schedule_options(many=True)
+def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, smaller_backbone, smaller_weights,
+              schedules, **kw):
     """Table I: every method x aggregator at one or more r (backbone run once per method and r)."""
     from ..models.config import require_smaller_backbone
     from ..vpr.evaluate import ATTENTION_RULES, table
@@ -152,8 +158,9 @@ def table_cmd(methods, rs, attention_rule, equal_flops, timed, timed_repeats, sm
         raise click.BadParameter("--timed times float32 or bf16 autocast rows; use --dtype fp32 or bf16",
                                  param_hint="--timed")
     rule = ATTENTION_RULES[attention_rule]
-    exp = _experiment(**kw, methods=methods, rs=rs, options=rule, smaller_backbone=small, smaller_weights=smaller_weights)
-    results = exp.run(lambda e: table(e, methods, rs, rule, equal_flops))
+    exp = _experiment(**kw, methods=methods, rs=rs, options=[{**rule, **sched} for sched in schedules],
+                      smaller_backbone=small, smaller_weights=smaller_weights)
+    results = exp.run(lambda e: table(e, methods, rs, rule, equal_flops, schedules=schedules))
     timing = _time_rows(exp, results, kw, timed_repeats) if timed else None
     base = [x for x in results if x.method == "none"]
     backbone = [row] if (row := exp.backbone_row()) is not None else []
@@ -191,18 +198,20 @@ def _time_rows(exp, results, kw: dict, repeats: int) -> dict:
               "sets beside them (PAGTM: importance=cls, I range over candidates, k_max per block, proportional "
               "attention and sizes, ToMe, and protection alone; ToMe, ToFu: the original token order; PiToMe: "
               "the paper's energy, top-2m in every block, and the paper's whole reading)")
-def ablate_cmd(method, r, readings, **kw):
+@schedule_options()
+def ablate_cmd(method, r, readings, schedules, **kw):
     """Table II: PAGTM with feature similarity only, + position, + attention penalty, + protection;
     with --readings the method's other readings beside its default."""
-    from ..vpr.evaluate import ablation, ablation_configs
+    from ..vpr.evaluate import ablation, ablation_configs, schedule_suffix
 
     try:
         ablation_configs(method, readings)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--method") from None
-    exp = _experiment(**kw, methods=[method], rs=[r], options={})
-    results = exp.run(lambda e: [e.run("none", 0.0, label="baseline")] + ablation(e, r, readings, method))
-    title = f"{registry.method_class(method).display_name()} ablation, r = {r:g}, {exp.name}"
+    exp = _experiment(**kw, methods=[method], rs=[r], options=schedules)
+    results = exp.run(lambda e: [e.run("none", 0.0, label="baseline")] + ablation(e, r, readings, method, schedules))
+    title = (f"{registry.method_class(method).display_name()} ablation, r = {r:g}{schedule_suffix(schedules)}, "
+             f"{exp.name}")
     text, tests = exp.report(results, [(title, results)])
     click.echo(text)
     _write(exp, kw["out"], "ablation", results, {**exp.metadata(command_line(), "ablation"), "paired_tests": tests},

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -406,14 +407,17 @@ def resize_row(evaluator: Evaluator, r: float, method: str, fidelity: bool = Tru
 
 
 def table(evaluator: Evaluator, methods: list[str], rs: list[float], options: dict | None = None,
-          equal_flops: bool = False) -> list[Result]:
+          equal_flops: bool = False, schedules: Sequence[dict] = ({},)) -> list[Result]:
     """Table I: the unreduced baseline once, then every method at every r (``options`` for all
     reduction methods, e.g. one attention rule); ``equal_flops``: after each r's methods, the
-    unreduced model at the input size of equal FLOPs (:func:`resize_row`, sized for the first method)."""
+    unreduced model at the input size of equal FLOPs (:func:`resize_row`, sized for the first
+    method at the first schedule). ``schedules``: options of each schedule, rows side by side
+    (``{}``: per block; ``{"schedule": "stages"}``: labelled "tome (stages)")."""
     options = options or {}
     for r in rs:  # every configuration checked before the first one runs
         for m in methods:
-            evaluator.plan(m, r, **options)
+            for sched in schedules:
+                evaluator.plan(m, r, **options, **(sched if m != "none" else {}))
     reduced = [m for m in methods if m != "none"]
     if equal_flops and not reduced:
         raise ValueError("equal_flops needs a reduction method to match the FLOPs of")
@@ -421,11 +425,22 @@ def table(evaluator: Evaluator, methods: list[str], rs: list[float], options: di
     if "none" in methods:
         results.append(evaluator.run("none", 0.0, label="baseline"))
     for r in rs:
-        for m in reduced:
-            results.append(evaluator.run(m, r, fidelity="none" in methods, **options))
+        for sched in schedules:
+            for m in reduced:
+                label = f"{m}{schedule_suffix(sched)}" if sched else ""
+                results.append(evaluator.run(m, r, label=label, fidelity="none" in methods, **options, **sched))
         if equal_flops:
-            results.append(resize_row(evaluator, r, reduced[0], fidelity="none" in methods, **options))
+            results.append(resize_row(evaluator, r, reduced[0], fidelity="none" in methods, **options,
+                                      **schedules[0]))
     return results
+
+
+def schedule_suffix(options: dict) -> str:
+    """" (stages)" / " (stages 3,6,9)" for a stage schedule's options, "" for the per-block one."""
+    if options.get("schedule") != "stages":
+        return ""
+    stages = options.get("stages")
+    return " (stages" + (" " + ",".join(map(str, stages)) if stages else "") + ")"
 
 
 def pool(a: list[Result], b: list[Result]) -> list[Result]:
@@ -590,12 +605,14 @@ def ablation_configs(method: str, readings: bool = False) -> list[tuple[str, str
     return configs
 
 
-def ablation(evaluator: Evaluator, r: float, readings: bool = False, method: str = "pagtm") -> list[Result]:
+def ablation(evaluator: Evaluator, r: float, readings: bool = False, method: str = "pagtm",
+             schedule: dict | None = None) -> list[Result]:
     """Table II: the configurations ``method`` declares in its ``ablation`` (PAGTM: four, each
     adding one component); ``readings`` adds the method under each other reading of its paper or
     code (``readings``) and the rows it declares beside them (``reading_references``; PAGTM: ToMe
-    at the same r, and protection alone: Top-K pruning by PAGTM's own importance)."""
-    configs = ablation_configs(method, readings)
+    at the same r, and protection alone: Top-K pruning by PAGTM's own importance). ``schedule``:
+    every row's schedule options (default per block)."""
+    configs = [(m, label, {**opts, **(schedule or {})}) for m, label, opts in ablation_configs(method, readings)]
     for method, _, opts in configs:
         evaluator.plan(method, r, **opts)
     return [evaluator.run(method, r, label=label, fidelity=True, **opts) for method, label, opts in configs]
