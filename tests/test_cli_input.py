@@ -92,6 +92,15 @@ def test_config_fields_are_checked_naming_file_and_field(runner, folders, tmp_pa
     (["tune", "--budget-ms", "nan"], "--budget-ms must be a finite number of milliseconds > 0, got nan"),
     (["tune", "--budget-ms", "inf"], "--budget-ms must be a finite number"),
     (["tune", "--max-drop", "nan"], "--max-drop must be a finite number of points >= 0"),
+    (["eval", "--method", "tome", "--stages", "4,7,10"], "sets the stage schedule's blocks; add --schedule stages"),
+    (["eval", "--method", "tome", "--schedule", "blocks,stages"], "takes one schedule here"),
+    (["eval", "--method", "tome", "--schedule", "layers"], "unknown 'layers'; choose from: blocks, stages"),
+    (["eval", "--method", "tome", "--opt", "schedule=stages"], "use --schedule instead of --opt schedule"),
+    (["eval", "--method", "tome", "--schedule", "stages", "--stages", "7,4"], "increasing block numbers"),
+    (["eval", "--method", "tome", "--schedule", "stages", "--stages", "4,8,13"], "beyond the model's 12 blocks"),
+    (["index", "--method", "tome", "--schedule", "stages", "--stages", "x"], "expected comma-separated block"),
+    (["export", "--method", "tome", "--schedule", "stages", "--stages", "4,8,13"], "beyond the model's 12 blocks"),
+    (["tune", "--budget-ms", "50", "--schedule", "layers"], "unknown 'layers'; choose from: blocks, stages"),
 ])
 def test_option_errors_exit_2_in_every_command_before_any_work(runner, folders, tmp_path, no_work, args, said):
     data = {"eval": ["--data", f"{folders[0]}:{folders[1]}", "--out", str(tmp_path / "o")],

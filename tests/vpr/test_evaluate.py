@@ -138,6 +138,18 @@ def test_the_reverse_direction_reuses_the_forward_backbone_pass(gardens, vits14,
         np.testing.assert_allclose(fresh[agg], shared[agg], rtol=0, atol=1e-5)
 
 
+def test_a_table_shows_both_schedules_side_by_side(gardens, vits14):
+    """``schedules``: every method under each schedule, the stage rows labelled and merging at the
+    stage blocks only; the per-block rows are those of a table without the argument."""
+    ds = gardens_point(gardens).subset(6)
+    ev = Evaluator(vits14, ds, Setup(aggregators=["cls"], image_size=112, batch_size=6, cache_dir=None))
+    rows = table(ev, ["none", "tome"], [0.5], schedules=[{}, {"schedule": "stages"}])
+    assert [r.label or r.method for r in rows] == ["baseline", "tome", "tome (stages)"]
+    assert rows[2].options["schedule"] == "stages" and rows[2].tokens_removed > rows[1].tokens_removed
+    plain = table(ev, ["tome"], [0.5])[0]
+    assert (plain.hits["cls"][1] == rows[1].hits["cls"][1]).all()
+
+
 def test_bf16_weights_evaluation(gardens, tmp_path, monkeypatch):
     """``--dtype bf16-weights`` evaluates the model cast with model.to(torch.bfloat16), cached apart
     from fp32; an Evaluator whose Setup says otherwise than its model's weights refuses."""

@@ -5,6 +5,7 @@ import json
 from dataclasses import replace
 
 import pytest
+import torch
 from click.testing import CliRunner
 
 import pagtm
@@ -240,3 +241,27 @@ def test_exported_runtimes_are_searched_in_fp32_checked_against_eager(vits14_4bl
     res = CliRunner().invoke(main, ["bench", "--config", str(path), "--no-time", "--out", str(tmp_path / "bench")])
     assert res.exit_code == 0, res.output
     assert "fp32, onnxruntime" in res.output
+
+
+def test_the_schedule_is_searched_and_a_stage_config_round_trips(tmp_path, vits14):
+    """Every method at every r under both schedules (per block and stages); a chosen stage
+    configuration is written with its schedule and patches a model as the stage schedule does."""
+    space = T.Space(methods=["tome", "pagtm"], rs=[0.5], size_steps=0)
+    cands = [c for c in T.candidates(space, 224, 14) if c.method != "none"]
+    assert sorted(dict(c.options).get("schedule", "blocks") for c in cands) == ["blocks"] * 2 + ["stages"] * 2
+    staged = next(c for c in cands if c.options)
+    assert "schedule=stages" in staged.label and staged.chain != T.Candidate("tome", 0.5, 224).chain
+    only = T.candidates(T.Space(methods=["tome"], rs=[0.5], size_steps=0, schedules=("blocks",)), 224, 14)
+    assert all(not c.options for c in only)
+    with pytest.raises(InputError, match="--schedule layers"):
+        T.candidates(T.Space(schedules=("layers",)), 224, 14)
+
+    path = T.TunedConfig("pagtm", 0.5, dict(staged.options), image_size=224).save(tmp_path / "config.json")
+    cfg = T.TunedConfig.load(path)
+    assert cfg.options == {"schedule": "stages"}
+    with torch.no_grad():
+        cfg.apply(vits14)
+        vits14.forward_features(torch.zeros(1, 3, 224, 224))
+        counts = pagtm.last_state(vits14).tokens_per_layer
+        pagtm.remove(vits14)
+    assert counts == [256] * 3 + [212] * 3 + [168] * 3 + [124] * 3

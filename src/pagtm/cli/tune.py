@@ -9,7 +9,7 @@ import click
 
 from .common import command_line, echo_written
 from .options import (POSITIVE, _check_kernels, _check_model, _check_writable, _kernels_cb, _methods_cb, _ratios_cb,
-                      _size_cb, _split, _weights_cb)
+                      _names, _size_cb, _split, _weights_cb)
 
 
 @click.command("tune")
@@ -41,13 +41,17 @@ from .options import (POSITIVE, _check_kernels, _check_model, _check_writable, _
 @click.option("--limit", default=None, type=POSITIVE, help="use only the first N queries and database images")
 @click.option("--out", default="runs/tune", show_default=True, type=click.Path(file_okay=False), help="output folder")
 @click.option("--kernels", default=None, callback=_kernels_cb, help="fast paths (as for `pagtm eval`)")
+@click.option("--schedule", "schedules", default="blocks,stages", show_default=True,
+              help="schedules searched, comma-separated: blocks (every block, the paper's), stages (a few blocks, the "
+                   "same FLOPs)")
 def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budget_ms, max_drop, aggregator, methods,
-             rs, size_steps, precisions, runtimes, repeats, exhaustive, limit, out, kernels):
+             rs, size_steps, precisions, runtimes, repeats, exhaustive, limit, out, kernels, schedules):
     """The best configuration for this machine, model and images: method x r x input size x
     precision, latency measured here, quality on your images; writes config.json for --config."""
     from tqdm.auto import tqdm
 
     from ..bench.report import environment
+    from ..merging.schedule import SCHEDULES
     from ..vpr import tune as T
 
     _check_model(model_name, image_size, batch_size)
@@ -55,7 +59,7 @@ def tune_cmd(data, images_dir, model_name, weights, image_size, batch_size, budg
     _check_writable(Path(out), "output folder --out")
     space = T.Space(methods=[m for m in (methods or []) if m != "none"], rs=rs, size_steps=size_steps,
                     precisions=_split(precisions) if precisions else T.default_precisions(environment()),
-                    runtimes=_split(runtimes))
+                    runtimes=_split(runtimes), schedules=_names("--schedule", schedules, SCHEDULES))
     _check_kernels(kernels, space.precisions)
     bar = None
 

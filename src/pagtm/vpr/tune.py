@@ -113,6 +113,8 @@ class Space:
     fine_step: float = 0.1
     runtimes: Sequence[str] = ("eager",)  # RUNTIMES; "compile" costs about a minute per configuration to build,
     # an exported runtime an ONNX export (1-2 min for ViT-S/14 on a 2-core CPU) and one check against eager
+    # each method under each schedule: per block (the paper's) and stages (3 merge steps, the same FLOPs)
+    schedules: Sequence[str] = ("blocks", "stages")
 
 
 def candidates(space: Space, size: int, patch: int) -> list[Candidate]:
@@ -141,9 +143,18 @@ def candidates(space: Space, size: int, patch: int) -> list[Candidate]:
                 side = size - 2 * k * patch
                 if side < patch:
                     break
-                out.extend(Candidate(m, float(r), side, precision, runtime=runtime)
-                           for m in methods if m != "none" for r in space.rs)
+                out.extend(Candidate(m, float(r), side, precision, schedule_options(sched), runtime)
+                           for sched in space.schedules for m in methods if m != "none" for r in space.rs)
     return out
+
+
+def schedule_options(schedule: str) -> tuple[tuple[str, object], ...]:
+    """A candidate's options for a schedule: none for the paper's per-block one."""
+    from ..merging.schedule import SCHEDULES
+
+    if schedule not in SCHEDULES:
+        raise InputError(f"--schedule {schedule}: choose from {', '.join(SCHEDULES)}")
+    return () if schedule == "blocks" else (("schedule", schedule),)
 
 
 def pareto_front(points: Iterable[Point]) -> list[Point]:
