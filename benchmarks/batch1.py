@@ -1,8 +1,13 @@
 """One frame at a time: batch-1 (and batch-8) latency of the merging methods against the
-unreduced model and the unreduced model at the input size of equal FLOPs, with the merge step in
-torch ops and in pagtm's C++ kernels (kernels="torch" against "auto"), cold (first forward at the size) and warm, paired ratios.
+unreduced model and the unreduced model at the input size of equal FLOPs, under each schedule
+(every block, the paper's; stages: 3 merge steps of the same FLOPs), with the merge step in
+pagtm's C++ kernels (``--kernels torch,auto`` also in torch ops), cold (first forward at the
+size) and warm, paired ratios; ``--tome-no-bias`` adds ToMe without proportional attention (its
+published default is with it), ``--dtype bf16`` runs under bf16 autocast (CPUs with AMX or
+AVX512-BF16).
 
     python benchmarks/batch1.py --batch-sizes 1,8 --rs 0.5 --out runs/batch1.json
+    python benchmarks/batch1.py --model dinov2_vitb14 --dtype bf16 --tome-no-bias --out runs/batch1_b16.json
 
 Every configuration is patched once on its own copy of the model; each repeat times them back to
 back (after the unreduced model, for the paired ratio) after a warm-up that covers every token
@@ -37,6 +42,11 @@ def main() -> None:
     ap.add_argument("--rs", default="0.5")
     ap.add_argument("--methods", default="tome,pagtm")
     ap.add_argument("--repeats", type=int, default=12)
+    ap.add_argument("--schedules", default="blocks,stages", help="blocks (every block), stages, or both")
+    ap.add_argument("--kernels", default="auto", help="auto (pagtm's fast paths), torch (the plain ops), or both")
+    ap.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"), help="bf16: under torch.autocast")
+    ap.add_argument("--tome-no-bias", action="store_true",
+                    help="also ToMe without proportional attention (prop_attn=False), each schedule")
     ap.add_argument("--out", default="runs/batch1.json")
     _timing.add_memory_flag(ap)
     args = ap.parse_args()
@@ -46,28 +56,36 @@ def main() -> None:
     base = load_model(args.model).eval()
     env = environment()
     load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    print(f"{args.model}, {args.size}x{args.size}, fp32 eager, malloc: {malloc}, {machine_label(env)}, "
+    amp = torch.bfloat16 if args.dtype == "bf16" else None
+    print(f"{args.model}, {args.size}x{args.size}, {args.dtype} eager, malloc: {malloc}, {machine_label(env)}, "
           f"{env['threads']} threads, torch {env['torch']}; {load}")
     full = count_flops(base, torch.zeros(1, 3, args.size, args.size)).gflops()
     out = {"env": env, "uptime": load, "model": args.model, "size": args.size, "allocator": malloc,
+           "dtype": args.dtype, "schedules": args.schedules, "kernels": args.kernels,
            "command": " ".join(sys.argv),
            "tables": []}
     for batch in [int(b) for b in args.batch_sizes.split(",")]:
         models, sizes, ideal = {"none": base}, {"none": args.size}, {"none": 1.0}
+        rows_asked = [(m, {}) for m in args.methods.split(",")]
+        if args.tome_no_bias:
+            rows_asked.append(("tome", {"prop_attn": False}))
         for r in [float(v) for v in args.rs.split(",")]:
-            for method in args.methods.split(","):
-                for kernels in ("torch", "auto"):
-                    label = f"{method}@{r:g} kernels={kernels}"
-                    m = copy.deepcopy(base)
-                    pagtm.apply(m, method, r=r, kernels=kernels)
-                    g = count_flops(m, torch.zeros(1, 3, args.size, args.size)).gflops()
-                    models[label], sizes[label], ideal[label] = m, args.size, full / g
-            side = equal_flops_size(base, args.size, method, r)
+            for schedule in args.schedules.split(","):
+                sched = {} if schedule == "blocks" else {"schedule": schedule}
+                for method, opts in rows_asked:
+                    for kernels in args.kernels.split(","):
+                        extra = "".join(f" {k}={v}" for k, v in opts.items())
+                        label = f"{method}@{r:g} {schedule}{extra} kernels={kernels}"
+                        m = copy.deepcopy(base)
+                        pagtm.apply(m, method, r=r, kernels=kernels, **opts, **sched)
+                        g = count_flops(m, torch.zeros(1, 3, args.size, args.size)).gflops()
+                        models[label], sizes[label], ideal[label] = m, args.size, full / g
+            side = equal_flops_size(base, args.size, rows_asked[0][0], r)
             label = f"none@{side}px (equal FLOPs to r={r:g})"
             models[label], sizes[label] = base, side
             ideal[label] = full / count_flops(base, torch.zeros(1, 3, side, side)).gflops()
         images = {s: torch.randn(batch, 3, s, s) for s in set(sizes.values())}
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast("cpu", dtype=amp or torch.bfloat16, enabled=amp is not None):
             runners = {k: (lambda m=m, x=images[sizes[k]]: m.forward_features(x)) for k, m in models.items()}
             timings, cold = time_callables(runners, batch, args.repeats, warmup=3, baseline="none")
         rows = []
