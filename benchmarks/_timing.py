@@ -20,6 +20,9 @@ def prepare(args: argparse.Namespace) -> str:
     """Before the first oneDNN op: keep kernels cached (configurations interleave) and pick the
     allocator. Returns its label for the table titles; exits naming the flag where it is refused."""
     keep_kernels_cached()
+    from pagtm.kernels import build
+
+    build.ops_or_none()  # built (or found) now: no configuration is timed while the compiler runs
     try:
         return choose_allocator(args.keep_freed_memory)
     except RuntimeError as e:

@@ -19,6 +19,15 @@ from pagtm.bench.report import environment, machine_label
 from pagtm.kernels import build, resolve
 
 
+def without_brgemm(device: str) -> dict:
+    """The kernel request of the rows 'batched': PAGTM's attention without oneDNN's brgemm (float32
+    ATen matmuls per (image, head), 16-bit batched around the fused softmax)."""
+    from pagtm.kernels.policy import DTYPES, attention_unavailable
+
+    return {"attention": {d: next(p for p in (("per-head",) if d == torch.float32 else ("fused",)) + ("torch",)
+                                  if attention_unavailable(p, d, device) is None) for d in DTYPES}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--models", default="dinov2_vitb14,dinov2_vits14")
@@ -38,12 +47,12 @@ def main() -> None:
                     help="also time these methods (comma-separated) with SDPA on unpadded keys in bf16/fp16 "
                          "(pagtm.kernels.sdpa), in the same run")
     ap.add_argument("--batched", action="store_true",
-                    help="also time PAGTM without the brgemm attention kernel (PAGTM_BRGEMM_ATTENTION=0: "
+                    help="also time PAGTM without the brgemm attention kernel (kernels: attention without brgemm, "
                          "bf16/fp16 batched, bmm, fused softmax, bmm; float32 ATen matmuls per (image, head)), "
                          "in the same run")
     ap.add_argument("--torch-select", action="store_true",
                     help="also time PAGTM with its pair selection in torch ops instead of the fused kernel "
-                         "(PAGTM_FUSED_SELECT=0), in the same run")
+                         "(kernels: select=torch), in the same run")
     ap.add_argument("--runs", type=int, default=1,
                     help="repeat the whole interleaved timing this many times and add a table of the paired "
                          "speed-ups of every run with their median (this CPU's speed changes between runs)")
@@ -68,12 +77,13 @@ def main() -> None:
             if args.cls_importance:
                 configs.append(Config("pagtm", float(r), {"importance": "cls"}))
             if args.unfused:
-                configs.append(Config("pagtm", float(r), fused=False))
-            configs += [Config(m, float(r), padded_keys=False) for m in args.unpadded.split(",") if m]
+                configs.append(Config("pagtm", float(r), kernels={"attention": "torch"}, variant="unfused"))
+            configs += [Config(m, float(r), kernels={"pad_keys": False}, variant="unpadded")
+                        for m in args.unpadded.split(",") if m]
             if args.batched:
-                configs.append(Config("pagtm", float(r), brgemm=False))
+                configs.append(Config("pagtm", float(r), kernels=without_brgemm(args.device), variant="batched"))
             if args.torch_select:
-                configs.append(Config("pagtm", float(r), fused_select=False))
+                configs.append(Config("pagtm", float(r), kernels={"select": "torch"}, variant="torch-select"))
         images = torch.randn(args.batch_size, 3, args.size, args.size, device=args.device)
         amp = torch.float16 if args.fp16 else torch.bfloat16 if args.bf16 else None
         rows = bench(model, configs, images, repeats=args.repeats, autocast_dtype=amp)

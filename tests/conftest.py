@@ -44,6 +44,15 @@ def pytest_terminal_summary(terminalreporter):
             terminalreporter.write_line(f"{step}: {outcome}")
 
 
+def pytest_sessionstart(session):
+    # pagtm.apply's "auto" does not wait for the C++ build (it runs the torch paths meanwhile); the
+    # tests of the kernel paths need them built, so each process builds (or finds) them first, as the
+    # README's install command does. The background path has its own test (tests/kernels/test_paths.py).
+    from pagtm.kernels import build
+
+    build.ops_or_none(warn=False)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _cache(tmp_path_factory):
     # Tests convert the embedded weights into their own cache, never the user's.

@@ -18,9 +18,9 @@ def test_unfused_config_runs_without_the_kernel(kernel, monkeypatch):
             return lambda *a: ran.append((pagtm.context(model).kernels.request, name)) or op(*a)
 
     model = pagtm.models.create_model("dinov2_vits14", depth=4).eval()
-    configs = [Config("none", 0.0), Config("pagtm", 0.5), Config("pagtm", 0.5, fused=False)]
+    configs = [Config("none", 0.0), Config("pagtm", 0.5),
+               Config("pagtm", 0.5, kernels={"attention": "torch"}, variant="unfused")]
     assert [c.label for c in configs] == ["none", "pagtm@0.5", "pagtm@0.5,unfused"]
-    assert configs[1].kernels() is None and configs[2].kernels() == {"attention": "torch"}
     monkeypatch.setitem(build._state, "ops", Spy())
     timings = time_configs(model, configs, torch.randn(1, 3, 56, 56), repeats=1)
     assert set(timings) == {"none", "pagtm@0.5", "pagtm@0.5,unfused"}

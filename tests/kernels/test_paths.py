@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import pagtm
+from pagtm.errors import InputError
 from pagtm.kernels import build
 from pagtm.kernels.policy import (ATTENTION_PATHS, DTYPES, SELECT_PATHS, KernelPolicy, attention_unavailable,
                                   availability, merge_unavailable, resolve, select_unavailable)
@@ -241,20 +242,44 @@ def test_torch_request_runs_no_cpp_kernel(vits14, image):
     KERNEL_PATHS["torch (reference)"] = "ran"
 
 
-def test_auto_takes_the_first_path_that_runs(monkeypatch):
+def test_auto_takes_the_fastest_path_this_cpu_runs(monkeypatch):
+    """What "auto" must pick, from what this CPU runs (written from the measured order in
+    docs/performance.md, not read from the policy's table): float32 brgemm, else the per-head
+    kernel, else torch; bf16/fp16 brgemm where the CPU packs them, else the float32 brgemm on
+    copies, else the batched fused softmax, else torch."""
+    monkeypatch.delenv("PAGTM_KERNELS", raising=False)  # the default alone, whatever the caller's environment
+    policy = resolve("auto")
+    built = build.ops_or_none(warn=False) is not None
+    f32 = "brgemm" if built and build.brgemm_runs(torch.float32) else "per-head" if built else "torch"
+    assert policy.attention[torch.float32] == f32
+    for d in (torch.bfloat16, torch.float16):
+        want = ("brgemm" if built and build.brgemm_runs(d) else
+                "brgemm-fp32" if built and build.brgemm_runs(torch.float32) else "fused" if built else "torch")
+        assert policy.attention[d] == want, d
+    assert policy.select == policy.merge == ("fused" if built else "torch")
+    assert policy.describe().startswith("kernels auto: fp32 attention ")
+
+
+def test_the_one_switch_takes_steps_and_retired_switches_are_named_not_read(monkeypatch):
+    from pagtm.kernels.policy import parse_request
+
+    assert parse_request("select=torch, pad_keys=off") == {"select": "torch", "pad_keys": False}
+    assert parse_request("torch") == "torch"
+    with pytest.raises(InputError, match="'softmax=fused' is not step=path"):
+        parse_request("softmax=fused")
+    with pytest.raises(InputError, match="pad_keys takes on, off or auto"):
+        parse_request("pad_keys=maybe")
+    monkeypatch.setenv("PAGTM_KERNELS", "select=torch,merge=torch")
+    policy = resolve()
+    assert policy.select == "torch" and policy.merge == "torch" and policy.request == "select=torch,merge=torch"
+    monkeypatch.delenv("PAGTM_KERNELS")
     from pagtm.kernels import policy as policy_mod
 
-    for var in ("PAGTM_KERNELS", "PAGTM_FUSED_SOFTMAX", "PAGTM_BRGEMM_ATTENTION", "PAGTM_FUSED_SELECT",
-                "PAGTM_FUSED_MERGE", "PAGTM_PAD_KEYS"):
-        monkeypatch.delenv(var, raising=False)  # the defaults alone, whatever the caller's environment says
-    policy = resolve("auto")
-    for d in DTYPES:
-        prefs = policy_mod._PREFERENCE[d]
-        assert prefs[-1] == "torch"  # the reference is always the last resort
-        assert policy.attention[d] == next(p for p in prefs if attention_unavailable(p, d) is None)
-    assert policy.select == ("fused" if select_unavailable("fused") is None else "torch")
-    assert policy.merge == ("fused" if merge_unavailable("fused") is None else "torch")
-    assert policy.describe().startswith("kernels auto: fp32 attention ")
+    monkeypatch.setattr(policy_mod, "_warned", set())
+    monkeypatch.setenv("PAGTM_FUSED_SELECT", "0")
+    with pytest.warns(UserWarning, match="PAGTM_FUSED_SELECT is no longer read.*PAGTM_KERNELS=select=torch"):
+        policy = resolve()
+    assert policy.select == ("fused" if select_unavailable("fused") is None else "torch")  # not read
 
 
 def test_a_path_this_machine_cannot_run_is_refused(monkeypatch):
@@ -303,7 +328,7 @@ def test_policy_is_resolved_once_and_reported(vits14, monkeypatch):
     try:
         policy = pagtm.context(vits14).kernels
         assert isinstance(policy, KernelPolicy) and policy.request == "auto"
-        monkeypatch.setenv("PAGTM_FUSED_SELECT", "0")  # later changes of the defaults do not reach it
+        monkeypatch.setenv("PAGTM_KERNELS", "select=torch")  # later changes of the default do not reach it
         assert pagtm.context(vits14).kernels is policy
     finally:
         pagtm.remove(vits14)
@@ -321,3 +346,41 @@ def test_every_step_is_listed(kernel):
     assert set(table) == {"fp32 attention", "bf16 attention", "fp16 attention", "pair selection", "merge"}
     assert set(table["pair selection"]) == set(SELECT_PATHS) and set(table["merge"]) == {"torch", "fused"}
     assert all(set(v) == set(ATTENTION_PATHS) for k, v in table.items() if k.endswith("attention"))
+
+
+def test_the_first_patch_on_a_fresh_machine_does_not_wait_for_the_compiler(vits14, image, monkeypatch):
+    """Where the kernels were never built, pagtm.apply's "auto" starts the build in the
+    background and patches with the torch paths (its policy says so); once the build is done a
+    new patch runs the kernels. A named path, or resolve() with its default wait, waits."""
+    import threading
+
+    real_build = build._build
+    release = threading.Event()
+
+    def slow_build(verbose, cap=None):  # a compiler that takes until the test lets it finish
+        release.wait(30)
+        return real_build(verbose, cap)
+
+    monkeypatch.setattr(build, "_state", {"tried": False, "ops": None, "error": None, "build_s": None})
+    monkeypatch.setattr(build, "_background", {"thread": None})
+    monkeypatch.setattr(build, "_PACKS", {})
+    monkeypatch.setattr(build, "built_on_disk", lambda: False)
+    monkeypatch.setattr(build, "_build", slow_build)
+    monkeypatch.delenv("PAGTM_KERNELS", raising=False)
+    try:
+        pagtm.apply(vits14, "pagtm", 0.5)
+        policy = pagtm.context(vits14).kernels
+        assert build.building() and set(policy.attention.values()) == {"torch"} and policy.select == "torch"
+        assert "being built in the background" in policy.describe()
+        with torch.no_grad():
+            vits14.forward_features(image)  # the first frame runs now, on the torch paths
+    finally:
+        release.set()
+        pagtm.remove(vits14)
+    assert build.wait(120) is not None and not build.building()
+    pagtm.apply(vits14, "pagtm", 0.5)
+    try:
+        after = pagtm.context(vits14).kernels
+        assert after.note == "" and after.select == "fused"
+    finally:
+        pagtm.remove(vits14)

@@ -62,8 +62,8 @@ def test_the_policy_pads_reduced_precision_on_the_cpu_only(key_lengths, monkeypa
     assert not resolve("auto", "cuda", False, False).pads_keys(torch.bfloat16)
     assert "SDPA keys padded to a multiple of 16" in policy.describe(torch.bfloat16)
     assert "SDPA keys" not in policy.describe(torch.float32)
-    monkeypatch.setenv("PAGTM_PAD_KEYS", "0")  # the default off
-    off = resolve("auto", needs_attention=False, needs_select=False)
+    monkeypatch.setenv("PAGTM_KERNELS", "pad_keys=off")  # the default off
+    off = resolve(None, needs_attention=False, needs_select=False)  # the default request: the variable
     assert not off.pads_keys(torch.bfloat16) and off.key(torch.bfloat16)["pad_keys"] == "unpadded"
     assert "SDPA keys unpadded" in off.describe(torch.bfloat16)
     assert resolve({"pad_keys": True}, needs_attention=False, needs_select=False).pads_keys(torch.bfloat16)

@@ -83,7 +83,7 @@ def test_pagtm_softmax_kind_is_part_of_the_key(vits14, small_set, tmp_path, monk
         _evaluator(vits14, small_set, cache).descriptors("pagtm", 0.5, **opts)
         _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
     assert len(count_encodes) == 2  # once each, then read back
-    monkeypatch.setenv("PAGTM_FUSED_SOFTMAX", "0")  # the default policy: no C++ attention
+    monkeypatch.setenv("PAGTM_KERNELS", "attention=torch")  # the default policy: no C++ attention
     _evaluator(vits14, small_set, cache).descriptors("pagtm", 0.5, **opts)
     _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
     expected = 3 if build.status()["available"] else 2  # where the kernel is not built both are unfused
@@ -99,7 +99,7 @@ def test_padded_sdpa_keys_are_part_of_the_bf16_key(vits14, small_set, tmp_path, 
             _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
         _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)
     assert len(count_encodes) == 3  # once each, then read back
-    monkeypatch.setenv("PAGTM_PAD_KEYS", "0")
+    monkeypatch.setenv("PAGTM_KERNELS", "pad_keys=off")
     for dtype in ("bf16", "fp32"):
         _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
     _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)
@@ -119,14 +119,16 @@ def test_pagtm_attention_kernel_is_part_of_the_key(vits14, small_set, tmp_path, 
             _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2  # once each, then read back
     ran_brgemm = [resolve().attention[dt].startswith("brgemm") for dt in (torch.bfloat16, torch.float32)]
-    monkeypatch.setenv("PAGTM_BRGEMM_ATTENTION", "0")
+    if not any(ran_brgemm):
+        pytest.skip("no brgemm attention runs on this CPU, so there is no other path's entry to keep apart")
+    monkeypatch.setenv("PAGTM_KERNELS", "attention=fused")  # batched around the fused softmax, not brgemm
     for dtype in ("bf16", "fp32"):
         _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("pagtm", 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2 + sum(ran_brgemm)  # encoded again only where the kernel had run
 
 
 def test_pagtm_pair_selection_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
-    """PAGTM's pairs from the fused kernel or from torch ops (PAGTM_FUSED_SELECT=0) round
+    """PAGTM's pairs from the fused kernel or from torch ops (PAGTM_KERNELS=select=torch) round
     differently: cached apart; ToMe, which never runs it, shares its entry."""
     from pagtm.kernels import resolve
 
@@ -135,7 +137,7 @@ def test_pagtm_pair_selection_is_part_of_the_key(vits14, small_set, tmp_path, mo
         _evaluator(vits14, small_set, cache, dtype="fp32").descriptors(method, 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2
     ran = resolve().select == "fused"
-    monkeypatch.setenv("PAGTM_FUSED_SELECT", "0")
+    monkeypatch.setenv("PAGTM_KERNELS", "select=torch")
     for method in ("pagtm", "tome"):
         _evaluator(vits14, small_set, cache, dtype="fp32").descriptors(method, 0.5, tokens_per_layer=1)
     assert len(count_encodes) == 2 + ran  # PAGTM again where the kernel had run

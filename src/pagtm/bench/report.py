@@ -47,9 +47,9 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
         with cfg.patched(model_of(cfg)):
             f = count_flops(model_of(cfg), cfg.inputs(images)[:1])  # FLOPs do not depend on the dtype
         rows.append({
-            "method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options, "fused": cfg.fused,
+            "method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options,
             "image_size": cfg.size or images.shape[-1],
-            "padded_keys": cfg.padded_keys, "brgemm": cfg.brgemm, "variant": cfg.variant,
+            "kernels": cfg.kernels, "variant": cfg.variant,
             "gflops": f.gflops(), "paper_gmacs": f.paper_gmacs(),
             "attention_gflops": f.attention / 1e9, "merge_gflops": f.merge / 1e9,
             "merge_gmacs": f.merge_gmacs(), "paper_gmacs_backbone": f.paper_gmacs(include_merge=False),

@@ -49,6 +49,7 @@ class BenchSetup:
     # one dict of method options per schedule, rows side by side: {} the per-block schedule,
     # {"schedule": "stages"[, "stages": (4, 7, 10)]} a stage schedule (pagtm.merging.MergeConfig)
     schedules: list[dict] = field(default_factory=lambda: [{}])
+    kernels: str | dict | None = None  # the merged rows' fast paths (pagtm.kernels.resolve; None: the default)
     out: str = "runs/bench"  # exported ONNX graphs go under it (--runtime onnxruntime/openvino)
 
     def normalized(self) -> "BenchSetup":
@@ -175,12 +176,15 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
     from .throughput import BACKBONE, RESIZE, Config
 
     setup = setup.normalized()
+    if torch.device(setup.device).type == "cpu":
+        build.ops_or_none()  # built (or found) now: no configuration is timed while the compiler runs
     dev = torch.device(setup.device)
     model = (model if model is not None else load_model(setup.model)).to(dev)
     configs = [Config("none", 0.0)] if "none" in setup.methods else []
     reduced = [m for m in setup.methods if m != "none"]
     for r in setup.rs:
-        configs += [Config(m, r, options=dict(sched)) for sched in setup.schedules for m in reduced]
+        configs += [Config(m, r, options=dict(sched), kernels=setup.kernels)
+                    for sched in setup.schedules for m in reduced]
         if setup.equal_flops:
             from .flops import equal_flops_size
 
@@ -221,7 +225,7 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
              f"{' CUDA graphs' if setup.cuda_graphs else ''} "
              f"({machine_label(env)}, {env['threads']} threads), torch {env['torch']}, malloc: {allocator}")
     activations = torch_dtype or torch.float32
-    policy = resolve_kernels(None, dev) if on_torch else None  # what the rows without a variant ran
+    policy = resolve_kernels(setup.kernels, dev) if on_torch else None  # what the rows without a variant ran
     if policy is not None:
         title += f", {policy.describe(activations)}"
     text = title + "\n\n" + markdown_table(rows)

@@ -38,12 +38,12 @@ class Config:
     method: str  # "none", a registered method, or RESIZE
     r: float
     options: dict = field(default_factory=dict)
-    fused: bool = True  # False: PAGTM's explicit attention without the fused kernels (to compare)
-    padded_keys: bool = True  # False: SDPA on unpadded keys in bf16/fp16 (merging.sdpa; to compare)
-    brgemm: bool = True  # False: PAGTM's attention without the brgemm kernel (to compare; Config.kernels)
-    fused_select: bool = True  # False: PAGTM's pair selection in torch ops (to compare; Config.kernels)
     size: int | None = None  # the input side where it is not the benchmark's (RESIZE rows)
     backbone: str | None = None  # the architecture of a BACKBONE row (a smaller DINOv2, run unreduced)
+    # the kernel request of this row (pagtm.kernels.resolve: a path name, a dict of steps, or None
+    # for the default) and its name in tables where it is not the default (e.g. "unfused")
+    kernels: str | dict | None = None
+    variant: str = ""
 
     @property
     def label(self) -> str:
@@ -54,35 +54,7 @@ class Config:
         if self.method == BACKBONE:
             return f"backbone {self.backbone}"
         extra = "".join(f",{k}={v}" for k, v in sorted(self.options.items()))
-        return (f"{self.method}@{self.r:g}{extra}" + ("" if self.fused else ",unfused")
-                + ("" if self.padded_keys else ",unpadded") + ("" if self.brgemm else ",batched")
-                + ("" if self.fused_select else ",torch-select"))
-
-    @property
-    def variant(self) -> str:
-        """What this row turns off, for tables: "", or any of "unfused", "unpadded", "batched",
-        "torch-select"."""
-        return " ".join(w for w, on in (("unfused", self.fused), ("unpadded", self.padded_keys),
-                                        ("batched", self.brgemm), ("torch-select", self.fused_select)) if not on)
-
-    def kernels(self, device: str | torch.device = "cpu"):
-        """The kernel request of this row (:func:`pagtm.kernels.resolve`): None (the default) when
-        it turns nothing off; else a dict with the paths it turns off replaced by the next one."""
-        if not self.variant:
-            return None
-        from ..kernels.policy import DTYPES, attention_unavailable
-
-        spec: dict = {}
-        if not self.fused:
-            spec["attention"] = "torch"
-        elif not self.brgemm:  # float32 per (image, head) with ATen matmuls, 16-bit batched around the kernel
-            spec["attention"] = {d: next(p for p in (("per-head",) if d == torch.float32 else ("fused",)) + ("torch",)
-                                         if attention_unavailable(p, d, device) is None) for d in DTYPES}
-        if not self.fused_select:
-            spec["select"] = "torch"
-        if not self.padded_keys:
-            spec["pad_keys"] = False
-        return spec
+        return f"{self.method}@{self.r:g}{extra}" + (f",{self.variant}" if self.variant else "")
 
     def inputs(self, images: torch.Tensor) -> torch.Tensor:
         """``images`` [B, 3, H, W], or seeded noise of this config's ``size`` [B, 3, size, size]."""
@@ -100,16 +72,14 @@ class Config:
 
     def patched(self, model: torch.nn.Module):
         """``with cfg.patched(model):`` this configuration, restored afterwards."""
-        device = next(model.parameters()).device
-        return merging.patched(model, "none" if self.unreduced else self.method, self.r, kernels=self.kernels(device),
+        return merging.patched(model, "none" if self.unreduced else self.method, self.r, kernels=self.kernels,
                                **self.options)
 
     def apply(self, model: torch.nn.Module) -> None:
         if self.unreduced:
             merging.remove(model)
         else:
-            merging.apply(model, self.method, self.r, kernels=self.kernels(next(model.parameters()).device),
-                          **self.options)
+            merging.apply(model, self.method, self.r, kernels=self.kernels, **self.options)
 
 
 @dataclass

@@ -11,7 +11,7 @@ import click
 from .common import command_line, from_config, tuned_runtime, warn_emulated
 from .options import (POSITIVE, _check_configs, _check_method_options, _check_model, _check_writable, _method_cb,
                       _methods_cb, _opts_cb, _ratio_cb, _ratios_cb, _size_cb, _weights_cb, METHODS_DEFAULT_HELP,
-                      schedule_options)
+                      kernels_option, schedule_options)
 
 
 @click.command("bench")
@@ -52,9 +52,10 @@ from .options import (POSITIVE, _check_configs, _check_method_options, _check_mo
               help="a config.json from `pagtm tune`: that configuration (and its input size, precision) against the "
                    "unreduced model")
 @schedule_options(many=True)
+@kernels_option
 def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, dtype, cast, runtime, compiled,
               cuda_graphs, no_time, memory, equal_flops, smaller_backbone, salad_head, threads, keep_freed_memory, out,
-              config_path, schedules):
+              config_path, schedules, kernels):
     """Table III: GFLOPs (full and paper convention), tokens per layer, throughput, memory."""
     from ..bench.allocator import choose_allocator
     from ..bench.run import BenchSetup, run
@@ -89,7 +90,7 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
                        repeats=repeats, device=device, dtype=dtype, cast=cast, runtime=runtime, compile=compiled,
                        cuda_graphs=cuda_graphs, measure_time=not no_time, memory=memory, salad_head=salad_head,
                        equal_flops=equal_flops, smaller_backbone=smaller_backbone, schedules=schedules,
-                       out=out).normalized()
+                       kernels=kernels, out=out).normalized()
     for sched in schedules:
         _check_configs(methods, rs, sched, image_size, models.get_config(model_name).depth)
     _check_writable(Path(out), "output folder --out")
@@ -125,7 +126,9 @@ def bench_cmd(model_name, methods, rs, image_size, batch_size, repeats, device, 
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False),
               help="a config.json from `pagtm tune`: its method, r, options and input size")
 @schedule_options()
-def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_size, check, config_path, schedules):
+@kernels_option
+def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_size, check, config_path, schedules,
+               kernels):
     """Write the patched model as ONNX (opset 18: onnxruntime and OpenVINO read it).
 
     Outputs cls [B, C], patch_tokens [B, n, C] and token_size [B, n]."""
@@ -144,8 +147,8 @@ def export_cmd(output, model_name, weights, method, r, opts, image_size, batch_s
     _check_configs([method], [r], opts, image_size, models.get_config(model_name).depth)
     _check_writable(Path(output).resolve().parent, "output folder")
     model = models.load(model_name, weights)
-    if method != "none":
-        merging.apply(model, method, r, **opts)
+    if method != "none":  # the export traces the torch paths; --kernels is what the check's torch side runs
+        merging.apply(model, method, r, kernels=kernels, **opts)
     path = export_onnx(model, output, image_size, batch_size)
     click.echo(f"wrote {path} (opset {OPSET}, input images [{batch_size}, 3, {image_size}, {image_size}])")
     if check:

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from .options import (PATCH, POSITIVE, _check_model, _check_writable, _figure_path_cb, _layers_cb, _method_list_cb, _opts_cb,
-                      _ratio_cb, _size_cb, _weights_cb, schedule_options)
+                      _ratio_cb, _size_cb, _weights_cb, kernels_option, schedule_options)
 
 
 @click.group("plot")
@@ -82,7 +82,8 @@ def curves_cmd(table_path, bench_path, metric, convention, latency_batch, out):
 @click.option("--opt", "opts", multiple=True, callback=_opts_cb, help="method option KEY=VALUE, repeatable")
 @click.option("--out", default="runs/show.png", show_default=True, callback=_figure_path_cb)
 @schedule_options()
-def show_cmd(image, methods, r, layers, image_size, square, model_name, weights, opts, out, schedules):
+@kernels_option
+def show_cmd(image, methods, r, layers, image_size, square, model_name, weights, opts, out, schedules, kernels):
     """Merge groups, intact tokens and importance maps of one image (Fig. 4, 5, 6)."""
     opts = {**opts, **schedules}
     from .. import models
@@ -104,7 +105,7 @@ def show_cmd(image, methods, r, layers, image_size, square, model_name, weights,
         check_feasible(MergeConfig.from_options(m, r, **opts), n, depth)
     _check_writable(Path(out).parent, "output folder of --out")
     model = models.load(model_name, weights)
-    path = show(model, image, methods, r, out, image_size, layers, opts, square=square)
+    path = show(model, image, methods, r, out, image_size, layers, opts, square=square, kernels=kernels)
     click.echo(f"wrote {path}")
 
 

@@ -10,7 +10,7 @@ import click
 
 from .common import from_config, warn_emulated
 from .options import (POSITIVE, _check_configs, _check_method_options, _check_model, _check_trained, _check_writable,
-                      _encoding_options, _weights_cb, schedule_options)
+                      _encoding_options, _weights_cb, kernels_option, schedule_options)
 
 
 @click.command("download")
@@ -49,7 +49,7 @@ def download_cmd(name, folder):
               help="a config.json from `pagtm tune`: its method, r, options, input size and precision")
 @schedule_options()
 def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size, batch_size, dtype, size_weighted,
-              threads, kind, nlist, pq_m, pq_bits, hnsw_m, shard_size, positions, append, update, strict, engine,
+              threads, kernels, kind, nlist, pq_m, pq_bits, hnsw_m, shard_size, positions, append, update, strict, engine,
               workers, config_path, schedules):
     """Encode a database folder into an index folder (shards + metadata + faiss index); resumable."""
     from tqdm.auto import tqdm
@@ -86,7 +86,7 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
                + f" ({settings.method} r={settings.r:g}, {agg}, {image_size}px, {dtype}, engine {engine})", err=True)
     with tqdm(total=todo, desc="indexing", unit="img", disable=not todo) as bar:
         built = vi.build(db_dir, out, settings, knobs, weights, threads, shard_size, positions, append, strict,
-                         engine, workers, bar.update, update)
+                         engine, workers, bar.update, update, kernels)
     if built["failed"]:
         warnings.warn(f"{len(built['failed'])} image(s) could not be read and are not in the index; see "
                       f"{built['report']}")
@@ -107,14 +107,16 @@ def index_cmd(db_dir, out, model_name, weights, method, r, opts, agg, image_size
 @click.option("--r", "r", default=None, type=float, help="if given, must match the index's")
 @click.option("--weights", default=None, callback=_weights_cb, help="the checkpoint the index was built with")
 @click.option("--threads", default=None, type=POSITIVE)
-def localize_cmd(index_dir, query, top_k, out, nprobe, ef_search, rerank, method, r, weights, threads):
+@kernels_option
+def localize_cmd(index_dir, query, top_k, out, nprobe, ef_search, rerank, method, r, weights, threads, kernels):
     """Localize a query image (or a folder of them) against an index: one CSV row per query and rank."""
     from ..vpr import index as vi
 
     store = vi.open_index(index_dir, weights, method, r)  # checked whole, before any model loads
     vi.check_search(store, nprobe, ef_search, rerank, top_k)
     _check_writable(Path(out).resolve().parent, "output folder")
-    matches = vi.localize(store, query, top_k, nprobe, ef_search, rerank, weights, threads, method, r)
+    matches = vi.localize(store, query, top_k, nprobe, ef_search, rerank, weights, threads, method, r,
+                          kernels=kernels)
     vi.write_matches(matches, out)
     queries = len({m.query for m in matches})
     click.echo(f"wrote {out}: {queries} queries x top {max((m.rank for m in matches), default=0)}")

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import click
 
+from ..errors import InputError
 from ..merging import registry
 
 DEFAULT_AGGS = "cls,gem,vlad"
@@ -221,13 +222,23 @@ def _kernels_cb(ctx, param, value):
     return value
 
 
+KERNELS_HELP = ("fast paths: auto (default, or $PAGTM_KERNELS), torch (the plain reference), one attention path "
+                "(fused, per-head, brgemm, brgemm-fp32), or steps, e.g. select=torch,pad_keys=off (`pagtm kernel` "
+                "lists what runs here)")
+
+
+def kernels_option(f):
+    """``--kernels``, resolved when parsed (a path this machine cannot run is refused before any work)."""
+    return click.option("--kernels", default=None, callback=_kernels_cb, help=KERNELS_HELP)(f)
+
+
 def _resolve_kernels(value: str | None):
     """The kernel policy of ``--kernels`` (None: ``$PAGTM_KERNELS``), or the option's error."""
     from ..kernels import resolve
 
     try:
         return resolve(value)
-    except ValueError as exc:
+    except (ValueError, InputError) as exc:
         raise click.BadParameter(str(exc), param_hint="--kernels") from None
 
 
@@ -365,9 +376,7 @@ def common_options(f):
         click.option("--compile", "compiled", is_flag=True,
                      help="run the backbone through torch.compile, as deployed (one graph per configuration, "
                           "inductor freezing with bf16-weights; minutes to build each)"),
-        click.option("--kernels", default=None, callback=_kernels_cb,
-                     help="fast paths: auto (default, or $PAGTM_KERNELS), torch (the plain reference), or one "
-                          "attention path: fused, per-head, brgemm, brgemm-fp32 (`pagtm kernel` lists what runs here)"),
+        click.option("--kernels", default=None, callback=_kernels_cb, help=KERNELS_HELP),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -391,6 +400,7 @@ def _encoding_options(f):
         click.option("--dtype", default="fp32", show_default=True, type=click.Choice(["fp32", "bf16"])),
         click.option("--size-weighted", is_flag=True, help="weight tokens by their size when pooling"),
         click.option("--threads", default=None, type=POSITIVE, help="torch CPU threads (per worker with --engine ray)"),
+        click.option("--kernels", default=None, callback=_kernels_cb, help=KERNELS_HELP),
     ]
     for o in reversed(opts):
         f = o(f)

@@ -9,11 +9,17 @@ extension with ``torch.utils.cpp_extension.load`` (a C++ compiler and ninja; cac
 ``torch.ops.pagtm_kernels``. Where they cannot be built, every step runs in torch ops, and the
 first attempt on Linux warns once with the reason (on other platforms they are not built).
 Which kernel runs where is :mod:`pagtm.kernels.policy`'s decision, not this module's.
+
+On a machine that has never built them, ``pagtm.apply(..., kernels="auto")`` does not wait for the
+compiler (about a minute on two cores): :func:`ops_nowait` starts the build in a background thread
+and the patch runs the torch paths (its policy says so); a model patched after the build finished
+runs the kernels. ``pagtm kernel`` (or :func:`load`) builds them up front.
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
 import sys
 import threading
 import time
@@ -78,16 +84,80 @@ def _build(verbose: bool, cap: str | None = None):
     # -fopenmp: ATen's parallel_for is OpenMP code inlined from its headers; linking libgomp
     # resolves to the libgomp.so.1 torch has already loaded (one OpenMP runtime, torch's threads).
     # the name carries the sources' digest: two pagtm versions on one machine never rebuild each other's
-    digest = hashlib.blake2b(b"".join(p.read_bytes() for p in SOURCES + HEADERS), digest_size=4).hexdigest()
-    load_extension(name=f"pagtm_kernels_{cap.lower()}_{digest}", sources=[str(p) for p in SOURCES], extra_cflags=flags,
+    load_extension(name=_name_and_digest(cap), sources=[str(p) for p in SOURCES], extra_cflags=flags,
                    extra_ldflags=["-fopenmp"], is_python_module=False, verbose=verbose)
     return torch.ops.pagtm_kernels
 
 
+def _name_and_digest(cap: str | None = None) -> str:
+    digest = hashlib.blake2b(b"".join(p.read_bytes() for p in SOURCES + HEADERS), digest_size=4).hexdigest()
+    return f"pagtm_kernels_{(cap or capability()).lower()}_{digest}"
+
+
+def built_on_disk() -> bool:
+    """Whether this CPU capability's extension of these sources is already compiled on this
+    machine (torch's extension folder holds its library): loading it takes a second, not minutes."""
+    try:
+        from torch.utils.cpp_extension import _get_build_directory
+    except ImportError:  # a torch without the helper: say no, so nothing waits on a guess
+        return False
+    name = _name_and_digest()
+    root = Path(_get_build_directory(name, verbose=False))
+    return (root / f"{name}.so").is_file()
+
+
+_background: dict = {"thread": None}
+
+
+def _build_at_low_priority() -> None:
+    try:  # the compiler inherits this thread's niceness: the frames running meanwhile keep the cores
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):
+        pass
+    try:
+        load()
+    except RuntimeError:
+        pass  # the reason is in status()["error"]; the policy reports it on its next resolve
+
+
+def building() -> bool:
+    """Whether a background build (:func:`ops_nowait`) is running now."""
+    thread = _background["thread"]
+    return thread is not None and thread.is_alive()
+
+
+def ops_nowait():
+    """The built ops without waiting for a compiler: the ops if loaded; loaded now if compiled on
+    this machine before (:func:`built_on_disk`); else None, with the build started in a
+    background thread at the lowest CPU priority (see :func:`building`, :func:`wait`), so that
+    the caller runs the torch paths meanwhile. None too where the kernels cannot be built."""
+    if _state["tried"] or built_on_disk() or not sys.platform.startswith("linux"):
+        return ops_or_none()
+    with _lock:
+        if _background["thread"] is None and not _state["tried"]:
+            _background["thread"] = threading.Thread(target=_build_at_low_priority, name="pagtm-kernel-build",
+                                                     daemon=True)
+            _background["thread"].start()
+    return None
+
+
+def wait(timeout: float | None = None):
+    """Wait for a background build (if one runs) and return the ops, or None where they cannot be
+    built (or ``timeout`` seconds passed)."""
+    thread = _background["thread"]
+    if thread is not None:
+        thread.join(timeout)
+        if thread.is_alive():
+            return None
+    return ops_or_none()
+
+
 def status() -> dict:
-    """What the kernel's state is in this process: tried, available, error, build seconds."""
+    """What the kernel's state is in this process: tried, available, error, build seconds,
+    whether a background build is running."""
     return {"capability": capability(), "tried": _state["tried"],
-            "available": _state["ops"] is not None, "error": _state["error"], "build_s": _state["build_s"]}
+            "available": _state["ops"] is not None, "error": _state["error"], "build_s": _state["build_s"],
+            "building": building()}
 
 
 def ops_or_none(warn: bool = True):

@@ -28,10 +28,10 @@ says why; a path requested for a dtype it cannot run is an error at the forward 
 it, naming the dtype and the reason. Compiled graphs run the chosen attention path as one opaque
 op and the torch pair selection and merge; ONNX export always traces the torch paths.
 
-Environment variables only set defaults: ``PAGTM_KERNELS`` the request when none is given (e.g.
-``torch``), and for "auto" ``PAGTM_FUSED_SOFTMAX=0`` (no C++ attention), ``PAGTM_BRGEMM_ATTENTION=0``
-(no brgemm), ``PAGTM_FUSED_SELECT=0`` (torch pair selection), ``PAGTM_FUSED_MERGE=0`` (torch merge
-step), ``PAGTM_PAD_KEYS=0`` (unpadded keys).
+A request may also be written as text, ``step=path`` pairs separated by commas
+(``"select=torch,pad_keys=off"``; the steps not named stay "auto"): what ``--kernels`` takes on the
+command line. The one environment variable, ``PAGTM_KERNELS``, only sets the default request
+(any of these spellings, e.g. ``torch`` or ``attention=fused``) where none is given.
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ import torch
 
 from ..errors import InputError
 from . import build
-from .switches import env_enabled
 
 ATTENTION_PATHS = ("torch", "fused", "per-head", "brgemm", "brgemm-fp32")
 SELECT_PATHS = ("torch", "fused")
@@ -121,6 +120,7 @@ class KernelPolicy:
     pad_keys: bool
     refused: Mapping[torch.dtype, str] = field(default_factory=dict)
     merge: str = "torch"
+    note: str = ""  # why "auto" took other paths than it would on this machine (e.g. a build under way)
 
     def attention_path(self, dtype: torch.dtype) -> str:
         """The attention path for activations of ``dtype``; a requested path that cannot run it
@@ -159,15 +159,11 @@ class KernelPolicy:
             text += ", SDPA keys padded to a multiple of 16"
         elif torch.device(self.device).type == "cpu" and any(d in REDUCED for d in dtypes):
             text += ", SDPA keys unpadded"
-        return text
+        return text + (f" ({self.note})" if self.note else "")
 
 
 def _auto_attention(dtype: torch.dtype, device: str) -> str:
-    allowed = [p for p in _PREFERENCE.get(dtype, ("torch",))
-               if env_enabled("PAGTM_FUSED_SOFTMAX") or p == "torch"]
-    if not env_enabled("PAGTM_BRGEMM_ATTENTION"):
-        allowed = [p for p in allowed if not p.startswith("brgemm")]
-    return next(p for p in allowed if attention_unavailable(p, dtype, device) is None)
+    return next(p for p in _PREFERENCE.get(dtype, ("torch",)) if attention_unavailable(p, dtype, device) is None)
 
 
 def merge_unavailable(path: str, device: str = "cpu") -> str | None:
@@ -179,35 +175,91 @@ def merge_unavailable(path: str, device: str = "cpu") -> str | None:
     return _cpu_kernels_unavailable("the fused merge step", device)
 
 
+# Switches of releases before 0.20, each now a step of PAGTM_KERNELS: warned about, never read.
+RETIRED_SWITCHES = {"PAGTM_FUSED_SOFTMAX": "attention=torch", "PAGTM_BRGEMM_ATTENTION": "attention=fused",
+                    "PAGTM_FUSED_SELECT": "select=torch", "PAGTM_FUSED_MERGE": "merge=torch",
+                    "PAGTM_PAD_KEYS": "pad_keys=off"}
+_warned: set[str] = set()
+
+
 def default_request() -> str:
-    """``PAGTM_KERNELS`` or "auto"."""
+    """``PAGTM_KERNELS`` or "auto". A retired switch that is set is named once, with its spelling
+    in ``PAGTM_KERNELS`` (it is not read)."""
+    import warnings
+
+    for name, step in RETIRED_SWITCHES.items():
+        if name in os.environ and name not in _warned:
+            _warned.add(name)
+            warnings.warn(f"{name} is no longer read; the kernel choice has one switch: set {ENV_REQUEST}={step} "
+                          f"(or pass kernels=...) and unset {name}", UserWarning, stacklevel=3)
     return os.environ.get(ENV_REQUEST, "").strip() or "auto"
 
 
-def _torch_or_fused(want: str | None, needed: bool, env: str, unavailable, device: str, label: str) -> str:
+_OFF, _ON = ("0", "false", "off", "no"), ("1", "true", "on", "yes")
+
+
+def parse_request(text: str, source: str = "kernels") -> str | dict:
+    """A written request: "auto", a path name, or ``step=path`` pairs (``"select=torch,pad_keys=off"``)
+    -> the name, or a dict for :func:`resolve`. ``source`` names where it came from in errors."""
+    text = text.strip()
+    if "=" not in text:
+        return text
+    spec: dict = {}
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        step, sep, value = part.partition("=")
+        step, value = step.strip(), value.strip().lower()
+        if not sep or step not in ("attention", "select", "merge", "pad_keys"):
+            raise InputError(f"{source}={text!r}: {part!r} is not step=path (steps: attention, select, merge, "
+                             "pad_keys), e.g. select=torch,pad_keys=off")
+        if step in spec:
+            raise InputError(f"{source}={text!r}: {step} given twice")
+        if step == "pad_keys":
+            if value not in _OFF + _ON + ("auto",):
+                raise InputError(f"{source}={text!r}: pad_keys takes on, off or auto, not {value!r}")
+            spec[step] = "auto" if value == "auto" else value in _ON
+        else:
+            spec[step] = value
+    return spec
+
+
+def _torch_or_fused(want: str | None, needed: bool, unavailable, device: str, label: str) -> str:
     """A step with a torch and a fused path: "torch" where the model does not use it; for "auto"
-    "fused" where it runs and ``env`` does not turn it off; a named path, or a ValueError why not."""
+    "fused" where it runs; a named path, or a ValueError why not."""
     if not needed:
         return "torch"
     if want in (None, "auto"):
-        return "fused" if env_enabled(env) and unavailable("fused", device) is None else "torch"
+        return "fused" if unavailable("fused", device) is None else "torch"
     why = unavailable(want, device)
     if why is not None:
         raise ValueError(f"kernels={label!r}: {why}")
     return want
 
 
+BUILDING_NOTE = ("pagtm's C++ kernels are being built in the background, so this patch runs the torch paths; "
+                 "a model patched once the build is done runs them (`pagtm kernel` builds them up front)")
+
+
 def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | torch.device = "cpu",
-            needs_attention: bool = True, needs_select: bool = True, needs_merge: bool = True) -> KernelPolicy:
+            needs_attention: bool = True, needs_select: bool = True, needs_merge: bool = True,
+            wait: bool = True) -> KernelPolicy:
     """A :class:`KernelPolicy` for ``device`` (module docstring). ``needs_attention`` /
     ``needs_select``: whether the patched method uses PAGTM's explicit attention / pair selection;
     where it does not, those steps are "torch" and the C++ kernels are not built for them
-    (``needs_merge``: whether the model merges at all)."""
+    (``needs_merge``: whether the model merges at all). ``wait=False``: "auto" never waits for a
+    compiler: on a machine where the kernels were never built it starts their build in the
+    background and resolves to the torch paths, saying so (``note``); a named path always waits."""
     if isinstance(kernels, KernelPolicy):
         return kernels
     device = str(torch.device(device))
+    auto = (kernels is None and default_request() == "auto") or kernels == "auto"
+    if (not wait and auto and torch.device(device).type == "cpu" and (needs_attention or needs_select or needs_merge)
+            and build.ops_nowait() is None and build.building()):
+        torch_paths = {d: "torch" for d in DTYPES}
+        return KernelPolicy("auto", device, torch_paths, "torch", True, {}, "torch", note=BUILDING_NOTE)
     request = default_request() if kernels is None else kernels
     label = request if isinstance(request, str) else ",".join(f"{k}={v}" for k, v in dict(request).items())
+    if isinstance(request, str):
+        request = parse_request(request, ENV_REQUEST if kernels is None else "kernels")
     if isinstance(request, str):
         if request == "auto":
             spec: dict = {}
@@ -248,12 +300,12 @@ def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | t
     if needs_attention and asked not in (None, "auto") and all(attention[d] is None for d in DTYPES):
         raise ValueError(f"kernels={label!r}: " + "; ".join(sorted(set(refused.values()))))
 
-    select = _torch_or_fused(spec.get("select"), needs_select, "PAGTM_FUSED_SELECT", select_unavailable, device, label)
-    merge = _torch_or_fused(spec.get("merge"), needs_merge, "PAGTM_FUSED_MERGE", merge_unavailable, device, label)
+    select = _torch_or_fused(spec.get("select"), needs_select, select_unavailable, device, label)
+    merge = _torch_or_fused(spec.get("merge"), needs_merge, merge_unavailable, device, label)
     pad = spec.get("pad_keys")
     if pad not in (None, "auto", True, False):
         raise ValueError(f"kernels: pad_keys must be True, False or 'auto', got {pad!r}")
-    pad_keys = env_enabled("PAGTM_PAD_KEYS") if pad in (None, "auto") else bool(pad)
+    pad_keys = True if pad in (None, "auto") else bool(pad)
     return KernelPolicy(label, device, attention, select, pad_keys, refused, merge)
 
 

@@ -11,7 +11,7 @@ the output is the same attention, only rounded in another order. The queries are
 
 Only on the CPU and in bf16/fp16 (elsewhere padding would only cost), never while exporting to
 ONNX (other runtimes have other kernels); whether it applies is the patch's
-:class:`~pagtm.kernels.policy.KernelPolicy` (``pad_keys``; ``PAGTM_PAD_KEYS=0`` sets its default off).
+:class:`~pagtm.kernels.policy.KernelPolicy` (``pad_keys``; ``PAGTM_KERNELS=pad_keys=off`` sets its default off).
 """
 
 from __future__ import annotations

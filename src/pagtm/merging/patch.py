@@ -119,7 +119,8 @@ def apply_config(model: nn.Module, cfg: MergeConfig, kernels: str | dict | Kerne
     if not isinstance(kernels, KernelPolicy):
         needs_attention, _ = uses_kernels(cfg, len(blocks))
         device = next(vit.parameters()).device
-        kernels = resolve_kernels(kernels, device, needs_attention, needs_select=True)
+        # "auto" never makes a frame wait for the C++ compiler (pagtm.kernels.build.ops_nowait)
+        kernels = resolve_kernels(kernels, device, needs_attention, needs_select=True, wait=False)
     ctx = MergeContext(cfg, host, len(blocks), kernels)
     for i, blk in enumerate(blocks):
         blk._pagtm_ctx = ctx

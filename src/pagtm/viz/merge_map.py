@@ -50,9 +50,9 @@ def _upsample(a: np.ndarray, patch: int) -> np.ndarray:
     return np.repeat(np.repeat(a, patch, axis=0), patch, axis=1)
 
 
-def run_merge(model, image: torch.Tensor, method: str, r: float, **options):
-    """Patch, run one image [3, H, W], return (TokenState with history, grid)."""
-    with merging.patched(model, method, r, record=True, **options), torch.inference_mode():
+def run_merge(model, image: torch.Tensor, method: str, r: float, kernels: str | dict | None = None, **options):
+    """Patch (along the ``kernels`` request), run one image [3, H, W], return the TokenState with history."""
+    with merging.patched(model, method, r, record=True, kernels=kernels, **options), torch.inference_mode():
         model.forward_features(image[None])
         return merging.last_state(model)
 
@@ -76,7 +76,8 @@ def input_size(wh: tuple[int, int], size: int, square: bool = False, patch: int 
 
 
 def show(model, image_path: str | Path, methods: list[str], r: float, out: str | Path, size: int = 322,
-         layers: tuple[int, ...] = (3, 6, 12), options: dict | None = None, square: bool = False) -> Path:
+         layers: tuple[int, ...] = (3, 6, 12), options: dict | None = None, square: bool = False,
+         kernels: str | dict | None = None) -> Path:
     """One row per method: input | merge groups | tokens kept intact | one panel per layer in
     ``layers``: PAGTM's attention importance (protected tokens outlined), or for the other
     methods the merge groups entering that block."""
@@ -95,7 +96,7 @@ def show(model, image_path: str | Path, methods: list[str], r: float, out: str |
     fig = Figure(figsize=(2.9 * aspect * cols + 0.6, 3.1 * len(methods) + 0.7))
     axes = fig.subplots(len(methods), cols, squeeze=False)
     for row, method in zip(axes, methods):
-        state = run_merge(model, tensor, method, r, **options)
+        state = run_merge(model, tensor, method, r, kernels, **options)
         assign = state.assign[0].numpy()
         grid_ids = assign.reshape(h, w)
         left = int(state.size.shape[1])

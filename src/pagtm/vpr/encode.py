@@ -94,10 +94,12 @@ def read_images(root: Path, paths: Sequence[str], size: int, strict: bool = Fals
 
 
 class Encoder:
-    """Images -> descriptors with fixed settings: one model (patched as the settings say) and one
-    aggregator. The unit of work of both engines."""
+    """Images -> descriptors with fixed settings: one model (patched as the settings say, along
+    the ``kernels`` request: :func:`pagtm.kernels.resolve`) and one aggregator. The unit of work
+    of both engines."""
 
-    def __init__(self, settings: IndexSettings, weights: str | None = None, threads: int | None = None):
+    def __init__(self, settings: IndexSettings, weights: str | None = None, threads: int | None = None,
+                 kernels: str | dict | None = None):
         import torch
 
         from .. import merging, models
@@ -109,7 +111,10 @@ class Encoder:
         self.settings = settings
         self.model = models.load(settings.model_name, weights)
         if settings.method != "none" and settings.r > 0:
-            merging.apply(self.model, settings.method, settings.r, **settings.options)
+            from ..kernels import build
+
+            build.ops_or_none()  # an index is a batch job: built (or found) first, every image along one path
+            merging.apply(self.model, settings.method, settings.r, kernels=kernels, **settings.options)
         if settings.aggregator in aggs.NEEDS_VOCABULARY:
             raise IndexError_(f"--agg {settings.aggregator} needs a vocabulary fitted on the database, which pagtm "
                               "index does not build yet; use cls, mean or gem")

@@ -545,13 +545,14 @@ def build_local(store: IndexStore, db_dir: Path, encoder: Encoder, todo: Sequenc
 def build(db_dir: str | Path, out: str | Path, settings: IndexSettings, knobs: IndexKnobs | None = None,
           weights: str | None = None, threads: int | None = None, shard_size: int = 1000,
           positions: str | Path | None = None, append: bool = False, strict: bool = False, engine: str = "local",
-          workers: int = 2, progress=None, update: bool = False) -> dict:
+          workers: int = 2, progress=None, update: bool = False, kernels: str | dict | None = None) -> dict:
     """Encode the images of ``db_dir`` into the index folder ``out`` (created, or resumed where an
     earlier run stopped; ``append``: add the images a finished index does not hold; ``update``: also
     encode again the images that changed, drop those that are gone, and repair damaged shards),
     then build its faiss index. Unreadable images are listed in ``out/failed.csv`` (``strict``: the first one
     raises). ``progress(n)`` is called as images are encoded. Returns ``{"rows", "dim", "kind",
-    "index_bytes", "failed": {path: error}, "report": failed.csv path or None}``."""
+    "index_bytes", "failed": {path: error}, "report": failed.csv path or None}``. ``kernels``: the
+    fast paths' request (:func:`pagtm.kernels.resolve`)."""
     knobs = knobs or IndexKnobs()
     db_dir, out = Path(db_dir), Path(out)
     if not db_dir.is_dir():
@@ -566,9 +567,11 @@ def build(db_dir: str | Path, out: str | Path, settings: IndexSettings, knobs: I
         if engine == "ray":
             from .ray_engine import build_ray
 
-            build_ray(store, db_dir, settings, weights, todo, shard_size, pos, strict, workers, threads, progress)
+            build_ray(store, db_dir, settings, weights, todo, shard_size, pos, strict, workers, threads, progress,
+                      kernels=kernels)
         else:
-            build_local(store, db_dir, Encoder(settings, weights, threads), todo, shard_size, pos, strict, progress)
+            build_local(store, db_dir, Encoder(settings, weights, threads, kernels), todo, shard_size, pos, strict,
+                        progress)
     built = store.build_index(knobs)
     report = None
     if store.failed:
@@ -661,7 +664,8 @@ def open_index(index_dir: str | Path, weights: str | None = None, method: str | 
 def localize(index_dir: str | Path | IndexStore, queries: str | Path | Sequence[str | Path], top_k: int = 5,
              nprobe: int | None = None, ef_search: int | None = None, rerank: int | None = None,
              weights: str | None = None, threads: int | None = None, method: str | None = None,
-             r: float | None = None, encoder: Encoder | None = None) -> list[Match]:
+             r: float | None = None, encoder: Encoder | None = None,
+             kernels: str | dict | None = None) -> list[Match]:
     """The ``top_k`` database images nearest to each query (an image, a folder of them, or a list of
     image paths), encoded with the index's own settings (checked: :func:`check_query_settings`).
     ``index_dir``: a folder, or an :class:`IndexStore` from :func:`open_index`. Unreadable queries
@@ -681,7 +685,7 @@ def localize(index_dir: str | Path | IndexStore, queries: str | Path | Sequence[
         root, paths = (q, list_images(q)) if q.is_dir() else (q.parent, [q.name])
     else:
         root, paths = Path("/"), [str(Path(p).resolve()).lstrip("/") for p in queries]
-    encoder = encoder or Encoder(store.settings, weights, threads)
+    encoder = encoder or Encoder(store.settings, weights, threads, kernels)
     desc, ok, failed = encoder(root, paths)
     for p, e in failed.items():
         warnings.warn(f"query {root / p} skipped: {e}", stacklevel=2)

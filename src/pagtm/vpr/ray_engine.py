@@ -26,8 +26,9 @@ from .index import Encoder, IndexSettings, IndexStore, content_of, metadata_rows
 class _EncodeBatch:
     """Ray Data actor: one Encoder, called on batches of paths."""
 
-    def __init__(self, settings: IndexSettings, weights: str | None, threads: int, db_dir: str, strict: bool):
-        self.encoder = Encoder(settings, weights, threads)
+    def __init__(self, settings: IndexSettings, weights: str | None, threads: int, db_dir: str, strict: bool,
+                 kernels: str | dict | None = None):
+        self.encoder = Encoder(settings, weights, threads, kernels)
         self.db_dir, self.strict = Path(db_dir), strict
 
     def __call__(self, batch: dict) -> dict:
@@ -48,7 +49,8 @@ class _EncodeBatch:
 
 def build_ray(store: IndexStore, db_dir: Path, settings: IndexSettings, weights: str | None, todo: Sequence[str],
               shard_size: int, positions=None, strict: bool = False, workers: int = 2, threads: int | None = None,
-              progress: Callable[[int], None] | None = None, on_batch: Callable[[dict], None] | None = None) -> None:
+              progress: Callable[[int], None] | None = None, on_batch: Callable[[dict], None] | None = None,
+              kernels: str | dict | None = None) -> None:
     """Encode ``todo`` on Ray into ``store``; ``on_batch`` sees every result batch (tests kill a worker there)."""
     try:
         import ray
@@ -66,6 +68,7 @@ def build_ray(store: IndexStore, db_dir: Path, settings: IndexSettings, weights:
     encoded = ds.map_batches(
         _EncodeBatch,
         fn_constructor_kwargs=dict(settings=settings, weights=weights, threads=threads or 1, db_dir=str(db_dir),
+                                   kernels=kernels,
                                    strict=strict),
         batch_size=settings.batch_size, compute=ray.data.ActorPoolStrategy(size=workers), num_cpus=1,
         batch_format="numpy",
