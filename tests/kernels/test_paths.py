@@ -384,3 +384,22 @@ def test_the_first_patch_on_a_fresh_machine_does_not_wait_for_the_compiler(vits1
         assert after.note == "" and after.select == "fused"
     finally:
         pagtm.remove(vits14)
+
+
+def test_every_fallback_a_call_takes_is_reported(vits14, image, kernel):
+    """What ran is what is reported: a forward under autograd takes the torch paths for the steps
+    whose kernels have no backward, and the policy's describe() names each fallback it took."""
+    pagtm.apply(vits14, "pagtm", 0.5)
+    try:
+        policy = pagtm.context(vits14).kernels
+        with torch.no_grad():
+            vits14.forward_features(image)
+        assert policy.taken == {} and "fallbacks" not in policy.describe()
+        x = image.clone().requires_grad_(True)
+        vits14.forward_features(x)["x_norm_clstoken"].sum().backward()  # gradients flow through the torch paths
+        assert x.grad is not None and x.grad.abs().sum() > 0
+        text = policy.describe(torch.float32)
+        assert f"attention {policy.attention[torch.float32]} -> torch under autograd" in text
+        assert "merge fused -> torch (under autograd" in text
+    finally:
+        pagtm.remove(vits14)

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..errors import InputError
-from . import build
+from . import build, ops
 
 ATTENTION_PATHS = ("torch", "fused", "per-head", "brgemm", "brgemm-fp32")
 SELECT_PATHS = ("torch", "fused")
@@ -56,6 +56,16 @@ _PREFERENCE = {torch.float32: ("brgemm", "per-head", "torch"),
                torch.float16: ("brgemm", "brgemm-fp32", "fused", "torch")}
 _NAMES = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
 ENV_REQUEST = "PAGTM_KERNELS"
+
+
+def tracing_for_export() -> bool:
+    """Whether an ONNX export or a TorchScript trace is recording (one batch-generic graph of standard ops)."""
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+
+
+def exporting() -> bool:
+    """Whether a trace records the ops instead of running them: an export, or torch.compile."""
+    return tracing_for_export() or torch.compiler.is_compiling()
 
 
 def dtype_name(dtype: torch.dtype) -> str:
@@ -121,6 +131,68 @@ class KernelPolicy:
     refused: Mapping[torch.dtype, str] = field(default_factory=dict)
     merge: str = "torch"
     note: str = ""  # why "auto" took other paths than it would on this machine (e.g. a build under way)
+    # every fallback a call took (what -> number of calls): the routes below record them, describe() reports them
+    taken: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
+
+    def _took(self, what: str) -> None:
+        if not torch.compiler.is_compiling():  # a compiled graph's trace is not a call
+            self.taken[what] = self.taken.get(what, 0) + 1
+
+    def attention_route(self, q: torch.Tensor, k: torch.Tensor) -> str:
+        """The path one call of PAGTM's attention takes (q, k: [B, H, N, D]): the policy's path for
+        q's dtype, or a recorded fallback: under autograd "torch" (the kernels have no backward);
+        16-bit "brgemm" whose keys are not 32-bit aligned or whose head size is not 16-64 (the
+        pairs it packs; every DINOv2's is 64) "fused"."""
+        path = self.attention_path(q.dtype)
+        if path != "torch" and torch.is_grad_enabled() and (q.requires_grad or k.requires_grad):
+            self._took(f"attention {path} -> torch under autograd (the C++ kernels have no backward)")
+            return "torch"
+        if path == "brgemm" and q.dtype != torch.float32 and not (ops.brgemm_aligned(q, k)
+                                                                 and q.shape[-1] in (16, 32, 48, 64)):
+            self._took(f"attention brgemm -> fused ({dtype_name(q.dtype)} keys not 32-bit aligned or head size "
+                       f"{q.shape[-1]} not 16-64)")
+            return "fused"
+        return path
+
+    def fused_select(self, keys: torch.Tensor, n_dst: int | None = None, dtype: torch.dtype | None = None,
+                     under_autocast: bool = True) -> bool:
+        """Whether one pair selection runs the C++ pass (keys: [B, n, D]): ``select="fused"`` and
+        eager float32 (``dtype``: the scores', default the keys') contiguous keys on the CPU with
+        ``n_dst`` > 0 destinations (``under_autocast=False``: not inside CPU autocast); else the
+        torch ops, recorded as a fallback (an ONNX export or a compiled graph traces them)."""
+        if self.select != "fused":
+            return False
+        why = None
+        if exporting():
+            why = "an export or a compiled graph traces the torch ops"
+        elif (dtype or keys.dtype) != torch.float32:
+            why = f"{dtype_name(dtype or keys.dtype)} scores (the kernel takes float32)"
+        elif keys.device.type != "cpu":
+            why = f"keys on {keys.device.type}"
+        elif keys.stride(-1) != 1:
+            why = "keys not contiguous"
+        elif n_dst == 0:
+            why = "no destination"
+        elif torch.is_grad_enabled() and keys.requires_grad:
+            why = "under autograd (the C++ kernels have no backward)"
+        elif not under_autocast and torch.is_autocast_enabled("cpu"):
+            why = "inside CPU autocast"
+        if why is not None:
+            self._took(f"pair selection fused -> torch ({why})")
+        return why is None
+
+    def fused_merge(self, x: torch.Tensor) -> bool:
+        """Whether one merge step runs the C++ pass (x: [B, N, C]): ``merge="fused"`` and eager on
+        the CPU without autograd; else the torch ops, recorded as a fallback."""
+        if self.merge != "fused":
+            return False
+        why = ("an export or a compiled graph traces the torch ops" if exporting() else
+               f"tokens on {x.device.type}" if x.device.type != "cpu" else
+               "under autograd (the C++ kernels have no backward)" if torch.is_grad_enabled() and x.requires_grad
+               else None)
+        if why is not None:
+            self._took(f"merge fused -> torch ({why})")
+        return why is None
 
     def attention_path(self, dtype: torch.dtype) -> str:
         """The attention path for activations of ``dtype``; a requested path that cannot run it
@@ -159,6 +231,8 @@ class KernelPolicy:
             text += ", SDPA keys padded to a multiple of 16"
         elif torch.device(self.device).type == "cpu" and any(d in REDUCED for d in dtypes):
             text += ", SDPA keys unpadded"
+        if self.taken:
+            text += "; fallbacks taken: " + ", ".join(f"{what} ({n} calls)" for what, n in self.taken.items())
         return text + (f" ({self.note})" if self.note else "")
 
 

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from ..kernels import ops, sdpa
-from ..kernels.policy import KernelPolicy
+from ..kernels.policy import KernelPolicy, exporting, tracing_for_export
 
 
 @dataclass
@@ -41,13 +41,7 @@ EXPLICIT_CHUNK_BYTES = 4 << 20
 FUSED_CHUNK_BYTES = 32 << 20
 
 
-def _tracing_for_export() -> bool:
-    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
-
-
-def _exporting() -> bool:
-    return _tracing_for_export() or torch.compiler.is_compiling()
-
+_tracing_for_export, _exporting = tracing_for_export, exporting  # the kernels' helpers, one home
 
 def map_batch_chunks(fn, per_image_bytes: int, budget: int, *tensors: Tensor | None):
     """fn over batch chunks of ``tensors`` (first dim B, None passed through) whose working set
@@ -92,14 +86,12 @@ def explicit_attention(q: Tensor, k: Tensor, v: Tensor, scale: float, key_bias: 
     """PAGTM's attention with importance along ``path`` (``pagtm.kernels.policy``): "torch" and
     "fused" over batch chunks of about ``EXPLICIT_CHUNK_BYTES`` / ``FUSED_CHUNK_BYTES``
     probabilities, "per-head", "brgemm" and "brgemm-fp32" one (image, head) at a time.
-    q, k, v: [B, H, N, D] -> (out [B, H, N, D], importance [B, N]). A 16-bit k whose rows are not
-    32-bit aligned, or a 16-bit head size other than 16, 32, 48, 64, cannot be packed for brgemm:
-    that call takes "fused"; under autograd every path takes "torch" (the kernels have no backward)."""
+    q, k, v: [B, H, N, D] -> (out [B, H, N, D], importance [B, N]). Which path a call may take
+    (autograd, alignment, head size) is the policy's: :meth:`KernelPolicy.attention_route`."""
     _, heads, N, _ = q.shape
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)):
-        path = "torch"  # the C++ kernels have no backward: under autograd the same maths in torch ops
-    if path == "brgemm" and q.dtype != torch.float32 and not (ops.brgemm_aligned(q, k) and q.shape[-1] in (16, 32, 48, 64)):
-        path = "fused"  # 16-bit operands are packed in 32-bit pairs of head sizes 16-64 (every DINOv2's is 64)
+    if path != "torch" and torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)):
+        raise RuntimeError(f"attention path {path!r} has no backward; route the call with "
+                           "KernelPolicy.attention_route (it takes torch under autograd)")
     if path in ("per-head", "brgemm", "brgemm-fp32"):
         if any(t.stride(-1) != 1 for t in (q, k, v)):
             q, k, v = q.contiguous(), k.contiguous(), v.contiguous()
@@ -167,7 +159,7 @@ def attention(
         out = probs @ v
         extras.probs = probs
     elif return_importance:
-        path = "torch" if kernels is None else kernels.attention_path(q.dtype)
+        path = "torch" if kernels is None else kernels.attention_route(q, k)
         if _tracing_for_export():  # one batch-generic graph of standard ops
             out, extras.importance = _explicit(q, k, v, scale, key_bias)
         elif torch.compiler.is_compiling():  # an opaque op: inductor's own softmax is slower here
@@ -184,9 +176,8 @@ def attention(
             if mask is not None:
                 logits = logits + mask
             extras.cls_probs = logits.softmax(dim=-1)[:, :, 0]
-    if return_keys:
-        fused_keys = (kernels is not None and kernels.select == "fused" and k.dtype == torch.float32
-                      and k.device.type == "cpu" and not _exporting() and not (torch.is_grad_enabled() and k.requires_grad))
+    if return_keys:  # the head average is the pair selection's first step
+        fused_keys = kernels is not None and kernels.fused_select(k)
         extras.keys = ops.head_mean(k) if fused_keys else k.mean(dim=1)  # the same numbers
     return out.transpose(1, 2).reshape(B, N, heads * D), extras
 

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from ..kernels import ops
-from .attention import AttentionExtras, _exporting
+from .attention import AttentionExtras
 from .config import MergeConfig, Option
 from .matching import MergeFn, batched_take, make_merge, prune, select_pairs, split_candidates, weighted_mean
 from .state import TokenState
@@ -99,8 +99,7 @@ class ReductionMethod:
         the same pairs, :func:`pagtm.kernels.ops.cosine_pairs`)."""
         cls = type(self)
         if (cls.scores is ReductionMethod.scores and cls.select is ReductionMethod.select
-                and self.kernels is not None and self.kernels.select == "fused" and keys.dtype == torch.float32
-                and keys.device.type == "cpu" and keys.stride(-1) == 1 and dst_idx.shape[1] > 0 and not _exporting()):
+                and self.kernels is not None and self.kernels.fused_select(keys, dst_idx.shape[1])):
             return ops.cosine_pairs(keys, src_idx, dst_idx, m)
         src_pick, dst_pick = self.select(layer, keys, importance, state, src_idx, dst_idx, m)
         return src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick)
@@ -125,8 +124,7 @@ class ReductionMethod:
     def _fused_merge(self, x: Tensor) -> bool:
         """Whether this step's merge runs the C++ pass: the patch's policy says ``merge="fused"``,
         eager on the CPU (compiled graphs and exports trace the torch ops)."""
-        return (self.kernels is not None and self.kernels.merge == "fused" and x.device.type == "cpu"
-                and not _exporting() and not (torch.is_grad_enabled() and x.requires_grad))
+        return self.kernels is not None and self.kernels.fused_merge(x)
 
     def _one_op_step(self, layer: int, x: Tensor, keys: Tensor, fn: MergeFn, k: int) -> bool:
         """Whether this step is ToMe's matching end to end (the default split, scores and selection,
@@ -137,8 +135,7 @@ class ReductionMethod:
         return (cls.candidates is base.candidates and cls.scores is base.scores and cls.select is base.select
                 and cls.pairs is base.pairs and not (self.protects(self.cfg, layer) and k > 0) and not self.cfg.record
                 and not self.needs_importance(layer) and fn in (weighted_mean, prune)
-                and self._fused_merge(x) and self.kernels.select == "fused"
-                and keys.dtype == torch.float32 and keys.stride(-1) == 1)
+                and self._fused_merge(x) and self.kernels.fused_select(keys))
 
     def attention_request(self, layer: int) -> dict[str, bool]:
         """Side outputs the attention of block ``layer`` must return."""

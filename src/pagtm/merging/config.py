@@ -213,9 +213,10 @@ def _check_schedule(schedule: Any, stages: Any, tokens_per_layer: Any) -> tuple[
     from .schedule import SCHEDULES
 
     if schedule not in SCHEDULES:
-        raise ValueError(f"schedule must be " + " or ".join(repr(s) for s in SCHEDULES) + f", got {schedule!r}")
+        raise ValueError("schedule must be " + " or ".join(repr(s) for s in SCHEDULES) + f", got {schedule!r}")
     if schedule == "stages" and tokens_per_layer is not None:
-        raise ValueError("tokens_per_layer sets every block's removals itself; drop it or schedule='stages'")
+        raise ValueError("tokens_per_layer sets every block's removals itself, and a stage schedule sets them from r: "
+                         "drop tokens_per_layer to use the stage schedule, or drop schedule='stages' to keep it")
     if stages is None:
         return schedule, None
     if schedule != "stages":

@@ -104,7 +104,6 @@ class Encoder:
 
         from .. import merging, models
         from . import aggregators as aggs
-        from .encode import DTYPES
 
         if threads:
             torch.set_num_threads(threads)

@@ -7,7 +7,6 @@ import torch
 from torch import Tensor
 
 from ...kernels import ops
-from ..attention import _exporting
 from ..base import ReductionMethod, cosine_scores
 from ..matching import batched_take as batched_rows, select_pairs
 from ..config import Option
@@ -183,8 +182,7 @@ class PAGTM(ReductionMethod):
                 k = keys.to(dtype)
                 k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
                 ks, kd = batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
-            fused_select = self.kernels is not None and self.kernels.select == "fused"
-            if fused_select and dtype == torch.float32 and keys.device.type == "cpu" and not _exporting():
+            if self.kernels is not None and self.kernels.fused_select(keys, dtype=dtype):
                 # the rest in one pass of the fused kernel (csrc/pair_best.cpp)
                 cos = torch.bmm(ks, kd) if ks is not None else None
                 best, best_dst = ops.pair_best(cos, state.pos.gather(1, src), state.pos.gather(1, dst),
@@ -217,9 +215,7 @@ class PAGTM(ReductionMethod):
         keys on the CPU, ``select="fused"``), the whole selection as one C++ op with that path's
         numbers (:func:`pagtm.kernels.ops.pagtm_pairs`)."""
         cfg = self.cfg
-        fused = self.kernels is not None and self.kernels.select == "fused"
-        if (fused and keys.dtype == torch.float32 and keys.device.type == "cpu" and keys.stride(-1) == 1
-                and dst_idx.shape[1] > 0 and not _exporting() and not torch.is_autocast_enabled("cpu")):
+        if self.kernels is not None and self.kernels.fused_select(keys, dst_idx.shape[1], under_autocast=False):
             att = cfg.use_att_penalty and self._attention_active(layer)
             return ops.pagtm_pairs(keys, importance if att else None, state.pos, src_idx, dst_idx, state.grid[1], m,
                                    cfg.use_feat, cfg.lambda_feat, cfg.lambda_pos if cfg.use_pos else 0.0,
