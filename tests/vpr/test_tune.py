@@ -186,7 +186,7 @@ def test_runtimes_are_searched_and_a_compiled_configuration_has_its_eager_twins_
     def fake_latency(model, cs, reference, batch, repeats=5, **kw):
         return {c: (0.0, 1.0 + 0.5 * (c.runtime == "compile") + c.r, 10.0) for c in cs}  # tune uses the ratio
 
-    monkeypatch.setattr(T, "measure_latency", fake_latency)
+    monkeypatch.setattr(T.strategy, "measure_latency", fake_latency)  # what tune() calls
     asked = []
 
     def quality(c):
