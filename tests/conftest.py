@@ -143,13 +143,14 @@ def vits14_reg(vits14):
     return model
 
 
-def host_cases(model, other, make_input, methods=None, r=0.5):
+def host_cases(model, other, make_input, methods=None, r=0.5, **options):
     """Run ``model`` (pagtm's ViT) and ``other`` (the same weights in another host) patched with each
-    method; yield (method, our state, their state, our tokens, their tokens)."""
+    method (and ``options``, e.g. a schedule); yield (method, our state, their state, our tokens,
+    their tokens)."""
     import pagtm
 
     x = make_input()
     for method in methods or pagtm.merging.METHODS:
-        with torch.no_grad(), pagtm.patched(model, method, r), pagtm.patched(other, method, r):
+        with torch.no_grad(), pagtm.patched(model, method, r, **options), pagtm.patched(other, method, r, **options):
             ours, theirs = model.forward_features(x)["x_prenorm"], other(x)
             yield method, pagtm.last_state(model), pagtm.last_state(other), ours, theirs

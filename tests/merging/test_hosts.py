@@ -60,6 +60,18 @@ def test_patched_merges_exactly_like_pagtms_vit(which, hf_pair, hf_reg_pair):
         assert b.shape[1] == ours.num_prefix_tokens + 529 - 22 * 12
 
 
+def test_a_stage_schedule_merges_alike_in_the_hf_host(hf_pair):
+    """The stage schedule through Hugging Face's Dinov2Model: the same three merge steps, tokens and
+    sizes as pagtm's ViT."""
+    ours, hf = hf_pair
+    cases = host_cases(ours, HFTokens(hf), lambda: images(1, 2, SIZE), methods=["tome", "pagtm"], schedule="stages")
+    for method, st_ours, st_hf, a, b in cases:
+        assert st_hf.tokens_per_layer == [529] * 3 + [433] * 3 + [337] * 3 + [241] * 3, method
+        assert torch.equal(st_hf.assign, st_ours.assign), method
+        torch.testing.assert_close(st_hf.size, st_ours.size)
+        torch.testing.assert_close(b, a, atol=1e-4, rtol=0)
+
+
 def test_r0_is_bit_identical_and_remove_restores(hf_pair):
     _, hf = hf_pair
     x = images(2, 2, SIZE)

@@ -163,51 +163,72 @@ class PAGTM(ReductionMethod):
         distances on the fly, each row read once) where the patch's policy says ``select="fused"``;
         ``select="torch"``, compiled graphs and exports take the torch ops below.
         """
-        cfg = self.cfg
         dtype = torch.promote_types(keys.dtype, torch.float32)  # float32 for bf16/fp16 activations
         with torch.autocast(keys.device.type, enabled=False):  # float32 pair scores under autocast too
-            B, ns, nd = keys.shape[0], src.shape[1], dst.shape[1]
-            dst_bias = None  # [B, nd]: the attention penalty's destination term
-            src_bias = None  # [B, ns]
-            if cfg.use_att_penalty and self._attention_active(layer):
-                imp = importance.to(dtype)
-                i_src, i_dst = imp.gather(1, src), imp.gather(1, dst)
-                ref = imp if cfg.importance_range == "all" else torch.cat([i_src, i_dst], dim=1)
-                lo, hi = ref.amin(dim=1), ref.amax(dim=1)  # (aminmax is ~10x slower on CPU)
-                b = (0.5 * cfg.lambda_att) / (hi - lo + cfg.eps)  # [B]
-                dst_bias = -b[:, None] * i_dst
-                src_bias = -b[:, None] * i_src
-            ks = kd = None
-            if cfg.use_feat:
-                k = keys.to(dtype)
-                k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-                ks, kd = batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
+            dst_bias, src_bias = self._penalty_terms(layer, importance, src, dst, dtype)
+            ks, kd = self._unit_keys(keys, src, dst, dtype)
             if self.kernels is not None and self.kernels.fused_select(keys, dtype=dtype):
-                # the rest in one pass of the fused kernel (csrc/pair_best.cpp)
-                cos = torch.bmm(ks, kd) if ks is not None else None
-                best, best_dst = ops.pair_best(cos, state.pos.gather(1, src), state.pos.gather(1, dst),
-                                               state.grid[1], dst_bias, cfg.lambda_feat,
-                                               cfg.lambda_pos if cfg.use_pos else 0.0, cfg.eps)
-                if src_bias is not None:
-                    best = best + src_bias
-                src_pick = best.argsort(dim=-1, descending=True)[:, :m]
-                return src_pick, best_dst.gather(1, src_pick)
-            bias = None if dst_bias is None else dst_bias.unsqueeze(1)  # [B, ns, nd] or broadcastable
-            if cfg.use_pos:  # in place where possible: fresh [B, ns, nd] buffers cost page faults on CPU
-                d = pair_distance(state.pos, state.grid[1], src, dst).to(dtype).reshape(B, ns * nd)
-                lo, hi = d.amin(dim=1), d.amax(dim=1)
-                d = d.view(B, ns, nd).mul_((-cfg.lambda_pos / (hi - lo + cfg.eps)).view(B, 1, 1))
-                bias = d if bias is None else d.add_(bias)
-            if ks is not None:
-                if bias is None:
-                    scores = torch.bmm(ks, kd).mul_(cfg.lambda_feat)
-                elif bias.shape[1] == ns:
-                    scores = bias.baddbmm_(ks, kd, alpha=cfg.lambda_feat)
-                else:
-                    scores = torch.baddbmm(bias.expand(B, ns, nd), ks, kd, alpha=cfg.lambda_feat)
+                return self._select_fused(ks, kd, state, src, dst, dst_bias, src_bias, m)
+            return self._select_torch(ks, kd, state, src, dst, dst_bias, src_bias, m, dtype)
+
+    def _penalty_terms(self, layer: int, importance: Tensor | None, src: Tensor, dst: Tensor,
+                       dtype: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
+        """Eq. 4's per-token terms: (destination bias [B, nd], source bias [B, ns]) = -b I_j and
+        -b I_i with b = lambda_att / 2 / (I_max - I_min + eps), or (None, None) where the
+        attention penalty is off in this block."""
+        cfg = self.cfg
+        if not (cfg.use_att_penalty and self._attention_active(layer)):
+            return None, None
+        imp = importance.to(dtype)
+        i_src, i_dst = imp.gather(1, src), imp.gather(1, dst)
+        ref = imp if cfg.importance_range == "all" else torch.cat([i_src, i_dst], dim=1)
+        lo, hi = ref.amin(dim=1), ref.amax(dim=1)  # (aminmax is ~10x slower on CPU)
+        b = (0.5 * cfg.lambda_att) / (hi - lo + cfg.eps)  # [B]
+        return -b[:, None] * i_dst, -b[:, None] * i_src
+
+    def _unit_keys(self, keys: Tensor, src: Tensor, dst: Tensor,
+                   dtype: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
+        """Unit-norm keys of the sources [B, ns, D] and destinations, transposed [B, D, nd], for
+        Eq. 2's cosine; (None, None) without the feature term."""
+        if not self.cfg.use_feat:
+            return None, None
+        k = keys.to(dtype)
+        k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
+
+    def _select_fused(self, ks, kd, state: TokenState, src: Tensor, dst: Tensor, dst_bias, src_bias,
+                      m: int) -> tuple[Tensor, Tensor]:
+        """Everything after the cosine's matmul in one pass of the fused kernel (csrc/pair_best.cpp)."""
+        cfg = self.cfg
+        cos = torch.bmm(ks, kd) if ks is not None else None
+        best, best_dst = ops.pair_best(cos, state.pos.gather(1, src), state.pos.gather(1, dst), state.grid[1], dst_bias,
+                                       cfg.lambda_feat, cfg.lambda_pos if cfg.use_pos else 0.0, cfg.eps)
+        if src_bias is not None:
+            best = best + src_bias
+        src_pick = best.argsort(dim=-1, descending=True)[:, :m]
+        return src_pick, best_dst.gather(1, src_pick)
+
+    def _select_torch(self, ks, kd, state: TokenState, src: Tensor, dst: Tensor, dst_bias, src_bias, m: int,
+                      dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """The same scores in torch ops: the distance term, then the cosine fused into it."""
+        cfg = self.cfg
+        B, ns, nd = src.shape[0], src.shape[1], dst.shape[1]
+        bias = None if dst_bias is None else dst_bias.unsqueeze(1)  # [B, ns, nd] or broadcastable
+        if cfg.use_pos:  # in place where possible: fresh [B, ns, nd] buffers cost page faults on CPU
+            d = pair_distance(state.pos, state.grid[1], src, dst).to(dtype).reshape(B, ns * nd)
+            lo, hi = d.amin(dim=1), d.amax(dim=1)
+            d = d.view(B, ns, nd).mul_((-cfg.lambda_pos / (hi - lo + cfg.eps)).view(B, 1, 1))
+            bias = d if bias is None else d.add_(bias)
+        if ks is not None:
+            if bias is None:
+                scores = torch.bmm(ks, kd).mul_(cfg.lambda_feat)
+            elif bias.shape[1] == ns:
+                scores = bias.baddbmm_(ks, kd, alpha=cfg.lambda_feat)
             else:
-                scores = bias.expand(B, ns, nd)
-            return select_pairs(scores, m, src_bias)
+                scores = torch.baddbmm(bias.expand(B, ns, nd), ks, kd, alpha=cfg.lambda_feat)
+        else:
+            scores = bias.expand(B, ns, nd)
+        return select_pairs(scores, m, src_bias)
 
     def pairs(self, layer: int, keys: Tensor, importance: Tensor | None, state: TokenState,
               src_idx: Tensor, dst_idx: Tensor, m: int) -> tuple[Tensor, Tensor]:
