@@ -109,6 +109,23 @@ def test_bench_equal_flops_rows_run_the_unreduced_model_at_their_own_input(tmp_p
         run(BenchSetup(methods=["none"], equal_flops=True, out=str(tmp_path)), model=model)
 
 
+def test_bench_shows_both_schedules_side_by_side_at_the_same_flops(tmp_path):
+    """BenchSetup.schedules (``pagtm bench --schedule blocks,stages``): each method once per
+    schedule, the stage row merging at blocks 4, 7 and 10 only, its full FLOPs within 3% of the
+    per-block row's."""
+    from pagtm.bench.run import BenchSetup, run
+
+    model = pagtm.models.create_model("dinov2_vits14")
+    report = run(BenchSetup(methods=["none", "tome"], rs=[0.5], image_size=224, batch_size=1, measure_time=False,
+                            schedules=[{}, {"schedule": "stages"}], out=str(tmp_path)), model=model)
+    rows = {r["label"]: r for r in report.rows}
+    blocks, stages = rows["tome@0.5"], rows["tome@0.5,schedule=stages"]
+    assert stages["tokens_per_layer"] == [256] * 3 + [212] * 3 + [168] * 3 + [124] * 3
+    assert blocks["tokens_per_layer"] == [256 - 10 * (l + 1) for l in range(12)]
+    assert abs(stages["gflops"] / blocks["gflops"] - 1) < 0.03 and stages["gflops"] < rows["none"]["gflops"]
+    assert stages["merge_gmacs"] < blocks["merge_gmacs"] / 2  # 3 merge steps instead of 12
+
+
 def test_paper_salad_row_exactly(vitb):
     """Table III's SALAD row: backbone (no merge step) + SALAD's head on the kept tokens gives the
     paper's -15.19 / -25.71 / -35.07 % for PAGTM on ViT-B/14 at 322x322."""

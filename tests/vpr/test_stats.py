@@ -24,6 +24,22 @@ def test_mcnemar_known_values():
         mcnemar_exact(np.ones(3, bool), np.ones(4, bool))
 
 
+def test_mcnemar_with_thousands_of_discordant_queries():
+    """Beyond 1,023 discordant queries (2**n overflows a float) the exact p still comes out: it
+    equals the binomial tail summed in log space, and a very lopsided split gives 0 < p < 1e-300."""
+    def log_space(n10, n01):
+        n, k = n10 + n01, min(n10, n01)
+        logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2) for i in range(k + 1)]
+        top = max(logs)
+        return min(1.0, 2 * math.exp(top) * sum(math.exp(v - top) for v in logs))
+
+    for n10, n01 in ((1600, 1400), (1100, 1000), (900, 1300)):
+        a = np.array([True] * n10 + [False] * n01)
+        assert mcnemar_exact(a, ~a) == pytest.approx(log_space(n10, n01), rel=1e-9)
+    a = np.array([True] * 1200 + [False] * 10)
+    assert 0 <= mcnemar_exact(a, ~a) < 1e-300
+
+
 def test_bootstrap_interval():
     assert bootstrap_ci(np.ones(50, bool)) == (100.0, 100.0)
     assert bootstrap_ci(np.zeros(50, bool)) == (0.0, 0.0)

@@ -54,7 +54,10 @@ def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> float:
     if n == 0:
         return 1.0
     k = min(n10, n01)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
+    # exact integers, one correctly rounded division: 2.0**n overflows a float from n = 1024 on
+    # (thousands of discordant queries, e.g. Nordland's both directions), and the quotient
+    # underflows to 0.0 only below the smallest float
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / (1 << n)
     return min(1.0, 2.0 * tail)
 
 
