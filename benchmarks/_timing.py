@@ -35,3 +35,20 @@ def load_model(name: str) -> nn.Module:
     from pagtm.bench.run import load_model as load
 
     return load(name)
+
+
+def share_of_ideal(speedup: float, ideal: float) -> float | None:
+    """The part of the FLOP-ideal gain that became time: (speed-up - 1) / (ideal - 1); None
+    where there is no gain to share (the unreduced row)."""
+    return (speedup - 1) / (ideal - 1) if ideal > 1 else None
+
+
+def write_json(path: str, out: dict) -> None:
+    """The machine-labelled JSON of a benchmark, its folder made, and a line saying where."""
+    import json
+    from pathlib import Path
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(out, indent=2))
+    print(f"\nwrote {path}")
+

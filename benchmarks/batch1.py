@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -95,7 +93,7 @@ def main() -> None:
         for label, t in timings.items():
             p50, p90, p99 = (1000 * float(v) for v in np.percentile(t.seconds, [50, 90, 99]))
             sp = t.speedup_adjacent or 1.0
-            share = (sp - 1) / (ideal[label] - 1) if ideal[label] > 1 else None
+            share = _timing.share_of_ideal(sp, ideal[label])
             faults = float(np.median(t.page_faults)) if t.page_faults else None  # minor faults, whole process
             rows.append({"label": label, "ideal": ideal[label], "cold_ms": 1000 * cold[label], "p50_ms": p50,
                          "p90_ms": p90, "p99_ms": p99, "speedup_paired": sp, "share_of_ideal": share,
@@ -104,9 +102,7 @@ def main() -> None:
             print(f"| {label} | x{ideal[label]:.3f} | {1000 * cold[label]:.0f} | {p50:.1f} | {p90:.1f} | {p99:.1f} | "
                   f"x{sp:.3f} | {' | '.join(shown)} |")
         out["tables"].append({"batch": batch, "rows": rows})
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"\nwrote {args.out}")
+    _timing.write_json(args.out, out)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import copy
 import importlib.util
-import json
 import statistics
 import subprocess
 import sys
@@ -127,16 +126,14 @@ def main() -> None:
               "\n|---|---|---|---|---|---|")
         for label, t in timings.items():
             sp = t.speedup_adjacent or 1.0
-            share = (sp - 1) / (ideal[label] - 1) if ideal[label] > 1 else None
+            share = _timing.share_of_ideal(sp, ideal[label])
             vs = statistics.median(a / b for a, b in zip(ref_t, t.seconds))
             rows.append({"label": label, "ideal": ideal[label], "p50_ms": 1000 * t.median, "speedup_paired": sp,
                          "share_of_ideal": share, "vs_reference": vs})
             print(f"| {label} | x{ideal[label]:.3f} | {1000 * t.median:.1f} | x{sp:.3f} | "
                   f"{'-' if share is None else f'{share:.0%}'} | x{vs:.3f} |")
         out["tables"].append({"batch": batch, "rows": rows})
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"\nwrote {args.out}")
+    _timing.write_json(args.out, out)
 
 
 if __name__ == "__main__":
