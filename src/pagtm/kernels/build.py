@@ -18,6 +18,7 @@ runs the kernels. ``pagtm kernel`` (or :func:`load`) builds them up front.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import sys
@@ -89,9 +90,14 @@ def _build(verbose: bool, cap: str | None = None):
     return torch.ops.pagtm_kernels
 
 
+@functools.cache
+def _sources_digest() -> str:
+    """Digest of the kernel sources and headers (read once per process: they do not change under it)."""
+    return hashlib.blake2b(b"".join(p.read_bytes() for p in SOURCES + HEADERS), digest_size=4).hexdigest()
+
+
 def _name_and_digest(cap: str | None = None) -> str:
-    digest = hashlib.blake2b(b"".join(p.read_bytes() for p in SOURCES + HEADERS), digest_size=4).hexdigest()
-    return f"pagtm_kernels_{(cap or capability()).lower()}_{digest}"
+    return f"pagtm_kernels_{(cap or capability()).lower()}_{_sources_digest()}"
 
 
 def built_on_disk() -> bool:
