@@ -34,12 +34,12 @@ def _gardens_zip() -> bytes:
 
 
 class Server:
-    """Serves ``files`` (path -> bytes) with HTTP Range support; ``cut`` drops the connection
-    half-way through the first response of that path, as a flaky network would."""
+    """Serves ``files`` (path -> bytes); ``cut[path] = n`` drops the connection half-way through
+    the next ``n`` responses of that path, as a flaky network would."""
 
     def __init__(self):
         self.files: dict[str, bytes] = {}
-        self.cut: set[str] = set()
+        self.cut: dict[str, int] = {}
         self.requests: list[tuple[str, str | None]] = []
         outer = self
 
@@ -60,8 +60,8 @@ class Server:
                 self.send_response(206 if rng else 200)
                 self.send_header("Content-Length", str(len(body) - start))
                 self.end_headers()
-                if path in outer.cut:
-                    outer.cut.discard(path)
+                if outer.cut.get(path, 0) > 0:
+                    outer.cut[path] -= 1
                     self.wfile.write(body[start : start + (len(body) - start) // 2])
                     self.wfile.flush()
                     self.connection.shutdown(2)
@@ -95,19 +95,15 @@ def _zenodo(server, archive: bytes, checksum: str | None = None):
     server.files[f"/api/records/{dl.ZENODO_RECORD}"] = json.dumps(record).encode()
 
 
-def test_gardens_point_download_resumes_verifies_and_unpacks(server, tmp_path):
+def test_gardens_point_download_retries_verifies_and_unpacks(server, tmp_path):
     archive = _gardens_zip()
     _zenodo(server, archive)
-    server.cut.add("/files/gp.zip")
+    server.cut["/files/gp.zip"] = 1  # one dropped connection: retried within the same command
     runner = CliRunner()
     target = tmp_path / "gp"
     res = runner.invoke(main, ["download", "gardens-point", str(target)])
-    assert res.exit_code == 1 and "interrupted" in res.output and "run the same command again" in res.output
-    part = target / ".download" / "GardensPointWalking.zip.part"
-    assert 0 < part.stat().st_size < len(archive)
-    res = runner.invoke(main, ["download", "gardens-point", str(target)])
     assert res.exit_code == 0, res.output
-    assert ("/files/gp.zip", f"bytes={len(archive) // 2}-") in server.requests  # resumed, not restarted
+    assert [p for p, _ in server.requests].count("/files/gp.zip") == 2
     ds = open_dataset(str(target))
     assert len(ds.database) == len(ds.queries) == 3
     assert (target / "night_right" / "Image000.jpg").is_file() and not (target / ".download").exists()
@@ -116,11 +112,25 @@ def test_gardens_point_download_resumes_verifies_and_unpacks(server, tmp_path):
     assert len(server.requests) == n  # complete: nothing fetched again
 
 
+def test_a_connection_that_keeps_dropping_leaves_nothing_half_written(server, tmp_path):
+    archive = _gardens_zip()
+    _zenodo(server, archive)
+    server.cut["/files/gp.zip"] = 3  # more than the retries
+    target = tmp_path / "gp"
+    res = CliRunner().invoke(main, ["download", "gardens-point", str(target)])
+    assert res.exit_code == 1 and "interrupted" in res.output and "run the same command again" in res.output
+    assert [p for p in target.rglob("*") if p.is_file()] == []  # no partial archive posing as a download
+    res = CliRunner().invoke(main, ["download", "gardens-point", str(target)])
+    assert res.exit_code == 0, res.output
+    assert len(open_dataset(str(target)).database) == 3
+
+
 def test_checksum_mismatch_is_refused(server, tmp_path):
     _zenodo(server, _gardens_zip(), checksum="md5:" + "0" * 32)
     res = CliRunner().invoke(main, ["download", "gardens-point", str(tmp_path / "gp")])
     assert res.exit_code == 1 and "checksum mismatch" in res.output
     assert not (tmp_path / "gp" / ".download" / "GardensPointWalking.zip").exists()
+    assert not (tmp_path / "gp" / ".download" / "GardensPointWalking.zip.unpacked").exists()
 
 
 def test_offline_is_a_clear_error(tmp_path, monkeypatch):

@@ -2,15 +2,17 @@
 
 - ``gardens-point``: GardensPoint Walking (Glover 2014), published on Zenodo,
   doi 10.5281/zenodo.4590133. The record's API lists its archive with an md5 checksum; the
-  archive is streamed (resumable with HTTP Range), verified and unpacked into
-  ``DIR/day_left``, ``DIR/day_right`` (and ``DIR/night_right``), the layout ``--data`` reads.
+  archive is downloaded, verified and unpacked into ``DIR/day_left``, ``DIR/day_right`` (and
+  ``DIR/night_right``), the layout ``--data`` reads.
 - ``corridor``: Corridor (Milford 2013) as committed in VPR-Bench (MIT), at a pinned commit:
   ``DIR/ref``, ``DIR/query``, ``DIR/ground_truth_new.npy``.
 - ``nordland``: Nordland's trimmed set (every 10th frame, 64x32 PNG; footage NRK, CC BY) as
   committed in TimQuelch/seqslam, at a pinned commit: ``DIR/summer``, ``DIR/winter``.
 
-Files from GitHub are checked against their git blob hash; files already present and intact are
-not fetched again.
+Files are fetched with pooch (a temporary file, moved into place only once its checksum holds; a
+dropped connection retried); files from GitHub are checked against their git blob hash. Files
+already present and intact are not fetched again, so an interrupted Nordland or Corridor download
+goes on from the files it has; an interrupted archive starts again.
 
 Base URLs can be pointed at a mirror with ``PAGTM_ZENODO_API``, ``PAGTM_GITHUB_API`` and
 ``PAGTM_GITHUB_RAW`` (the tests serve a small archive from 127.0.0.1 this way).
@@ -18,13 +20,13 @@ Base URLs can be pointed at a mirror with ``PAGTM_ZENODO_API``, ``PAGTM_GITHUB_A
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
 import shutil
 import tarfile
-import urllib.error
-import urllib.request
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -112,55 +114,52 @@ def resolve(spec: str, download_missing: bool = True) -> str:
                             f"PAGTM_DATA to a folder holding {DATASETS[spec].folder}/, or pass --data PATH") from None
 
 
-# -- HTTP ------------------------------------------------------------------------------------------
-def _open(url: str, headers: dict | None = None):
-    req = urllib.request.Request(url, headers={"User-Agent": "pagtm", **(headers or {})})
+# -- HTTP (pooch) ------------------------------------------------------------------------------------
+_RETRIES = 2  # a dropped connection is tried again this many times before the command gives up
+
+
+@contextlib.contextmanager
+def _http_errors(url: str):
+    """pooch's and requests' exceptions as one DownloadError that names the cause and the fix."""
+    import requests
+
     try:
-        return urllib.request.urlopen(req, timeout=_TIMEOUT)  # noqa: S310 - https URLs (or a mirror) only
-    except urllib.error.HTTPError as exc:
-        raise DownloadError(f"{url}: HTTP {exc.code} {exc.reason}") from None
-    except (urllib.error.URLError, OSError) as exc:
-        reason = getattr(exc, "reason", exc)
-        raise DownloadError(f"cannot reach {url} ({reason}); check the internet connection (or HTTPS_PROXY)") from None
+        yield
+    except requests.exceptions.HTTPError as exc:
+        code = exc.response.status_code if exc.response is not None else "?"
+        raise DownloadError(f"{url}: HTTP {code}") from None
+    except (requests.exceptions.ConnectionError, requests.exceptions.Timeout) as exc:
+        raise DownloadError(f"cannot reach {url} ({type(exc).__name__}); check the internet connection "
+                            "(or HTTPS_PROXY)") from None
+    except requests.exceptions.RequestException as exc:
+        raise DownloadError(f"download of {url} was interrupted ({type(exc).__name__}) after {_RETRIES} retries; "
+                            "run the same command again (files already verified are kept)") from None
+
+
+@contextlib.contextmanager
+def _quiet_pooch():
+    """pooch logs every file it fetches; Nordland is 3,430 files, so its log waits for warnings."""
+    import pooch
+
+    log = pooch.get_logger()
+    level = log.level
+    log.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
 
 
 def _json(url: str):
-    with _open(url, {"Accept": "application/json"}) as resp:
-        try:
-            return json.loads(resp.read().decode())
-        except ValueError as exc:
-            raise DownloadError(f"{url} did not return JSON ({exc})") from None
+    import requests
 
-
-def _fetch(url: str, target: Path, size: int | None, desc: str) -> None:
-    """Stream ``url`` to ``target``, continuing a ``target.part`` left by an interrupted run."""
-    part = target.with_name(target.name + ".part")
-    have = part.stat().st_size if part.is_file() else 0
-    if size is not None and have > size:
-        part.unlink()
-        have = 0
-    headers = {"Range": f"bytes={have}-"} if have else {}
-    resp = _open(url, headers)
-    with resp:
-        resumed = have and getattr(resp, "status", 200) == 206
-        mode = "ab" if resumed else "wb"
-        start = have if resumed else 0
-        total = size if size is not None else (start + int(resp.headers.get("Content-Length", 0)) or None)
-        with open(part, mode) as f, tqdm(total=total, initial=start, unit="B", unit_scale=True, desc=desc,
-                                         leave=False) as bar:
-            try:
-                while chunk := resp.read(1 << 16):
-                    f.write(chunk)
-                    bar.update(len(chunk))
-            except (OSError, ValueError) as exc:  # connection dropped: keep the .part for the next run
-                error = str(exc)
-            else:
-                error = None
-    got = part.stat().st_size
-    if error is not None or (total is not None and got < total):
-        raise DownloadError(f"download of {url} was interrupted at {got} of {total or '?'} bytes"
-                            f"{f' ({error})' if error else ''}; run the same command again to resume")
-    part.replace(target)
+    with _http_errors(url):
+        resp = requests.get(url, headers={"Accept": "application/json", "User-Agent": "pagtm"}, timeout=_TIMEOUT)
+        resp.raise_for_status()
+    try:
+        return resp.json()
+    except ValueError as exc:
+        raise DownloadError(f"{url} did not return JSON ({exc})") from None
 
 
 def _digest(path: Path, algo: str) -> str:
@@ -179,15 +178,38 @@ def _verify(path: Path, checksum: str) -> bool:
     return _digest(path, algo) == want.lower()
 
 
-def _fetch_verified(url: str, target: Path, size: int | None, checksum: str, desc: str) -> None:
-    if target.is_file() and _verify(target, checksum):
-        return  # already here and intact
-    target.unlink(missing_ok=True)
-    _fetch(url, target, size, desc)
-    if not _verify(target, checksum):
-        target.unlink()
-        raise DownloadError(f"{url}: checksum mismatch (expected {checksum}); the damaged file was removed, "
-                            "run the command again")
+def _fetch_verified(files: dict[str, tuple[str, str]], into: Path, progress: bool = False, processor=None,
+                    desc: str = "") -> list[Path]:
+    """Fetch ``files`` (name under ``into`` -> (url, checksum)) through pooch, each verified.
+
+    A file already there and intact is kept; a damaged one is fetched again. pooch downloads to a
+    temporary file beside the target, checks the hash and only then moves it into place, and
+    retries a dropped connection; a git blob hash (``gitsha1:``, which pooch does not know) is
+    checked here after the move, and a file that fails it is removed."""
+    import pooch
+
+    registry = {name: (c if c.partition(":")[0] != "gitsha1" else None) for name, (_, c) in files.items()}
+    fetcher = pooch.create(path=into, base_url="", registry=registry, urls={n: u for n, (u, _) in files.items()},
+                           retry_if_failed=_RETRIES)
+    downloader = pooch.HTTPDownloader(progressbar=progress, timeout=_TIMEOUT, headers={"User-Agent": "pagtm"})
+    out = []
+    with _quiet_pooch():
+        for name, (url, checksum) in tqdm(files.items(), desc=desc, unit="file", leave=False, disable=len(files) < 2):
+            target = into / name
+            if target.is_file() and not _verify(target, checksum):
+                target.unlink()  # damaged: fetched again
+            try:
+                with _http_errors(url):
+                    fetcher.fetch(name, downloader=downloader, processor=processor)
+            except ValueError as exc:  # pooch's hash mismatch (the temporary file is already gone)
+                raise DownloadError(f"{url}: checksum mismatch (expected {checksum}); nothing was kept, run the "
+                                    f"command again ({exc})") from None
+            if not _verify(target, checksum):
+                target.unlink()
+                raise DownloadError(f"{url}: checksum mismatch (expected {checksum}); the damaged file was "
+                                    "removed, run the command again")
+            out.append(target)
+    return out
 
 
 # -- GardensPoint (Zenodo) ---------------------------------------------------------------------------
@@ -205,42 +227,40 @@ def _zenodo_files(record: dict) -> list[dict]:
         links = f.get("links", {})
         url = links.get("content") or links.get("download") or links.get("self")
         if key and url and key.lower().endswith(_ARCHIVES):
-            out.append({"key": key, "url": url, "size": f.get("size") or f.get("filesize"), "checksum": f.get("checksum")})
+            out.append({"key": key, "url": url, "checksum": f.get("checksum")})
     if not out:
         raise DownloadError(f"Zenodo record {ZENODO_RECORD} lists no archive file")
     return out
 
 
-def _unpack(archive: Path, into: Path) -> None:
-    try:
-        if archive.name.lower().endswith(".zip"):
-            with zipfile.ZipFile(archive) as z:
-                z.extractall(into)
-        else:
-            with tarfile.open(archive) as t:
-                t.extractall(into, filter="data")
-    except (zipfile.BadZipFile, tarfile.TarError, OSError) as exc:
-        raise DownloadError(f"cannot unpack {archive} ({exc}); delete it and run the command again") from None
+def _unpacker(key: str):
+    """pooch's processor for an archive: its members go to ``<archive>.unpacked/`` beside it."""
+    import pooch
+
+    kind = pooch.Unzip if key.lower().endswith(".zip") else pooch.Untar
+    return kind(extract_dir=key + ".unpacked")
 
 
 def _download_gardens_point(target: Path) -> None:
     api = _env("PAGTM_ZENODO_API", ZENODO_API)
     record = _json(f"{api}/records/{ZENODO_RECORD}")
     staging = target / ".download"
-    staging.mkdir(parents=True, exist_ok=True)
-    unpacked = staging / "unpacked"
     for f in _zenodo_files(record):
         if not f["checksum"] or ":" not in str(f["checksum"]):
             raise DownloadError(f"Zenodo lists no checksum for {f['key']}; refusing an unverifiable download")
-        archive = staging / f["key"]
-        _fetch_verified(f["url"], archive, f["size"], f["checksum"], f["key"])
-        _unpack(archive, unpacked)
+        try:
+            _fetch_verified({f["key"]: (f["url"], f["checksum"])}, staging, progress=True,
+                            processor=_unpacker(f["key"]))
+        except (zipfile.BadZipFile, tarfile.TarError) as exc:
+            raise DownloadError(f"cannot unpack {staging / f['key']} ({exc}); delete it and run the command "
+                                "again") from None
     for name in ("day_left", "day_right", "night_right"):
-        found = sorted(p for p in unpacked.rglob(name) if p.is_dir())
+        found = sorted(p for p in staging.rglob(name) if p.is_dir())
         if found and not (target / name).exists():
             shutil.move(str(found[0]), str(target / name))
     if not DATASETS["gardens-point"].is_complete(target):
-        raise DownloadError(f"the GardensPoint archive holds no day_left/ and day_right/ folders (unpacked in {unpacked})")
+        raise DownloadError(f"the GardensPoint archive holds no day_left/ and day_right/ folders (unpacked in "
+                            f"{staging})")
     shutil.rmtree(staging)
 
 
@@ -261,16 +281,13 @@ def _github_listing(repo: str, commit: str, path: str) -> list[dict]:
 
 def _download_github(target: Path, repo: str, commit: str, folder: str, desc: str) -> None:
     """Every file under ``folder`` of ``repo`` at ``commit`` into ``target``, each checked against
-    its git blob hash (intact files already there are kept)."""
+    its git blob hash (intact files already there are kept, so an interrupted run goes on where it
+    stopped)."""
     raw = _env("PAGTM_GITHUB_RAW", GITHUB_RAW)
     prefix = folder.rstrip("/") + "/"
-    files = _github_listing(repo, commit, folder.rstrip("/"))
-    for e in tqdm(files, desc=desc, unit="file", leave=False):
-        rel = e["path"][len(prefix):]
-        dest = target / rel
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        url = f"{raw}/{repo}/{commit}/{e['path']}"
-        _fetch_verified(url, dest, e.get("size"), f"gitsha1:{e['sha']}", rel)
+    files = {e["path"][len(prefix):]: (f"{raw}/{repo}/{commit}/{e['path']}", f"gitsha1:{e['sha']}")
+             for e in _github_listing(repo, commit, folder.rstrip("/"))}
+    _fetch_verified(files, target, desc=desc)
 
 
 def _download_corridor(target: Path) -> None:
@@ -284,7 +301,7 @@ def _download_nordland(target: Path) -> None:
 
 
 def download(name: str, target: str | Path) -> Path:
-    """Fetch the named dataset into ``target`` (resumable; a complete copy is left alone)."""
+    """Fetch the named dataset into ``target`` (intact files are kept; a complete copy is left alone)."""
     if name not in DATASETS:
         raise ValueError(f"unknown dataset {name!r}; choose one of: {', '.join(DATASETS)}")
     ds = DATASETS[name]
