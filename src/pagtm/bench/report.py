@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import platform
-from collections.abc import Callable
 import statistics
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -14,7 +16,7 @@ from ..merging.hosts import find_host
 from .flops import count_flops
 from ..kernels.cpu import cpu_info
 from .runtimes import torch_runner
-from .throughput import Config, peak_memory, time_configs
+from .throughput import Config, Timing, peak_memory, time_configs
 
 
 def tokens_per_layer(model: torch.nn.Module, cfg: Config, images: torch.Tensor) -> list[int]:
@@ -29,35 +31,140 @@ def tokens_per_layer(model: torch.nn.Module, cfg: Config, images: torch.Tensor) 
     return counts
 
 
+@dataclass(frozen=True)
+class Cost:
+    """What one configuration costs per image (counted on ``x: [1, 3, H, W]``; no dtype enters)."""
+
+    gflops: float
+    paper_gmacs: float
+    attention_gflops: float
+    merge_gflops: float
+    merge_gmacs: float
+    paper_gmacs_backbone: float  # the paper's convention without the merge step
+    tokens_per_layer: list[int]
+    salad_head_gmacs: float | None = None  # the paper's SALAD row: the head on the kept tokens
+    paper_gmacs_salad: float | None = None
+
+    @classmethod
+    def measure(cls, model: torch.nn.Module, cfg: Config, images: torch.Tensor,
+                salad_head: Callable[[int, int], float] | None = None) -> "Cost":
+        with cfg.patched(model):
+            f = count_flops(model, cfg.inputs(images)[:1])
+        tokens = tokens_per_layer(model, cfg, images)
+        head = None if salad_head is None else salad_head(tokens[-1], _width(model))
+        backbone = f.paper_gmacs(include_merge=False)
+        return cls(f.gflops(), f.paper_gmacs(), f.attention / 1e9, f.merge / 1e9, f.merge_gmacs(), backbone, tokens,
+                   head, None if head is None else backbone + head)
+
+
+@dataclass(frozen=True)
+class Latency:
+    """One configuration's timings (milliseconds) from :func:`time_configs`."""
+
+    cold_ms: float
+    latency_ms: float  # the median
+    latency_p50_ms: float
+    latency_p90_ms: float
+    latency_p99_ms: float
+    latency_min_ms: float
+    latency_max_ms: float
+    images_per_s: float
+    images_per_s_best: float
+    latencies_ms: list[float]
+    speedup_adjacent: float | None  # median of (baseline just before) / (this), when paired adjacently
+    page_faults: float | None
+    system_ms: float | None
+    baseline_latencies_ms: list[float]
+    peak_mem_mb: float | None
+
+    @classmethod
+    def of(cls, t: Timing, cold_s: float, peak_bytes: int | None) -> "Latency":
+        lo, hi = t.spread
+        p50, p90, p99 = (1000 * float(v) for v in np.percentile(t.seconds, [50, 90, 99]))
+        return cls(1000 * cold_s, 1000 * t.median, p50, p90, p99, 1000 * lo, 1000 * hi, t.images_per_s, t.batch / lo,
+                   [1000 * x for x in t.seconds], t.speedup_adjacent,
+                   statistics.median(t.page_faults) if t.page_faults else None,
+                   1000 * statistics.median(t.system_seconds) if t.system_seconds else None,
+                   [1000 * x for x in t.baseline_seconds or []], None if peak_bytes is None else peak_bytes / 2**20)
+
+
+@dataclass(frozen=True)
+class Relative:
+    """A row against the unreduced row of the same table (and ToMe at the same r)."""
+
+    gflops_change_pct: float
+    paper_gmacs_change_pct: float
+    ideal_gain_pct: float  # the throughput gain the FLOPs alone would give
+    paper_gmacs_salad_change_pct: float | None = None
+    throughput_change_pct: float | None = None
+    throughput_best_change_pct: float | None = None
+    gain_vs_ideal: float | None = None
+    gain_vs_ideal_best: float | None = None
+    speedup_paired: float | None = None
+    gain_vs_ideal_paired: float | None = None
+
+    @classmethod
+    def between(cls, cost: Cost, base: Cost, lat: Latency | None, base_lat: Latency | None) -> "Relative":
+        ideal = base.gflops / cost.gflops - 1
+        salad = (None if cost.paper_gmacs_salad is None or base.paper_gmacs_salad is None
+                 else 100 * (cost.paper_gmacs_salad / base.paper_gmacs_salad - 1))
+        out = cls(100 * (cost.gflops / base.gflops - 1), 100 * (cost.paper_gmacs / base.paper_gmacs - 1), 100 * ideal,
+                  salad)
+        if lat is None or base_lat is None:
+            return out
+        gain = lat.images_per_s / base_lat.images_per_s - 1
+        best = lat.images_per_s_best / base_lat.images_per_s_best - 1
+        # Each repeat times every config back to back, so per-repeat ratios cancel the slow drifts
+        # of a shared machine; their median is the most stable estimate. With adjacent pairing (the
+        # baseline timed right before each config) the pair is a second apart instead of a round of
+        # configurations: tighter still.
+        paired = lat.speedup_adjacent or statistics.median(
+            b / c for b, c in zip(base_lat.latencies_ms, lat.latencies_ms))
+        per_ideal = (lambda g: g / ideal if ideal > 0 else None)
+        return dataclasses.replace(out, throughput_change_pct=100 * gain, throughput_best_change_pct=100 * best,
+                                   gain_vs_ideal=per_ideal(gain), gain_vs_ideal_best=per_ideal(best),
+                                   speedup_paired=paired, gain_vs_ideal_paired=per_ideal(paired - 1))
+
+
+def vs_tome(lat: Latency, tome: Latency) -> float:
+    """Speed relative to ToMe at the same r (1.0 = as fast): the ratio of the two paired speed-ups
+    where pairs are adjacent, else the median of per-round latency ratios."""
+    if lat.speedup_adjacent and tome.speedup_adjacent:
+        return lat.speedup_adjacent / tome.speedup_adjacent
+    return statistics.median(c / t for c, t in zip(tome.latencies_ms, lat.latencies_ms))
+
+
+_SALAD = ("salad_head_gmacs", "paper_gmacs_salad", "paper_gmacs_salad_change_pct")
+_TIMED = ("throughput_change_pct", "throughput_best_change_pct", "gain_vs_ideal", "gain_vs_ideal_best",
+          "speedup_paired", "gain_vs_ideal_paired")
+
+
+def _fields(part: "Cost | Relative") -> dict:
+    """A builder's fields for the row; a group that does not apply (no SALAD head, untimed) left out."""
+    out = dataclasses.asdict(part)
+    for group in (_SALAD, _TIMED):
+        if all(out.get(k) is None for k in group):
+            for k in group:
+                out.pop(k, None)
+    return out
+
+
 def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, repeats: int = 5,
           measure_time: bool = True, autocast_dtype: torch.dtype | None = None,
           runners: dict | None = None, salad_head: Callable[[int, int], float] | None = None,
           backbones: dict[str, torch.nn.Module] | None = None) -> list[dict]:
-    """One row per config with FLOPs (full and paper convention), tokens, latency, throughput.
+    """One row per config: its :class:`Cost`, :class:`Latency` (when timed) and :class:`Relative`
+    to the unreduced row, as one flat dict (the JSON's keys).
     ``backbones``: architecture -> model, for the configs that run another (smaller) backbone.
     ``salad_head``: GMACs of SALAD's head for (patch tokens, channels), for the paper's SALAD row
     (:func:`pagtm.vpr.aggregators.salad_head_gmacs`)."""
-    rows = []
     backbones = backbones or {}
 
     def model_of(cfg: Config) -> torch.nn.Module:
         return backbones[cfg.backbone] if cfg.backbone else model
 
-    for cfg in configs:
-        with cfg.patched(model_of(cfg)):
-            f = count_flops(model_of(cfg), cfg.inputs(images)[:1])  # FLOPs do not depend on the dtype
-        rows.append({
-            "method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options,
-            "image_size": cfg.size or images.shape[-1],
-            "kernels": cfg.kernels, "variant": cfg.variant,
-            "gflops": f.gflops(), "paper_gmacs": f.paper_gmacs(),
-            "attention_gflops": f.attention / 1e9, "merge_gflops": f.merge / 1e9,
-            "merge_gmacs": f.merge_gmacs(), "paper_gmacs_backbone": f.paper_gmacs(include_merge=False),
-            "tokens_per_layer": tokens_per_layer(model_of(cfg), cfg, images), "backbone": cfg.backbone,
-        })
-        if salad_head is not None:  # the paper's SALAD row: backbone without the merge step + head on the kept tokens
-            head = salad_head(rows[-1]["tokens_per_layer"][-1], _width(model_of(cfg)))
-            rows[-1].update({"salad_head_gmacs": head, "paper_gmacs_salad": rows[-1]["paper_gmacs_backbone"] + head})
+    costs = [Cost.measure(model_of(cfg), cfg, images, salad_head) for cfg in configs]
+    lats: list[Latency | None] = [None] * len(configs)
     if measure_time:
         cold: dict[str, float] = {}
         runners = dict(runners or {})
@@ -66,55 +173,22 @@ def bench(model: torch.nn.Module, configs: list[Config], images: torch.Tensor, r
                 runners[cfg.label] = torch_runner(model_of(cfg), cfg.inputs(images), autocast_dtype)
         timings = time_configs(model, configs, images, repeats=repeats, autocast_dtype=autocast_dtype,
                                runners=runners, cold=cold)
-        for row, cfg in zip(rows, configs):
-            t = timings[cfg.label]
-            lo, hi = t.spread
-            p50, p90, p99 = (1000 * float(v) for v in np.percentile(t.seconds, [50, 90, 99]))
-            row.update({"cold_ms": 1000 * cold[cfg.label],
-                        "latency_ms": 1000 * t.median, "latency_p50_ms": p50, "latency_p90_ms": p90,
-                        "latency_p99_ms": p99, "latency_min_ms": 1000 * lo, "latency_max_ms": 1000 * hi,
-                        "images_per_s": t.images_per_s, "images_per_s_best": t.batch / lo,
-                        "latencies_ms": [1000 * x for x in t.seconds], "peak_mem_mb": None,
-                        "speedup_adjacent": t.speedup_adjacent,
-                        "page_faults": statistics.median(t.page_faults) if t.page_faults else None,
-                        "system_ms": 1000 * statistics.median(t.system_seconds) if t.system_seconds else None,
-                        "baseline_latencies_ms": [1000 * x for x in t.baseline_seconds or []]})
-            mem = peak_memory(model_of(cfg), cfg, cfg.inputs(images))
-            row["peak_mem_mb"] = None if mem is None else mem / 2**20
-    base = next((r for r in rows if r["method"] == "none" or r["r"] == 0), None)
-    if base is not None:
-        for row in rows:
-            row["gflops_change_pct"] = 100 * (row["gflops"] / base["gflops"] - 1)
-            row["paper_gmacs_change_pct"] = 100 * (row["paper_gmacs"] / base["paper_gmacs"] - 1)
-            if "paper_gmacs_salad" in row:
-                row["paper_gmacs_salad_change_pct"] = 100 * (row["paper_gmacs_salad"] / base["paper_gmacs_salad"] - 1)
-            ideal = base["gflops"] / row["gflops"] - 1
-            row["ideal_gain_pct"] = 100 * ideal
-            if "images_per_s" in row:
-                gain = row["images_per_s"] / base["images_per_s"] - 1
-                best = row["images_per_s_best"] / base["images_per_s_best"] - 1
-                row["throughput_change_pct"] = 100 * gain
-                row["throughput_best_change_pct"] = 100 * best
-                row["gain_vs_ideal"] = gain / ideal if ideal > 0 else None
-                row["gain_vs_ideal_best"] = best / ideal if ideal > 0 else None
-                # Each repeat times every config back to back, so per-repeat ratios cancel the
-                # slow drifts of a shared machine; their median is the most stable estimate.
-                # With adjacent pairing (the baseline timed right before each config) the pair is
-                # a second apart instead of a round of configurations: tighter still.
-                paired = row.get("speedup_adjacent") or statistics.median(
-                    b / c for b, c in zip(base["latencies_ms"], row["latencies_ms"]))
-                row["speedup_paired"] = paired
-                row["gain_vs_ideal_paired"] = (paired - 1) / ideal if ideal > 0 else None
-        tome = {r["r"]: r for r in rows if r["label"] == f"tome@{r['r']:g}" and "latencies_ms" in r}
-        for row in rows:
-            ref = tome.get(row["r"])
-            if ref is not None and "latencies_ms" in row:
-                # throughput relative to ToMe at the same r (1.0 = as fast as ToMe): the ratio of
-                # the two paired speed-ups where pairs are adjacent, else per-round latencies
-                if row.get("speedup_adjacent") and ref.get("speedup_adjacent"):
-                    row["vs_tome_paired"] = row["speedup_adjacent"] / ref["speedup_adjacent"]
-                else:
-                    row["vs_tome_paired"] = statistics.median(c / t for c, t in zip(ref["latencies_ms"], row["latencies_ms"]))
+        lats = [Latency.of(timings[cfg.label], cold[cfg.label], peak_memory(model_of(cfg), cfg, cfg.inputs(images)))
+                for cfg in configs]
+    b = next((i for i, cfg in enumerate(configs) if cfg.method == "none" or cfg.r == 0), None)
+    tome = {cfg.r: lat for cfg, lat in zip(configs, lats) if cfg.label == f"tome@{cfg.r:g}" and lat is not None}
+    rows = []
+    for cfg, cost, lat in zip(configs, costs, lats):
+        row = {"method": cfg.method, "r": cfg.r, "label": cfg.label, "options": cfg.options,
+               "image_size": cfg.size or images.shape[-1], "kernels": cfg.kernels, "variant": cfg.variant,
+               "backbone": cfg.backbone, **_fields(cost)}
+        if lat is not None:
+            row.update(dataclasses.asdict(lat))
+        if b is not None:
+            row.update(_fields(Relative.between(cost, costs[b], lat, lats[b])))
+            if lat is not None and cfg.r in tome:
+                row["vs_tome_paired"] = vs_tome(lat, tome[cfg.r])
+        rows.append(row)
     return rows
 
 
