@@ -403,3 +403,25 @@ def test_every_fallback_a_call_takes_is_reported(vits14, image, kernel):
         assert "merge fused -> torch (under autograd" in text
     finally:
         pagtm.remove(vits14)
+
+
+def test_an_export_records_the_torch_attention(vits14, image, kernel, monkeypatch):
+    """An export holds standard ops only: while one records (the policy's own probe says so), PAGTM's
+    attention takes the torch ops, the policy reports it, and the numbers are the eager ones.
+    (tests/bench/test_runtimes.py exports the model for real.)"""
+    from pagtm.kernels import policy as P
+
+    pagtm.apply(vits14, "pagtm", 0.5)
+    try:
+        policy = pagtm.context(vits14).kernels
+        path = policy.attention[torch.float32]
+        assert path != "torch"  # auto takes a C++ path in eager runs
+        with torch.no_grad():
+            eager = vits14.forward_features(image)["x_norm_clstoken"]
+            monkeypatch.setattr(P, "tracing_for_export", lambda: True)
+            assert P.call_form() == "export" and P.exporting()
+            recorded = vits14.forward_features(image)["x_norm_clstoken"]
+        assert f"attention {path} -> torch under export (one graph of standard ops)" in policy.describe()
+        assert torch.allclose(recorded, eager, atol=1e-4)
+    finally:
+        pagtm.remove(vits14)

@@ -64,8 +64,18 @@ def tracing_for_export() -> bool:
 
 
 def exporting() -> bool:
-    """Whether a trace records the ops instead of running them: an export, or torch.compile."""
+    """Whether a trace records the ops instead of running them: an export, or torch.compile.
+    Such a graph stays batch-generic (no one-frame shortcut, no batch chunking)."""
     return tracing_for_export() or torch.compiler.is_compiling()
+
+
+def call_form() -> str:
+    """How a merging step runs now: "export" (an ONNX export or a TorchScript trace records one
+    batch-generic graph of standard ops), "compile" (torch.compile traces; a C++ path is one opaque
+    custom op) or "eager"."""
+    if tracing_for_export():
+        return "export"
+    return "compile" if torch.compiler.is_compiling() else "eager"
 
 
 def dtype_name(dtype: torch.dtype) -> str:
@@ -137,6 +147,18 @@ class KernelPolicy:
     def _took(self, what: str) -> None:
         if not torch.compiler.is_compiling():  # a compiled graph's trace is not a call
             self.taken[what] = self.taken.get(what, 0) + 1
+
+    def attention_call(self, q: torch.Tensor, k: torch.Tensor) -> tuple[str, str]:
+        """(form, path) of one call of PAGTM's attention (q, k: [B, H, N, D]): :func:`call_form`, and
+        :meth:`attention_route`'s path, or "torch" under an export (recorded as a fallback: the
+        graph holds standard ops only)."""
+        form = call_form()
+        if form != "export":
+            return form, self.attention_route(q, k)
+        path = self.attention_path(q.dtype)
+        if path not in (None, "torch"):
+            self._took(f"attention {path} -> torch under export (one graph of standard ops)")
+        return form, "torch"
 
     def attention_route(self, q: torch.Tensor, k: torch.Tensor) -> str:
         """The path one call of PAGTM's attention takes (q, k: [B, H, N, D]): the policy's path for

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from ..kernels import ops, sdpa
-from ..kernels.policy import KernelPolicy, exporting, tracing_for_export
+from ..kernels.policy import KernelPolicy, call_form
 
 
 @dataclass
@@ -40,8 +40,6 @@ EXPLICIT_CHUNK_BYTES = 4 << 20
 # so larger chunks only save op calls (informal A/B runs: chunk size made no difference beyond noise).
 FUSED_CHUNK_BYTES = 32 << 20
 
-
-_tracing_for_export, _exporting = tracing_for_export, exporting  # the kernels' helpers, one home
 
 def map_batch_chunks(fn, per_image_bytes: int, budget: int, *tensors: Tensor | None):
     """fn over batch chunks of ``tensors`` (first dim B, None passed through) whose working set
@@ -159,10 +157,10 @@ def attention(
         out = probs @ v
         extras.probs = probs
     elif return_importance:
-        path = "torch" if kernels is None else kernels.attention_route(q, k)
-        if _tracing_for_export():  # one batch-generic graph of standard ops
+        form, path = (call_form(), "torch") if kernels is None else kernels.attention_call(q, k)
+        if form == "export":  # one batch-generic graph of standard ops (path is "torch")
             out, extras.importance = _explicit(q, k, v, scale, key_bias)
-        elif torch.compiler.is_compiling():  # an opaque op: inductor's own softmax is slower here
+        elif form == "compile":  # an opaque op: inductor's own softmax is slower here
             out, extras.importance = torch.ops.pagtm.attention_importance(q, k, v, scale, key_bias, path)
         else:
             out, extras.importance = explicit_attention(q, k, v, scale, key_bias, path)

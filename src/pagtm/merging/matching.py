@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .attention import _exporting
+from ..kernels.policy import exporting
 
 
 def unmasked_in_order(mask: Tensor, count: int) -> Tensor:
@@ -116,7 +116,7 @@ def batched_take(t: Tensor, idx: Tensor) -> Tensor:
     rows on the flattened batch, about 3x faster on CPU than gather with an expanded index.
     """
     b, n = t.shape[0], t.shape[1]
-    if b == 1 and not _exporting():  # one frame: no batch offsets to add (4 ops fewer per call)
+    if b == 1 and not exporting():  # one frame: no batch offsets to add (4 ops fewer per call)
         return t[0].index_select(0, idx[0]).unsqueeze(0)
     flat = (idx + torch.arange(b, device=idx.device).unsqueeze(1) * n).reshape(-1)
     return t.reshape(b * n, *t.shape[2:]).index_select(0, flat).reshape(b, idx.shape[1], *t.shape[2:])

@@ -14,7 +14,8 @@ import math
 import torch
 from torch import Tensor
 
-from ..attention import _exporting, map_batch_chunks
+from ...kernels.policy import exporting
+from ..attention import map_batch_chunks
 from ..base import ReductionMethod
 from ..config import Option
 from ..registry import register
@@ -50,7 +51,7 @@ def energy_scores(keys: Tensor, margin: float, alpha: float, form: str = "code")
             f = torch.where(sim >= margin, sim, low)
             return (f.sum(dim=-1) - f.diagonal(dim1=1, dim2=2)) / n  # no self-edges
 
-        if _exporting():  # one batch-generic graph
+        if exporting():  # one batch-generic graph
             return energy(k)
         return map_batch_chunks(energy, n * n * k.element_size(), ENERGY_CHUNK_BYTES, k)
 
