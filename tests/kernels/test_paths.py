@@ -150,7 +150,7 @@ def test_pagtm_selection_op_equals_its_torch_ops(vits14, image):
 def test_fused_cosine_selection_gives_the_torch_numbers(vits14, image, dtype):
     """ToMe's key-cosine matching in C++ (the keys' head mean, cosine_pairs, and with the fused
     merge the whole step as bipartite_step) gives bitwise the torch path's tokens and source map
-    for every method that keeps it; bf16 keys stay in torch ops."""
+    for every method that keeps it; bf16 keys are upcast, as the torch path scores in float32."""
     step = f"cosine selection fused ({NAMES[dtype]} activations)"
     why = select_unavailable("fused")
     if why is not None:
@@ -176,11 +176,10 @@ def test_fused_cosine_selection_gives_the_torch_numbers(vits14, image, dtype):
                 build._state["ops"] = real
         for a, b in zip(out["torch"], out["fused"]):
             assert torch.equal(a, b), (method, kw, merge)
-    if dtype == torch.float32:  # ToMe with the fused merge: one op per block; PiToMe's and Top-K's splits: two
-        assert {"head_mean", "cosine_pairs", "bipartite_step"} <= set(ran), ran
-        assert set(ran) <= {"head_mean", "cosine_pairs", "bipartite_step", "merge_apply"}, ran
-    else:
-        assert set(ran) <= {"merge_apply"}, ran
+    # ToMe with the fused merge: one op per block; PiToMe's and Top-K's splits: two. The keys' head
+    # mean is fused in float32 only (bf16 keys: torch's mean, then upcast for the scores).
+    steps = {"cosine_pairs", "bipartite_step"} | ({"head_mean"} if dtype == torch.float32 else set())
+    assert steps <= set(ran) <= steps | {"merge_apply"}, ran
     KERNEL_PATHS[step] = f"ran: {len(cases)} method settings bitwise equal to the torch selection"
 
 

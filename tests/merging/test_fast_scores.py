@@ -84,6 +84,21 @@ def test_select_is_float32_under_bf16_autocast():
     assert torch.equal(want, got)
 
 
+def test_key_cosine_is_float32_under_bf16_autocast():
+    """ToMe's key cosine (the base class's scores, which ToFu keeps) scores bf16 keys in float32:
+    under autocast the pairs are those of the same keys upcast, and the scores are float32."""
+    from pagtm.merging.base import ReductionMethod, cosine_scores
+
+    method = ReductionMethod(MergeConfig(method="tome", r=0.5), 12)
+    keys, importance, state, src, dst = _inputs(3, torch.float32)
+    kb = keys.bfloat16()
+    want = _pairs(*method.select(5, kb.float(), importance, state, src, dst, 40))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert cosine_scores(kb, src, dst).dtype == torch.float32
+        got = _pairs(*method.select(5, kb, importance, state, src, dst, 40))
+    assert torch.equal(want, got)
+
+
 def test_reduced_precision_matmul_falls_back_to_exact_distances():
     pos = torch.stack([torch.randperm(529) for _ in range(2)])
     src, dst = torch.arange(1, 529, 2).expand(2, -1), torch.arange(0, 529, 2).expand(2, -1)

@@ -116,7 +116,7 @@ def test_localize_gives_evals_recall_at_1(tmp_path, gardens):
     db = _folder(tmp_path, gardens, "day_left", 24, "db")
     q = _folder(tmp_path, gardens, "day_right", 24, "q")
     runner = CliRunner()
-    common = ["--method", "tome", "--r", "0.5", "--size", "224"]
+    common = ["--method", "tome", "--r", "0.5", "--size", "112"]
     res = runner.invoke(main, ["eval", "--data", f"{db}:{q}", "--agg", "gem", "--out", str(tmp_path / "ev"),
                                "--no-cache", *common])
     assert res.exit_code == 0, res.output

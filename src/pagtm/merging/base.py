@@ -12,10 +12,19 @@ from .matching import MergeFn, batched_take, make_merge, prune, select_pairs, sp
 from .state import TokenState
 
 
+def score_dtype(keys: Tensor) -> torch.dtype:
+    """The dtype pair scores are computed in: float32 for 16-bit keys (bf16 cosines of nearby
+    tokens tie often, and the pairs are few), the keys' own otherwise."""
+    return torch.promote_types(keys.dtype, torch.float32)
+
+
 def cosine_scores(keys: Tensor, src: Tensor, dst: Tensor) -> Tensor:
-    """Cosine similarity of head-averaged keys. keys: [B, n, D] -> [B, ns, nd]."""
-    k = keys / keys.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return batched_take(k, src) @ batched_take(k, dst).transpose(1, 2)
+    """Cosine similarity of head-averaged keys, in :func:`score_dtype` (under autocast too).
+    keys: [B, n, D] -> [B, ns, nd]."""
+    with torch.autocast(keys.device.type, enabled=False):
+        k = keys.to(score_dtype(keys))
+        k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return batched_take(k, src) @ batched_take(k, dst).transpose(1, 2)
 
 
 class ReductionMethod:
@@ -95,12 +104,14 @@ class ReductionMethod:
               src_idx: Tensor, dst_idx: Tensor, m: int) -> tuple[Tensor, Tensor]:
         """The m merging pairs as token indices (src [B, m], dst [B, m]) among the candidates.
         A method that keeps ToMe's key cosine (``scores`` and ``select`` not overridden) runs it
-        in one C++ op where the patch's policy says ``select="fused"`` (eager float32 on the CPU;
-        the same pairs, :func:`pagtm.kernels.ops.cosine_pairs`)."""
+        in one C++ op where the patch's policy says ``select="fused"`` (eager float32 scores on the
+        CPU, 16-bit keys upcast; the same pairs, :func:`pagtm.kernels.ops.cosine_pairs`)."""
         cls = type(self)
+        dtype = score_dtype(keys)
         if (cls.scores is ReductionMethod.scores and cls.select is ReductionMethod.select
-                and self.kernels is not None and self.kernels.fused_select(keys, dst_idx.shape[1])):
-            return ops.cosine_pairs(keys, src_idx, dst_idx, m)
+                and self.kernels is not None and self.kernels.fused_select(keys, dst_idx.shape[1], dtype=dtype)):
+            with torch.autocast(keys.device.type, enabled=False):  # the op's own matmul in float32
+                return ops.cosine_pairs(keys.to(dtype), src_idx, dst_idx, m)
         src_pick, dst_pick = self.select(layer, keys, importance, state, src_idx, dst_idx, m)
         return src_idx.gather(1, src_pick), dst_idx.gather(1, dst_pick)
 
@@ -129,13 +140,13 @@ class ReductionMethod:
     def _one_op_step(self, layer: int, x: Tensor, keys: Tensor, fn: MergeFn, k: int) -> bool:
         """Whether this step is ToMe's matching end to end (the default split, scores and selection,
         nothing protected, a mean or prune merge, no history) on a path the C++ step op takes:
-        the policy's ``select`` and ``merge`` both "fused", eager float32 keys on the CPU."""
+        the policy's ``select`` and ``merge`` both "fused", eager on the CPU (scores in float32)."""
         cls = type(self)
         base = ReductionMethod
         return (cls.candidates is base.candidates and cls.scores is base.scores and cls.select is base.select
                 and cls.pairs is base.pairs and not (self.protects(self.cfg, layer) and k > 0) and not self.cfg.record
                 and not self.needs_importance(layer) and fn in (weighted_mean, prune)
-                and self._fused_merge(x) and self.kernels.fused_select(keys))
+                and self._fused_merge(x) and self.kernels.fused_select(keys, dtype=score_dtype(keys)))
 
     def attention_request(self, layer: int) -> dict[str, bool]:
         """Side outputs the attention of block ``layer`` must return."""
@@ -162,9 +173,10 @@ class ReductionMethod:
         if self._one_op_step(layer, x, extras.keys, fn, k):
             # split, pairs and merge in one C++ op: the numbers of the steps below (csrc/cosine_pairs.cpp)
             weights = self.merge_weights(layer, state, None)
-            x, state.size, state.pos, state.assign, _, _ = ops.bipartite_step(
-                x, extras.keys, weights, state.size, state.pos, state.assign, m, P, self.cfg.token_order == "tome",
-                "mean" if fn is weighted_mean else "prune")
+            with torch.autocast(x.device.type, enabled=False):  # the op's own matmul in float32
+                x, state.size, state.pos, state.assign, _, _ = ops.bipartite_step(
+                    x, extras.keys.to(score_dtype(extras.keys)), weights, state.size, state.pos, state.assign, m, P,
+                    self.cfg.token_order == "tome", "mean" if fn is weighted_mean else "prune")
             state.merged = True
             return x
         keys = extras.keys[:, P:]
