@@ -17,7 +17,7 @@ from .options import (POSITIVE, _check_configs, _check_method_options, _check_mo
 @click.argument("name", type=click.Choice(["gardens-point", "nordland", "corridor"]))
 @click.argument("folder", type=click.Path(file_okay=False))
 def download_cmd(name, folder):
-    """Fetch a public benchmark into FOLDER, verified by checksum (resumable)."""
+    """Fetch a public benchmark into FOLDER (pooch), verified by checksum; a rerun keeps the files it has."""
     from ..vpr.download import DATASETS, download
 
     path = download(name, folder)
