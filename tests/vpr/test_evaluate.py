@@ -54,7 +54,7 @@ def test_table_reports_intervals_paired_tests_and_fidelity(gardens, vits14, tmp_
     from pagtm.vpr.evaluate import evidence_markdown, paired_tests
 
     ds = gardens_point(gardens).subset(8)
-    ev = Evaluator(vits14, ds, Setup(aggregators=["cls", "mean"], image_size=224, batch_size=8, cache_dir=None))
+    ev = Evaluator(vits14, ds, Setup(aggregators=["cls", "mean"], image_size=112, batch_size=8, cache_dir=None))
     results = table(ev, ["none", "tome", "pagtm"], [0.0, 0.5])
     tome0 = results[1]
     assert tome0.r == 0.0 and all(v < 1e-9 for v in tome0.drift.values())  # r = 0: nothing changes
