@@ -63,12 +63,6 @@ def tracing_for_export() -> bool:
     return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
 
 
-def exporting() -> bool:
-    """Whether a trace records the ops instead of running them: an export, or torch.compile.
-    Such a graph stays batch-generic (no one-frame shortcut, no batch chunking)."""
-    return tracing_for_export() or torch.compiler.is_compiling()
-
-
 def call_form() -> str:
     """How a merging step runs now: "export" (an ONNX export or a TorchScript trace records one
     batch-generic graph of standard ops), "compile" (torch.compile traces; a C++ path is one opaque
@@ -76,6 +70,12 @@ def call_form() -> str:
     if tracing_for_export():
         return "export"
     return "compile" if torch.compiler.is_compiling() else "eager"
+
+
+def exporting() -> bool:
+    """Whether a trace records the ops instead of running them (:func:`call_form` not "eager"):
+    such a graph stays batch-generic (no one-frame shortcut, no batch chunking)."""
+    return call_form() != "eager"
 
 
 def dtype_name(dtype: torch.dtype) -> str:
@@ -156,7 +156,7 @@ class KernelPolicy:
         if form != "export":
             return form, self.attention_route(q, k)
         path = self.attention_path(q.dtype)
-        if path not in (None, "torch"):
+        if path != "torch":
             self._took(f"attention {path} -> torch under export (one graph of standard ops)")
         return form, "torch"
 

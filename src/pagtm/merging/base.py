@@ -18,12 +18,18 @@ def score_dtype(keys: Tensor) -> torch.dtype:
     return torch.promote_types(keys.dtype, torch.float32)
 
 
+def unit_keys(keys: Tensor) -> Tensor:
+    """keys: [B, n, D] in :func:`score_dtype`, each row scaled to unit norm (the cosine's factors;
+    call it where autocast is off, as the matmul that follows must be)."""
+    k = keys.to(score_dtype(keys))
+    return k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
 def cosine_scores(keys: Tensor, src: Tensor, dst: Tensor) -> Tensor:
     """Cosine similarity of head-averaged keys, in :func:`score_dtype` (under autocast too).
     keys: [B, n, D] -> [B, ns, nd]."""
     with torch.autocast(keys.device.type, enabled=False):
-        k = keys.to(score_dtype(keys))
-        k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        k = unit_keys(keys)
         return batched_take(k, src) @ batched_take(k, dst).transpose(1, 2)
 
 

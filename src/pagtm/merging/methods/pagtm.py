@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from ...kernels import ops
-from ..base import ReductionMethod, cosine_scores
+from ..base import ReductionMethod, cosine_scores, score_dtype, unit_keys
 from ..matching import batched_take as batched_rows, select_pairs
 from ..config import Option
 from ..registry import register
@@ -163,10 +163,10 @@ class PAGTM(ReductionMethod):
         distances on the fly, each row read once) where the patch's policy says ``select="fused"``;
         ``select="torch"``, compiled graphs and exports take the torch ops below.
         """
-        dtype = torch.promote_types(keys.dtype, torch.float32)  # float32 for bf16/fp16 activations
+        dtype = score_dtype(keys)  # float32 for bf16/fp16 activations
         with torch.autocast(keys.device.type, enabled=False):  # float32 pair scores under autocast too
             dst_bias, src_bias = self._penalty_terms(layer, importance, src, dst, dtype)
-            ks, kd = self._unit_keys(keys, src, dst, dtype)
+            ks, kd = self._unit_keys(keys, src, dst)
             if self.kernels is not None and self.kernels.fused_select(keys, dtype=dtype):
                 return self._select_fused(ks, kd, state, src, dst, dst_bias, src_bias, m)
             return self._select_torch(ks, kd, state, src, dst, dst_bias, src_bias, m, dtype)
@@ -186,14 +186,12 @@ class PAGTM(ReductionMethod):
         b = (0.5 * cfg.lambda_att) / (hi - lo + cfg.eps)  # [B]
         return -b[:, None] * i_dst, -b[:, None] * i_src
 
-    def _unit_keys(self, keys: Tensor, src: Tensor, dst: Tensor,
-                   dtype: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
-        """Unit-norm keys of the sources [B, ns, D] and destinations, transposed [B, D, nd], for
-        Eq. 2's cosine; (None, None) without the feature term."""
+    def _unit_keys(self, keys: Tensor, src: Tensor, dst: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        """Unit-norm keys (:func:`unit_keys`) of the sources [B, ns, D] and destinations, transposed
+        [B, D, nd], for Eq. 2's cosine; (None, None) without the feature term."""
         if not self.cfg.use_feat:
             return None, None
-        k = keys.to(dtype)
-        k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        k = unit_keys(keys)
         return batched_rows(k, src), batched_rows(k, dst).transpose(1, 2)
 
     def _select_fused(self, ks, kd, state: TokenState, src: Tensor, dst: Tensor, dst_bias, src_bias,

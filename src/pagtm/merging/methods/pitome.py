@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ...kernels.policy import exporting
 from ..attention import map_batch_chunks
-from ..base import ReductionMethod
+from ..base import ReductionMethod, unit_keys
 from ..config import Option
 from ..registry import register
 
@@ -35,10 +35,8 @@ def energy_scores(keys: Tensor, margin: float, alpha: float, form: str = "code")
     written): E_i = 1/n sum_{j != i} f_m(cos_ij), f_m(x) = x above the margin. Either way a token
     with few close neighbours has low energy. Float32 even under bf16 autocast: on CPU it is
     faster there (no conversions in the elementwise passes) and the ranking decides every merge."""
-    dtype = torch.promote_types(keys.dtype, torch.float32)
     with torch.autocast(keys.device.type, enabled=False):
-        k = keys.to(dtype)
-        k = k / k.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        k = unit_keys(keys)
         n = k.shape[1]
 
         def energy(kc: Tensor) -> Tensor:
