@@ -179,24 +179,27 @@ def _verify(path: Path, checksum: str) -> bool:
 
 
 def _fetch_verified(files: dict[str, tuple[str, str]], into: Path, progress: bool = False, processor=None,
-                    desc: str = "") -> list[Path]:
+                    desc: str = "") -> None:
     """Fetch ``files`` (name under ``into`` -> (url, checksum)) through pooch, each verified.
 
-    A file already there and intact is kept; a damaged one is fetched again. pooch downloads to a
-    temporary file beside the target, checks the hash and only then moves it into place, and
-    retries a dropped connection; a git blob hash (``gitsha1:``, which pooch does not know) is
-    checked here after the move, and a file that fails it is removed."""
+    pooch downloads to a temporary file beside the target, checks the hash and only then moves it
+    into place, retries a dropped connection, keeps a file already there whose hash holds and
+    fetches a damaged one again (then runs ``processor``). A git blob hash (``gitsha1:``), which
+    pooch does not know, is checked here, once on a file already there and once after the move;
+    a file that fails it is removed."""
     import pooch
 
-    registry = {name: (c if c.partition(":")[0] != "gitsha1" else None) for name, (_, c) in files.items()}
+    ours = {name for name, (_, c) in files.items() if c.partition(":")[0] == "gitsha1"}
+    registry = {name: (None if name in ours else c) for name, (_, c) in files.items()}
     fetcher = pooch.create(path=into, base_url="", registry=registry, urls={n: u for n, (u, _) in files.items()},
                            retry_if_failed=_RETRIES)
     downloader = pooch.HTTPDownloader(progressbar=progress, timeout=_TIMEOUT, headers={"User-Agent": "pagtm"})
-    out = []
     with _quiet_pooch():
         for name, (url, checksum) in tqdm(files.items(), desc=desc, unit="file", leave=False, disable=len(files) < 2):
             target = into / name
-            if target.is_file() and not _verify(target, checksum):
+            if name in ours and target.is_file():
+                if _verify(target, checksum):
+                    continue  # already here and intact
                 target.unlink()  # damaged: fetched again
             try:
                 with _http_errors(url):
@@ -204,12 +207,10 @@ def _fetch_verified(files: dict[str, tuple[str, str]], into: Path, progress: boo
             except ValueError as exc:  # pooch's hash mismatch (the temporary file is already gone)
                 raise DownloadError(f"{url}: checksum mismatch (expected {checksum}); nothing was kept, run the "
                                     f"command again ({exc})") from None
-            if not _verify(target, checksum):
+            if name in ours and not _verify(target, checksum):
                 target.unlink()
                 raise DownloadError(f"{url}: checksum mismatch (expected {checksum}); the damaged file was "
                                     "removed, run the command again")
-            out.append(target)
-    return out
 
 
 # -- GardensPoint (Zenodo) ---------------------------------------------------------------------------
