@@ -52,3 +52,9 @@ def write_json(path: str, out: dict) -> None:
     Path(path).write_text(json.dumps(out, indent=2))
     print(f"\nwrote {path}")
 
+
+def uptime() -> str:
+    """``uptime``'s line (the load beside a timed run), for the JSON."""
+    import subprocess
+
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import subprocess
 import sys
 
 import numpy as np
@@ -53,7 +52,7 @@ def main() -> None:
 
     base = load_model(args.model).eval()
     env = environment()
-    load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load = _timing.uptime()
     amp = torch.bfloat16 if args.dtype == "bf16" else None
     print(f"{args.model}, {args.size}x{args.size}, {args.dtype} eager, malloc: {malloc}, {machine_label(env)}, "
           f"{env['threads']} threads, torch {env['torch']}; {load}")

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import time
 
 import torch
 import torch.nn.functional as F
 
+import _timing
 from _timing import load_model, write_json
 from pagtm.bench.report import environment, machine_label
 from pagtm.merging.hosts import find_host
@@ -88,7 +88,7 @@ def main() -> None:
     if args.out:
         write_json(args.out, {"benchmark": "per_token", "model": args.model, "dtype": args.dtype,
                               "repeats": args.repeats, "env": env,
-                              "uptime": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip(),
+                              "uptime": _timing.uptime(),
                               "per_token_us": {str(n): per_token[n] for n in counts},
                               "seconds": {str(n): times[n] for n in counts}})
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -113,7 +112,7 @@ def main() -> None:
 
     base = load_model(args.model).eval()
     env = environment()
-    load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load = _timing.uptime()
     side = equal_flops_size(base, args.size, args.methods.split(",")[0], args.r)
     g = torch.Generator().manual_seed(0)
     full, small = torch.randn(1, 3, args.size, args.size, generator=g), torch.randn(1, 3, side, side, generator=g)

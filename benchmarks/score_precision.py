@@ -14,13 +14,13 @@ and the mean cosine between the bf16 and float32 CLS descriptors.
 from __future__ import annotations
 
 import argparse
-import subprocess
 from contextlib import contextmanager
 
 import torch
 
 import pagtm
 import pagtm.merging.base as base
+import _timing
 from _timing import write_json
 from pagtm.bench.report import environment, machine_label
 from precision_spread import identical_groups, merge_groups
@@ -78,7 +78,7 @@ def main() -> None:
     if args.out:
         write_json(args.out, {"benchmark": "score_precision", "data": ds.name, "images": len(imgs), "size": args.size,
                               "r": args.r, "env": env, "rows": rows,
-                              "uptime": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()})
+                              "uptime": _timing.uptime()})
 
 
 if __name__ == "__main__":

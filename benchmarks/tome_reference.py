@@ -21,7 +21,6 @@ import argparse
 import copy
 import importlib.util
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 from types import MethodType
@@ -108,7 +107,7 @@ def main() -> None:
     ideal = {k: full / count_flops(m, x1).gflops() for k, m in models.items() if k != "ToMe's code"}
     ideal["ToMe's code"] = ideal["pagtm ToMe"]
     env = environment()
-    load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load = _timing.uptime()
     amp = torch.bfloat16 if args.dtype == "bf16" else None
     print(f"{args.model}, {args.size}x{args.size}, r = {args.r:g}, {args.dtype} eager, malloc: {malloc}, "
           f"{machine_label(env)}, {env['threads']} threads, torch {env['torch']}; {load}\n"
