@@ -26,7 +26,8 @@ def test_mcnemar_known_values():
 
 def test_mcnemar_with_thousands_of_discordant_queries():
     """Beyond 1,023 discordant queries (2**n overflows a float) the exact p still comes out: it
-    equals the binomial tail summed in log space, and a very lopsided split gives 0 < p < 1e-300."""
+    equals the binomial tail summed in log space, and a very lopsided split gives p < 1e-300 (0.0: below
+    the smallest float)."""
     def log_space(n10, n01):
         n, k = n10 + n01, min(n10, n01)
         logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2) for i in range(k + 1)]
