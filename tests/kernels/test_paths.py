@@ -9,7 +9,7 @@ import torch
 import pagtm
 from pagtm.errors import InputError
 from pagtm.kernels import build
-from pagtm.kernels.policy import (ATTENTION_PATHS, DTYPES, SELECT_PATHS, KernelPolicy, attention_unavailable,
+from pagtm.kernels.policy import (ATTENTION_PATHS, DTYPES, PLAIN_PATHS, SELECT_PATHS, KernelPolicy, attention_unavailable,
                                   availability, merge_unavailable, resolve, select_unavailable)
 from tests.conftest import KERNEL_PATHS
 
@@ -58,8 +58,8 @@ class Spy:
         return lambda *a: self._ran.append(name) or op(*a)
 
 
-def _forward(model, image, kernels, dtype):
-    with torch.inference_mode(), pagtm.patched(model, "pagtm", 0.5, kernels=kernels):
+def _forward(model, image, kernels, dtype, method="pagtm", **options):
+    with torch.inference_mode(), pagtm.patched(model, method, 0.5, kernels=kernels, **options):
         policy = pagtm.context(model).kernels
         with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
             out = model.forward_features(image)["x_norm_clstoken"].float()
@@ -91,16 +91,97 @@ def test_each_attention_path_merges_as_torch(vits14, image, path, dtype):
     _check_against_torch(vits14, image, dtype, out, assign, ref, ref_assign, step)
 
 
-def _check_against_torch(model, image, dtype, out, assign, ref, ref_assign, step):
+def _check_against_torch(model, image, dtype, out, assign, ref, ref_assign, step, method="pagtm", **options):
     agree, err = same_groups(assign, ref_assign), (out - ref).abs().max().item()
     KERNEL_PATHS[step] = f"ran: {agree:.1%} of patches in the same merge group as torch, CLS within {err:.1e}"
     if dtype == torch.float32:
         assert agree == 1.0 and err < FP32_TOL, KERNEL_PATHS[step]
         return
-    fp32, fp32_assign, _ = _forward(model, image, "torch", torch.float32)
+    fp32, fp32_assign, _ = _forward(model, image, "torch", torch.float32, method, **options)
     noise_agree, noise_err = same_groups(ref_assign, fp32_assign), (ref - fp32).abs().max().item()
     KERNEL_PATHS[step] += f" (torch {NAMES[dtype]} against fp32: {noise_agree:.1%}, {noise_err:.1e})"
     assert err <= 1.5 * noise_err and 1 - agree <= 1.5 * (1 - noise_agree) + 0.02, KERNEL_PATHS[step]
+
+
+# ToMe at its defaults (the key bias of proportional attention in every merged block) and PAGTM's
+# stage schedule (blocks between its merges need no importance)
+PLAIN_CASES = [("tome", {}), ("pagtm", {"schedule": "stages"})]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
+@pytest.mark.parametrize("path", [p for p in ATTENTION_PATHS if p != "torch"])
+def test_explicit_attention_without_importance_merges_as_sdpa(vits14, image, path, dtype):
+    """``plain="explicit"`` runs the requested attention kernel where merged blocks need no
+    importance, against the torch reference (SDPA there), within the bars above."""
+    step = f"{NAMES[dtype]} attention without importance explicit along {path}"
+    why = attention_unavailable(path, dtype)
+    if why is not None:
+        KERNEL_PATHS[step] = f"skipped: {why}"
+        pytest.skip(why)
+    real = build._state["ops"]
+    outcomes = []
+    for method, options in PLAIN_CASES:
+        ran = []
+        ref, ref_assign, _ = _forward(vits14, image, "torch", dtype, method, **options)
+        build._state["ops"] = Spy(real, ran)
+        try:
+            out, assign, policy = _forward(vits14, image, {"attention": path, "select": "torch", "merge": "torch",
+                                                           "plain": "explicit", "pad_keys": False},
+                                           dtype, method, **options)
+        finally:
+            build._state["ops"] = real
+        assert policy.plain[dtype] == "explicit" and policy.key(dtype)["plain"] == "explicit"
+        assert policy.key(dtype, attention=False)["attention"] == path  # what the plain calls ran
+        want = {"fused": "softmax_colsum_", "per-head": "attention_colsum"}.get(path, "attention_colsum_brgemm")
+        called = [name for name in ran if name != "brgemm_packs"]
+        assert called and set(called) == {want}, (method, ran)
+        _check_against_torch(vits14, image, dtype, out, assign, ref, ref_assign, step, method, **options)
+        outcomes.append(f"{method} {KERNEL_PATHS[step]}")
+    KERNEL_PATHS[step] = "; ".join(outcomes)
+
+
+def test_auto_runs_the_attention_without_importance_explicitly_where_brgemm_runs(vits14, image, monkeypatch):
+    """The measured rule (docs/performance.md): "auto" takes the explicit kernel for attention
+    without importance where the attention step's path is a brgemm kernel, SDPA elsewhere; "torch"
+    and ``plain="sdpa"`` keep SDPA, and ToMe then needs no attention path at all."""
+    monkeypatch.delenv("PAGTM_KERNELS", raising=False)
+    policy = resolve("auto", needs_attention=False)
+    for d in DTYPES:
+        brgemm = policy.attention[d] in ("brgemm", "brgemm-fp32")
+        assert policy.plain[d] == ("explicit" if brgemm else "sdpa"), d
+        assert brgemm or policy.attention[d] == "torch"  # a path no call runs is not named
+    for request in ("torch", {"plain": "sdpa"}):
+        off = resolve(request, needs_attention=False)
+        assert set(off.plain.values()) == {"sdpa"} and set(off.attention.values()) == {"torch"}
+        assert "attention without importance sdpa" in off.describe()
+    with pytest.raises(ValueError, match="plain takes sdpa, explicit or auto"):
+        resolve({"plain": "flash"})
+    from pagtm.kernels.policy import parse_request
+
+    assert parse_request("plain=sdpa") == {"plain": "sdpa"}
+
+
+def test_the_attention_without_importance_takes_sdpa_under_export_and_autograd(vits14, image, kernel, monkeypatch):
+    """An export records SDPA (a standard op) and autograd runs it (the kernels have no backward),
+    each a reported fallback; the recorded numbers are the eager ones to float32 rounding."""
+    from pagtm.kernels import policy as P
+
+    pagtm.apply(vits14, "tome", 0.5, kernels={"plain": "explicit"})
+    try:
+        policy = pagtm.context(vits14).kernels
+        with torch.no_grad():
+            eager = vits14.forward_features(image)["x_norm_clstoken"]
+            assert policy.taken == {}
+            monkeypatch.setattr(P, "tracing_for_export", lambda: True)
+            recorded = vits14.forward_features(image)["x_norm_clstoken"]
+            monkeypatch.undo()
+        assert "attention without importance explicit -> sdpa under export" in policy.describe()
+        assert torch.allclose(recorded, eager, atol=1e-4)
+        x = image.clone().requires_grad_(True)
+        vits14.forward_features(x)["x_norm_clstoken"].sum().backward()
+        assert x.grad is not None and "attention without importance explicit -> sdpa under autograd" in policy.describe()
+    finally:
+        pagtm.remove(vits14)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
@@ -334,17 +415,20 @@ def test_policy_is_resolved_once_and_reported(vits14, monkeypatch):
     monkeypatch.setenv("PAGTM_KERNELS", "torch")  # the default request
     assert resolve().request == "torch"
     tome = pagtm.apply(vits14, "tome", 0.5)
-    try:  # ToMe needs neither PAGTM's attention nor its pair selection
+    try:  # ToMe needs neither PAGTM's attention nor its pair selection (the default request is "torch")
         assert set(pagtm.context(tome).kernels.attention.values()) == {"torch"}
+        assert set(pagtm.context(tome).kernels.plain.values()) == {"sdpa"}
     finally:
         pagtm.remove(vits14)
 
 
 def test_every_step_is_listed(kernel):
     table = availability()
-    assert set(table) == {"fp32 attention", "bf16 attention", "fp16 attention", "pair selection", "merge"}
+    assert set(table) == {"fp32 attention", "bf16 attention", "fp16 attention", "pair selection", "merge",
+                          "attention without importance"}
+    assert set(table["attention without importance"]) == set(PLAIN_PATHS)
     assert set(table["pair selection"]) == set(SELECT_PATHS) and set(table["merge"]) == {"torch", "fused"}
-    assert all(set(v) == set(ATTENTION_PATHS) for k, v in table.items() if k.endswith("attention"))
+    assert all(set(v) == set(ATTENTION_PATHS) for k, v in table.items() if k.endswith(" attention"))
 
 
 def test_the_first_patch_on_a_fresh_machine_does_not_wait_for_the_compiler(vits14, image, monkeypatch):

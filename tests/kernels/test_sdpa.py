@@ -73,14 +73,16 @@ def test_the_policy_pads_reduced_precision_on_the_cpu_only(key_lengths, monkeypa
 def test_a_merged_bf16_forward_pads_its_merging_blocks(vits14, method, key_lengths):
     """Under bf16 autocast every SDPA call of a merged ViT-S sees a key count that is a multiple
     of 16 (ToMe: proportional attention's bias and the padding in one mask; PAGTM: its blocks
-    without importance), and the features match the unpadded run to bf16 rounding."""
+    without importance; ``plain="sdpa"``, as "auto" takes it where no brgemm kernel runs), and
+    the features match the unpadded run to bf16 rounding."""
     x = torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(0))
-    with torch.inference_mode(), pagtm.patched(vits14, method, r=0.5), torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.inference_mode(), pagtm.patched(vits14, method, r=0.5, kernels={"plain": "sdpa"}), \
+            torch.autocast("cpu", dtype=torch.bfloat16):
         padded = vits14.forward_features(x)["x_norm_clstoken"].float()
         tokens = [t + 1 for t in pagtm.last_state(vits14).tokens_per_layer]
         assert key_lengths and all(n % 16 == 0 for n in key_lengths), key_lengths
         assert any(n % 16 for n in tokens)  # the schedule does visit counts off the multiple
-    with torch.inference_mode(), pagtm.patched(vits14, method, r=0.5, kernels={"pad_keys": False}), \
+    with torch.inference_mode(), pagtm.patched(vits14, method, r=0.5, kernels={"plain": "sdpa", "pad_keys": False}), \
             torch.autocast("cpu", dtype=torch.bfloat16):
         plain = vits14.forward_features(x)["x_norm_clstoken"].float()
     assert F.cosine_similarity(padded, plain).min().item() > 0.999

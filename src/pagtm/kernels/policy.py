@@ -17,12 +17,17 @@ report cannot name a path other than the one that ran. Three steps have choices:
 - ``merge``: every method's merge step once the pairs are chosen (new token order, the merged
   tokens, sizes, positions, source map), ``"torch"`` ops or the ``"fused"`` C++ pass (one op
   instead of about fifty: what a merge costs at batch 1), the same numbers;
+- ``plain``: the attention of merged blocks that need no importance (ToMe, ToFu, PiToMe, Top-K,
+  and PAGTM's blocks between merges), per activation dtype: ``"sdpa"`` (PyTorch's SDPA, the
+  reference) or ``"explicit"`` (the ``attention`` step's path for that dtype, its importance
+  unused; "auto" takes it where that path is a brgemm kernel, measured faster than SDPA at batch
+  1 and 8); an export or a compiled graph runs SDPA;
 - ``pad_keys``: SDPA's keys padded to a multiple of 16 in bf16/fp16 on the CPU (:mod:`.sdpa`).
 
 ``kernels`` is ``"auto"`` (the fastest path this machine runs, per dtype), the name of one
 attention path (also sets ``select`` and ``merge``: "torch" for "torch", else "fused"), a dict of
-any of ``attention`` (a name, or {dtype: name}), ``select``, ``merge`` and ``pad_keys`` (the rest as
-"auto"), or a
+any of ``attention`` (a name, or {dtype: name}), ``select``, ``merge``, ``plain`` and ``pad_keys``
+(the rest as "auto"), or a
 ``KernelPolicy``. Asking for a path this machine cannot run for any dtype is a ValueError that
 says why; a path requested for a dtype it cannot run is an error at the forward that would need
 it, naming the dtype and the reason. Compiled graphs run the chosen attention path as one opaque
@@ -48,6 +53,12 @@ from . import build, ops
 ATTENTION_PATHS = ("torch", "fused", "per-head", "brgemm", "brgemm-fp32")
 SELECT_PATHS = ("torch", "fused")
 MERGE_PATHS = ("torch", "fused")
+PLAIN_PATHS = ("sdpa", "explicit")
+STEPS = ("attention", "select", "merge", "plain", "pad_keys")
+# "auto" runs the attention without importance explicitly where the attention step's path is one of
+# these: per call 20-40% faster than SDPA at batch 1 and 8, float32 and bf16, 6 and 12 heads on the
+# AVX512-BF16 EPYC (benchmarks/attention_lengths.py, docs/performance.md)
+_EXPLICIT_PLAIN = ("brgemm", "brgemm-fp32")
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 REDUCED = (torch.bfloat16, torch.float16)
 # "auto": the first path that runs, per dtype (measured: benchmarks/attention_lengths.py, docs/performance.md)
@@ -140,6 +151,7 @@ class KernelPolicy:
     pad_keys: bool
     refused: Mapping[torch.dtype, str] = field(default_factory=dict)
     merge: str = "torch"
+    plain: Mapping[torch.dtype, str] = field(default_factory=dict)  # dtype -> "sdpa" or "explicit"; absent: "sdpa"
     note: str = ""  # why "auto" took other paths than it would on this machine (e.g. a build under way)
     # every fallback a call took (what -> number of calls): the routes below record them, describe() reports them
     taken: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
@@ -175,6 +187,24 @@ class KernelPolicy:
                        f"{q.shape[-1]} not 16-64)")
             return "fused"
         return path
+
+    def plain_route(self, q: torch.Tensor, k: torch.Tensor) -> str | None:
+        """The explicit path one call of the attention without importance takes (q, k: [B, H, N,
+        D]), or None for SDPA: None where ``plain`` is "sdpa" for q's dtype; else
+        :meth:`attention_route`'s path, or SDPA as a recorded fallback under an export (a graph of
+        standard ops) or autograd (the kernels have no backward). A compiled graph runs SDPA."""
+        if self.plain.get(q.dtype, "sdpa") != "explicit":
+            return None
+        form = call_form()
+        if form == "export":
+            self._took("attention without importance explicit -> sdpa under export (one graph of standard ops)")
+            return None
+        if form == "compile":
+            return None
+        if torch.is_grad_enabled() and (q.requires_grad or k.requires_grad):
+            self._took("attention without importance explicit -> sdpa under autograd (the C++ kernels have no backward)")
+            return None
+        return self.attention_route(q, k)
 
     def fused_select(self, keys: torch.Tensor, n_dst: int | None = None, dtype: torch.dtype | None = None,
                      under_autocast: bool = True) -> bool:
@@ -229,13 +259,18 @@ class KernelPolicy:
         """Whether merging blocks pad SDPA's keys for activations of ``dtype``."""
         return self.pad_keys and torch.device(self.device).type == "cpu" and dtype in REDUCED
 
-    def key(self, dtype: torch.dtype, attention: bool = True, select: bool = True, merge: bool = True) -> dict:
+    def key(self, dtype: torch.dtype, attention: bool = True, select: bool = True, merge: bool = True,
+            plain: bool = True) -> dict:
         """Cache-key parts: what this policy runs for ``dtype`` (``attention``/``select``: whether the
-        configuration uses that step at all; unused steps are None, as are keys where padding never
-        applies), so results computed along different paths, which round differently, never mix."""
+        configuration uses that step at all, ``merge``/``plain``: whether its merge step / its
+        attention without importance can take the policy's path (not in a compiled graph); unused
+        steps are None, as are keys where padding never applies), so results computed along
+        different paths, which round differently, never mix."""
         reduced_cpu = torch.device(self.device).type == "cpu" and dtype in REDUCED
-        return {"attention": self.attention.get(dtype, "torch") if attention else None,
+        explicit = plain and self.plain.get(dtype, "sdpa") == "explicit"
+        return {"attention": self.attention.get(dtype, "torch") if attention or explicit else None,
                 "select": self.select if select else None, "merge": self.merge if merge else None,
+                "plain": ("explicit" if explicit else "sdpa") if plain else None,
                 "pad_keys": ("padded" if self.pad_keys else "unpadded") if reduced_cpu else None}
 
     def describe(self, dtype: torch.dtype | None = None) -> str:
@@ -247,8 +282,11 @@ class KernelPolicy:
             path = self.attention.get(d)
             parts.append(f"{dtype_name(d)} attention {path}" if path else
                          f"{dtype_name(d)} attention refused ({self.refused[d]})")
+        plain = sorted({self.plain.get(d, "sdpa") for d in dtypes})
+        plain_text = plain[0] if len(plain) == 1 else ", ".join(
+            f"{dtype_name(d)} {self.plain.get(d, 'sdpa')}" for d in dtypes)
         text = (f"kernels {self.request}: " + ", ".join(parts) + f", pair selection {self.select}"
-                + f", merge {self.merge}")
+                + f", merge {self.merge}, attention without importance {plain_text}")
         if any(self.pads_keys(d) for d in dtypes):
             text += ", SDPA keys padded to a multiple of 16"
         elif torch.device(self.device).type == "cpu" and any(d in REDUCED for d in dtypes):
@@ -304,9 +342,9 @@ def parse_request(text: str, source: str = "kernels") -> str | dict:
     for part in (p.strip() for p in text.split(",") if p.strip()):
         step, sep, value = part.partition("=")
         step, value = step.strip(), value.strip().lower()
-        if not sep or step not in ("attention", "select", "merge", "pad_keys"):
-            raise InputError(f"{source}={text!r}: {part!r} is not step=path (steps: attention, select, merge, "
-                             "pad_keys), e.g. select=torch,pad_keys=off")
+        if not sep or step not in STEPS:
+            raise InputError(f"{source}={text!r}: {part!r} is not step=path (steps: {', '.join(STEPS)}), "
+                             "e.g. select=torch,pad_keys=off")
         if step in spec:
             raise InputError(f"{source}={text!r}: {step} given twice")
         if step == "pad_keys":
@@ -363,28 +401,34 @@ def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | t
             fused = "torch" if request == "torch" else "fused"
             spec = {"attention": request, "select": fused, "merge": fused}
             if request == "torch":
-                spec["pad_keys"] = False
+                spec["pad_keys"], spec["plain"] = False, "sdpa"
         elif kernels is None:
             raise InputError(f"{ENV_REQUEST}={request!r} (the environment's kernel request): choose 'auto' or one of "
                              f"{', '.join(ATTENTION_PATHS)}, or unset {ENV_REQUEST}")
         else:
             raise InputError(f"kernels={request!r}: choose 'auto' or one of {', '.join(ATTENTION_PATHS)}, or a dict "
-                             "of attention, select and pad_keys")
+                             f"of {', '.join(STEPS)}")
     elif isinstance(request, Mapping):
-        unknown = set(request) - {"attention", "select", "merge", "pad_keys"}
+        unknown = set(request) - set(STEPS)
         if unknown:
-            raise ValueError(f"kernels: unknown step(s) {', '.join(sorted(unknown))}; the steps are attention, select, "
-                             "merge, pad_keys")
+            raise ValueError(f"kernels: unknown step(s) {', '.join(sorted(unknown))}; the steps are {', '.join(STEPS)}")
         spec = dict(request)
     else:
         raise TypeError(f"kernels must be a name, a dict or a KernelPolicy, not {type(request).__name__}")
 
+    want_plain = spec.get("plain")
+    if want_plain not in (None, "auto") + PLAIN_PATHS:
+        raise ValueError(f"kernels={label!r}: plain takes {', '.join(PLAIN_PATHS)} or auto, not {want_plain!r}")
     attention: dict[torch.dtype, str | None] = {}
     refused: dict[torch.dtype, str] = {}
+    plain: dict[torch.dtype, str] = {}
     asked = spec.get("attention")
+    # the attention path is needed by PAGTM's importance, and by the attention without importance
+    # of any merging model unless that is SDPA by request
+    uses_path = needs_attention or (needs_merge and want_plain != "sdpa")
     for d in DTYPES:
         want = asked.get(d) if isinstance(asked, Mapping) else asked
-        if not needs_attention:
+        if not uses_path:
             attention[d] = "torch"
         elif want is None or want == "auto":
             attention[d] = _auto_attention(d, device)
@@ -393,7 +437,12 @@ def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | t
             attention[d] = want if why is None else None
             if why is not None:
                 refused[d] = why
-    if needs_attention and asked not in (None, "auto") and all(attention[d] is None for d in DTYPES):
+        if needs_merge and attention[d] is not None:
+            plain[d] = (want_plain if want_plain in PLAIN_PATHS else
+                        "explicit" if attention[d] in _EXPLICIT_PLAIN else "sdpa")
+        if not needs_attention and plain.get(d) != "explicit" and attention[d] is not None:
+            attention[d] = "torch"  # no call runs it
+    if uses_path and asked not in (None, "auto") and all(attention[d] is None for d in DTYPES):
         raise ValueError(f"kernels={label!r}: " + "; ".join(sorted(set(refused.values()))))
 
     select = _torch_or_fused(spec.get("select"), needs_select, select_unavailable, device, label)
@@ -402,7 +451,7 @@ def resolve(kernels: str | Mapping | KernelPolicy | None = None, device: str | t
     if pad not in (None, "auto", True, False):
         raise ValueError(f"kernels: pad_keys must be True, False or 'auto', got {pad!r}")
     pad_keys = True if pad in (None, "auto") else bool(pad)
-    return KernelPolicy(label, device, attention, select, pad_keys, refused, merge)
+    return KernelPolicy(label, device, attention, select, pad_keys, refused, merge, plain)
 
 
 def availability(device: str | torch.device = "cpu") -> dict[str, dict[str, str | None]]:
@@ -414,4 +463,5 @@ def availability(device: str | torch.device = "cpu") -> dict[str, dict[str, str 
         out[f"{dtype_name(d)} attention"] = {p: attention_unavailable(p, d, device) for p in ATTENTION_PATHS}
     out["pair selection"] = {p: select_unavailable(p, device) for p in SELECT_PATHS}
     out["merge"] = {p: merge_unavailable(p, device) for p in MERGE_PATHS}
+    out["attention without importance"] = {p: None for p in PLAIN_PATHS}  # explicit: along the attention path
     return out

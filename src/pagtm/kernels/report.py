@@ -34,6 +34,9 @@ def machine_report(build: bool = True) -> list[str]:
     policy = resolve(None, "cpu")
     chosen = {f"{name} attention": policy.attention[d] for d, name in zip(DTYPES, ("fp32", "bf16", "fp16"))}
     chosen["pair selection"], chosen["merge"] = policy.select, policy.merge
+    plain = set(policy.plain.values())
+    if len(plain) == 1:  # else describe() below names it per dtype
+        chosen["attention without importance"] = plain.pop()
     for step, paths in availability("cpu").items():
         cells = [f"{p}{' (chosen)' if chosen.get(step) == p else ''}" if why is None else f"{p}: no, {why}"
                  for p, why in paths.items()]

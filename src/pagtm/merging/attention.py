@@ -137,11 +137,11 @@ def attention(
     """Multi-head attention of q, k, v: [B, H, N, D] -> ([B, N, H*D] before the output projection, extras).
 
     key_bias: [B, N] added to the logits of every query for each key (ToMe's proportional
-    attention passes log(size)). Uses SDPA (``sdpa.attention``) unless probabilities are needed: the full tensor
-    (``return_probs``, for figures) or their mean received per token (``return_importance``,
-    PAGTM), both from one explicit softmax whose result also gives the output. ``kernels``: the
-    patch's policy (which path the explicit attention takes, whether SDPA pads keys); None: the
-    torch reference paths.
+    attention passes log(size)). Where probabilities are needed, the full tensor (``return_probs``,
+    for figures) or their mean received per token (``return_importance``, PAGTM), one explicit
+    softmax gives them and the output; otherwise SDPA (``sdpa.attention``) or the explicit kernel,
+    as the policy's ``plain`` step says. ``kernels``: the patch's policy (which path the explicit
+    attention takes, whether SDPA pads keys); None: the torch reference paths.
     """
     B, heads, N, D = q.shape
     scale = D**-0.5
@@ -165,8 +165,12 @@ def attention(
         else:
             out, extras.importance = explicit_attention(q, k, v, scale, key_bias, path)
     else:
-        pad = kernels is not None and kernels.pads_keys(q.dtype)  # the CPU kernel's multiple in bf16/fp16
-        out = sdpa.attention(q, k, v, key_bias, pad)
+        path = None if kernels is None else kernels.plain_route(q, k)
+        if path is not None:  # the explicit kernel, faster than SDPA where the policy takes it
+            out, _ = explicit_attention(q, k, v, scale, key_bias, path)
+        else:
+            pad = kernels is not None and kernels.pads_keys(q.dtype)  # the CPU kernel's multiple in bf16/fp16
+            out = sdpa.attention(q, k, v, key_bias, pad)
         if return_cls_probs:
             # k is a strided view of the qkv output; a contiguous copy, then its transpose, is ~2.5x
             # cheaper than the transposing copy bmm makes of k.transpose(-2, -1) itself

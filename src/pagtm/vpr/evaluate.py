@@ -352,8 +352,9 @@ class Evaluator:
             device = next(self.model.parameters()).device
             self._policies[need] = resolve_kernels(self.setup.kernels, device, need, need)
         policy = self._policies[need]
-        # compiled graphs merge in torch ops
-        return policy, policy.key(self._activation_dtype(), attention, select, merge=not self.setup.compile)
+        # compiled graphs merge in torch ops and run SDPA
+        eager = not self.setup.compile
+        return policy, policy.key(self._activation_dtype(), attention, select, merge=eager, plain=eager)
 
     def _baseline_top1(self, base: dict[str, np.ndarray], n_db: int) -> dict[str, np.ndarray]:
         """Top-1 database match of every query for the unreduced model, searched once per evaluator."""
