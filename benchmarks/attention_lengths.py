@@ -5,13 +5,18 @@ python benchmarks/attention_lengths.py --heads 12 --out runs/attention_lengths_v
 
 For each token count N (the 322x322 ViT-S schedule at r = 0.5 visits 530, 508, 486, ...; next to
 each, the nearest multiple of 16), one attention of a [batch, heads, N, head_dim] q/k/v in bf16
-and float32: SDPA on the keys as they are, SDPA with the keys padded to a multiple of 16 and
-masked (what merging blocks run), each without and with a key bias (ToMe's proportional
-attention), and PAGTM's explicit attention with importance as it runs (the brgemm kernel where
-oneDNN's brgemm runs: float32, bf16 where the CPU packs bf16, and bf16 on float32 copies where
-the CPU emulates it) and, next to it, what runs
-without that kernel (PAGTM_BRGEMM_ATTENTION=0): in bf16 batched (bmm, fused softmax, bmm: before
-0.8.0), in float32 ATen matmuls per (image, head) around the fused softmax (before 0.9.0).
+and float32:
+
+- SDPA on the keys as they are, and with the keys padded to a multiple of 16 and masked (what
+  merged blocks run where they use SDPA), each without and with a key bias (ToMe's proportional
+  attention);
+- PAGTM's explicit attention with importance along the path "auto" takes here (the brgemm kernel
+  where oneDNN's brgemm runs: float32, bf16 where the CPU packs bf16, bf16 on float32 copies where
+  it emulates them), without and with the key bias: the latter is what merged blocks without
+  importance run where the kernel policy's ``plain`` step is "explicit";
+- next to a brgemm path, the path without it: bf16 batched (bmm, fused softmax, bmm), float32
+  ATen matmuls per (image, head) around the fused softmax.
+
 q/k/v are strided views of one qkv tensor, as in a ViT.
 Median ms over interleaved repeats, and ns per N^2 so counts compare; CPU only.
 """
@@ -52,6 +57,8 @@ def variants(q, k, v, bias):
         out.update({"padded": padded(None), "padded, bias": padded(bias)})
     path = resolve("auto").attention[q.dtype]  # what PAGTM runs here
     out["explicit + importance"] = lambda: A.explicit_attention(q, k, v, scale, None, path)
+    # what merged blocks without importance run where the policy's plain step is "explicit" (ToMe's bias)
+    out["explicit + importance, bias"] = lambda: A.explicit_attention(q, k, v, scale, bias, path)
     if path.startswith("brgemm"):
         # there the brgemm kernel (packed or on float32 copies): the path without it next to it
         # (float32: ATen matmuls per (image, head); bf16/fp16: batched, bmm, fused softmax, bmm)

@@ -223,8 +223,8 @@ def _kernels_cb(ctx, param, value):
 
 
 KERNELS_HELP = ("fast paths: auto (default, or $PAGTM_KERNELS), torch (the plain reference), one attention path "
-                "(fused, per-head, brgemm, brgemm-fp32), or steps, e.g. select=torch,pad_keys=off (`pagtm kernel` "
-                "lists what runs here)")
+                "(fused, per-head, brgemm, brgemm-fp32), or steps (attention, select, merge, plain, pad_keys), e.g. "
+                "select=torch,pad_keys=off or plain=sdpa (`pagtm kernel` lists what runs here)")
 
 
 def kernels_option(f):
