@@ -51,7 +51,7 @@ def test_padded_keys_give_the_same_attention(dtype, tol, n, with_bias, key_lengt
 
 
 def test_the_policy_pads_reduced_precision_on_the_cpu_only(key_lengths, monkeypatch):
-    policy = resolve("auto", needs_attention=False, needs_select=False)
+    policy = resolve({"plain": "sdpa"}, needs_attention=False, needs_select=False)  # merged blocks on SDPA
     for dtype in (torch.float32, torch.bfloat16):
         sdpa.attention(*_qkv(37, dtype), None, policy.pads_keys(dtype))
     sdpa.attention(*_qkv(48, torch.bfloat16), None, True)  # on the multiple already
@@ -62,7 +62,10 @@ def test_the_policy_pads_reduced_precision_on_the_cpu_only(key_lengths, monkeypa
     assert not resolve("auto", "cuda", False, False).pads_keys(torch.bfloat16)
     assert "SDPA keys padded to a multiple of 16" in policy.describe(torch.bfloat16)
     assert "SDPA keys" not in policy.describe(torch.float32)
-    monkeypatch.setenv("PAGTM_KERNELS", "pad_keys=off")  # the default off
+    explicit = resolve({"plain": "explicit"}, needs_attention=False, needs_select=False)
+    assert explicit.key(torch.bfloat16)["pad_keys"] is None  # no SDPA call left in merged blocks
+    assert explicit.key(torch.bfloat16, plain=False)["pad_keys"] == "padded"  # a compiled graph runs SDPA
+    monkeypatch.setenv("PAGTM_KERNELS", "plain=sdpa,pad_keys=off")  # the default off
     off = resolve(None, needs_attention=False, needs_select=False)  # the default request: the variable
     assert not off.pads_keys(torch.bfloat16) and off.key(torch.bfloat16)["pad_keys"] == "unpadded"
     assert "SDPA keys unpadded" in off.describe(torch.bfloat16)

@@ -74,8 +74,9 @@ def test_package_upgrade_never_reads_old_entries(vits14, small_set, tmp_path, mo
 
 def test_pagtm_softmax_kind_is_part_of_the_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
     """The fused and the unfused softmax round differently: PAGTM's descriptors are cached apart,
-    ToMe's (no explicit attention) are shared."""
-    from pagtm.kernels import build
+    and ToMe's too where "auto" runs its attention without importance explicitly (that step
+    follows the attention path: SDPA under attention=torch); elsewhere ToMe's are shared."""
+    from pagtm.kernels import build, resolve
 
     cache = tmp_path / "cache"
     opts = dict(tokens_per_layer=1)
@@ -86,20 +87,23 @@ def test_pagtm_softmax_kind_is_part_of_the_key(vits14, small_set, tmp_path, monk
     monkeypatch.setenv("PAGTM_KERNELS", "attention=torch")  # the default policy: no C++ attention
     _evaluator(vits14, small_set, cache).descriptors("pagtm", 0.5, **opts)
     _evaluator(vits14, small_set, cache).descriptors("tome", 0.5, **opts)
-    expected = 3 if build.status()["available"] else 2  # where the kernel is not built both are unfused
+    tome_moved = resolve("auto", needs_attention=False).plain.get(torch.float32) == "explicit"
+    expected = 2 + build.status()["available"] + tome_moved  # where the kernel is not built both are unfused
     assert len(count_encodes) == expected
 
 
 def test_padded_sdpa_keys_are_part_of_the_bf16_key(vits14, small_set, tmp_path, monkeypatch, count_encodes):
     """bf16 merging blocks round differently with padded and unpadded keys: cached apart; float32
-    never pads, and the unreduced model never runs merging blocks: shared."""
+    never pads, and the unreduced model never runs merging blocks: shared. (ToMe's blocks run SDPA
+    by request: where "auto" takes the explicit kernel instead, no SDPA call is left to pad.)"""
+    monkeypatch.setenv("PAGTM_KERNELS", "plain=sdpa")
     cache = tmp_path / "cache"
     for _ in range(2):
         for dtype in ("bf16", "fp32"):
             _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
         _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)
     assert len(count_encodes) == 3  # once each, then read back
-    monkeypatch.setenv("PAGTM_KERNELS", "pad_keys=off")
+    monkeypatch.setenv("PAGTM_KERNELS", "plain=sdpa,pad_keys=off")
     for dtype in ("bf16", "fp32"):
         _evaluator(vits14, small_set, cache, dtype=dtype).descriptors("tome", 0.5, tokens_per_layer=1)
     _evaluator(vits14, small_set, cache, dtype="bf16").descriptors("none", 0.0)

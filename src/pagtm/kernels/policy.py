@@ -271,7 +271,8 @@ class KernelPolicy:
         return {"attention": self.attention.get(dtype, "torch") if attention or explicit else None,
                 "select": self.select if select else None, "merge": self.merge if merge else None,
                 "plain": ("explicit" if explicit else "sdpa") if plain else None,
-                "pad_keys": ("padded" if self.pad_keys else "unpadded") if reduced_cpu else None}
+                # SDPA runs in the blocks without importance unless they take the explicit kernel
+                "pad_keys": ("padded" if self.pad_keys else "unpadded") if reduced_cpu and not explicit else None}
 
     def describe(self, dtype: torch.dtype | None = None) -> str:
         """One line for table titles: the attention path (of ``dtype``, or of each), the pair
