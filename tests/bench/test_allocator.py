@@ -105,7 +105,9 @@ def test_bench_cli_bf16_weights_is_bf16_cast(tmp_path):
     assert res.exit_code == 0, res.output
     meta = json.loads((tmp_path / "bench.json").read_text())
     assert meta["dtype"] == "bf16" and meta["cast"] is True and "bf16 weights" in res.output
-    assert meta["kernels"]["pad_keys"] == "padded" and "SDPA keys padded to a multiple of 16" in res.output
+    # the policy pads SDPA's bf16 keys; the key says so where merged blocks run SDPA (not the explicit kernel)
+    padded = "padded" if meta["kernels"]["plain"] == "sdpa" else None
+    assert meta["kernels"]["pad_keys"] == padded and "SDPA keys padded to a multiple of 16" in res.output
 
 
 @linux_only
