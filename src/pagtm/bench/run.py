@@ -242,6 +242,8 @@ def run(setup: BenchSetup, model: torch.nn.Module | None = None, allocator: str 
             "batch_size": setup.batch_size, "dtype": setup.dtype, "cast": setup.cast, "runtime": setup.runtime,
             "compile": setup.compile, "cuda_graphs": setup.cuda_graphs, "allocator": allocator,
             "kernel_build": build.status(),
-            "kernels": policy.key(activations) if policy is not None else None,
+            # compiled graphs merge in torch ops and run SDPA (as the descriptor cache keys them)
+            "kernels": (policy.key(activations, merge=not setup.compile, plain=not setup.compile)
+                        if policy is not None else None),
             "setup": asdict(setup), "rows": rows}
     return BenchReport(setup, rows, title, text, warnings, meta)

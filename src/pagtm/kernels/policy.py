@@ -3,7 +3,7 @@
 ``pagtm.apply(model, "pagtm", 0.5, kernels="auto")`` resolves a :class:`KernelPolicy` for the
 model's device and stores it on the patch; the patched blocks run what it says, and the same
 object reports it (``describe``, the cache key ``key``, benchmark titles, ``pagtm kernel``), so a
-report cannot name a path other than the one that ran. Three steps have choices:
+report cannot name a path other than the one that ran. These steps have choices:
 
 - ``attention``: PAGTM's explicit attention with importance (column sums), per activation dtype:
   ``"torch"`` (batched matmuls and softmax, the reference), ``"fused"`` (batched matmuls around
