@@ -8,6 +8,12 @@ AVX512-BF16).
 
     python benchmarks/batch1.py --batch-sizes 1,8 --rs 0.5 --out runs/batch1.json
     python benchmarks/batch1.py --model dinov2_vitb14 --dtype bf16 --tome-no-bias --out runs/batch1_b16.json
+    python benchmarks/batch1.py --dtype bf16 --batch-sizes 1 --schedules stages --pair-with equal-flops --repeats 100
+
+``--pair-with equal-flops`` pairs every row with the unreduced model at the input of equal FLOPs
+instead (one r only): the speed-up column is then the row against that smaller input, timed
+right before it, which decides "as fast as the smaller input" more tightly than two ratios to the
+full input.
 
 Every configuration is patched once on its own copy of the model; each repeat times them back to
 back (after the unreduced model, for the paired ratio) after a warm-up that covers every token
@@ -44,9 +50,13 @@ def main() -> None:
     ap.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"), help="bf16: under torch.autocast")
     ap.add_argument("--tome-no-bias", action="store_true",
                     help="also ToMe without proportional attention (prop_attn=False), each schedule")
+    ap.add_argument("--pair-with", default="none", choices=("none", "equal-flops"),
+                    help="the row each timing is paired with: the unreduced model at --size, or at the equal-FLOPs input")
     ap.add_argument("--out", default="runs/batch1.json")
     _timing.add_memory_flag(ap)
     args = ap.parse_args()
+    if args.pair_with == "equal-flops" and "," in args.rs:
+        ap.error("--pair-with equal-flops takes one r (each r has its own equal-FLOPs input)")
     malloc = _timing.prepare(args)
     from pagtm.bench.run import load_model
 
@@ -58,7 +68,7 @@ def main() -> None:
           f"{env['threads']} threads, torch {env['torch']}; {load}")
     full = count_flops(base, torch.zeros(1, 3, args.size, args.size)).gflops()
     out = {"env": env, "uptime": load, "model": args.model, "size": args.size, "allocator": malloc,
-           "dtype": args.dtype, "schedules": args.schedules, "kernels": args.kernels,
+           "dtype": args.dtype, "schedules": args.schedules, "kernels": args.kernels, "paired_with": args.pair_with,
            "command": " ".join(sys.argv),
            "tables": []}
     for batch in [int(b) for b in args.batch_sizes.split(",")]:
@@ -80,19 +90,22 @@ def main() -> None:
             side = equal_flops_size(base, args.size, rows_asked[0][0], r)
             label = f"none@{side}px (equal FLOPs to r={r:g})"
             models[label], sizes[label] = base, side
+            equal_label = label
             ideal[label] = full / count_flops(base, torch.zeros(1, 3, side, side)).gflops()
         images = {s: torch.randn(batch, 3, s, s) for s in set(sizes.values())}
         with torch.inference_mode(), torch.autocast("cpu", dtype=amp or torch.bfloat16, enabled=amp is not None):
             runners = {k: (lambda m=m, x=images[sizes[k]]: m.forward_features(x)) for k, m in models.items()}
-            timings, cold = time_callables(runners, batch, args.repeats, warmup=3, baseline="none")
+            paired = "none" if args.pair_with == "none" else equal_label  # the (one) equal-FLOPs row
+            timings, cold = time_callables(runners, batch, args.repeats, warmup=3, baseline=paired)
         rows = []
+        against = "" if paired == "none" else f" against {paired}"
         print(f"\nbatch {batch}\n\n| configuration | ideal (FLOPs) | first forward ms | p50 ms | p90 ms | p99 ms "
-              "| speed-up, paired | share of ideal gain | page faults per forward |\n"
+              f"| speed-up{against}, paired | share of ideal gain | page faults per forward |\n"
               "|---|---|---|---|---|---|---|---|---|")
         for label, t in timings.items():
             p50, p90, p99 = (1000 * float(v) for v in np.percentile(t.seconds, [50, 90, 99]))
             sp = t.speedup_adjacent or 1.0
-            share = _timing.share_of_ideal(sp, ideal[label])
+            share = _timing.share_of_ideal(sp, ideal[label]) if paired == "none" else None
             faults = float(np.median(t.page_faults)) if t.page_faults else None  # minor faults, whole process
             rows.append({"label": label, "ideal": ideal[label], "cold_ms": 1000 * cold[label], "p50_ms": p50,
                          "p90_ms": p90, "p99_ms": p99, "speedup_paired": sp, "share_of_ideal": share,
