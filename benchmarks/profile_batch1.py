@@ -47,13 +47,14 @@ from pagtm.bench.throughput import time_callables
 from pagtm.bench.flops import equal_flops_size
 
 
-def schedule_only(model: torch.nn.Module, method: str, r: float, attention: bool = False) -> torch.nn.Module:
+def schedule_only(model: torch.nn.Module, method: str, r: float, attention: bool = False,
+                  **options) -> torch.nn.Module:
     """A copy of ``model`` patched with ``method``'s schedule at ``r`` whose merge steps only drop
     the last m patch tokens: every block sees the method's token count, and nothing of the step
     runs (no matching, no merge). ``attention``: the method's attention as it runs merged (its
     side outputs and proportional attention); otherwise the plain attention."""
     m = copy.deepcopy(model)
-    pagtm.apply(m, method, r=r, **({} if attention else {"prop_attn": False}))
+    pagtm.apply(m, method, r=r, **options, **({} if attention else {"prop_attn": False}))
     step = pagtm.context(m).method
 
     def drop(x, extras, state, layer, removed, k):
@@ -67,9 +68,11 @@ def schedule_only(model: torch.nn.Module, method: str, r: float, attention: bool
     return m
 
 
-def step_wall_ms(model: torch.nn.Module, x: torch.Tensor, forwards: int) -> tuple[float, float, list[float]]:
+def step_wall_ms(model: torch.nn.Module, x: torch.Tensor, forwards: int,
+                 amp: torch.dtype | None = None) -> tuple[float, float, list[float]]:
     """(ms per forward inside the patched method's ``reduce``, ms per forward, ms per forward in
-    each block's step) over ``forwards`` instrumented forwards of ``model`` on ``x``."""
+    each block's step) over ``forwards`` instrumented forwards of ``model`` on ``x`` (under CPU
+    autocast to ``amp`` where given)."""
     ctx = pagtm.context(model)
     step = ctx.method
     reduce, per_block = step.reduce, [0.0] * ctx.depth
@@ -82,7 +85,7 @@ def step_wall_ms(model: torch.nn.Module, x: torch.Tensor, forwards: int) -> tupl
 
     step.reduce = timed
     try:
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast(amp):
             start = time.perf_counter()
             for _ in range(forwards):
                 model.forward_features(x)
@@ -93,12 +96,21 @@ def step_wall_ms(model: torch.nn.Module, x: torch.Tensor, forwards: int) -> tupl
     return sum(blocks), 1000 * total / forwards, blocks
 
 
+def autocast(amp: torch.dtype | None):
+    """CPU autocast to ``amp`` (bf16 activations), or a no-op context for float32."""
+    return torch.autocast("cpu", dtype=amp or torch.bfloat16, enabled=amp is not None)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--model", default="dinov2_vits14")
     ap.add_argument("--size", type=int, default=322)
     ap.add_argument("--r", type=float, default=0.5)
     ap.add_argument("--methods", default="tome,pagtm,topk")
+    ap.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"),
+                    help="bf16: every configuration under CPU autocast (the native precision with AVX512-BF16 or AMX)")
+    ap.add_argument("--schedule", default="blocks", choices=("blocks", "stages"),
+                    help="the merging methods' schedule: every block (the paper's) or a few stage blocks")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--profiled", type=int, default=5, help="forwards under torch.profiler per configuration")
     ap.add_argument("--top", type=int, default=12, help="ops listed per configuration")
@@ -113,26 +125,28 @@ def main() -> None:
     base = load_model(args.model).eval()
     env = environment()
     load = _timing.uptime()
-    side = equal_flops_size(base, args.size, args.methods.split(",")[0], args.r)
+    sched = {} if args.schedule == "blocks" else {"schedule": args.schedule}
+    amp = torch.bfloat16 if args.dtype == "bf16" else None
+    side = equal_flops_size(base, args.size, args.methods.split(",")[0], args.r, **sched)
     g = torch.Generator().manual_seed(0)
     full, small = torch.randn(1, 3, args.size, args.size, generator=g), torch.randn(1, 3, side, side, generator=g)
     configs = {"unreduced": (base, full), f"unreduced {side}px": (base, small)}
     methods = {}
     for method in args.methods.split(","):
         m = copy.deepcopy(base)
-        pagtm.apply(m, method, r=args.r)
+        pagtm.apply(m, method, r=args.r, **sched)
         configs[f"{method} r={args.r:g}"] = methods[method] = (m, full)
     first = args.methods.split(",")[0]
-    configs[f"schedule only, r={args.r:g}"] = (schedule_only(base, first, args.r), full)
+    configs[f"schedule only, r={args.r:g}"] = (schedule_only(base, first, args.r, **sched), full)
     for method in methods:
-        configs[f"{method} attention, no step"] = (schedule_only(base, method, args.r, attention=True), full)
+        configs[f"{method} attention, no step"] = (schedule_only(base, method, args.r, attention=True, **sched), full)
 
     def forward(m, x):
         if args.compile:  # each configuration its own model (the two unreduced ones their own copies)
-            return torch_runner(m if m is not base else copy.deepcopy(base), x, compiled=True, freezing=True)
+            return torch_runner(m if m is not base else copy.deepcopy(base), x, amp, compiled=True, freezing=True)
 
         def run():
-            with torch.inference_mode():
+            with torch.inference_mode(), autocast(amp):
                 return m.forward_features(x)
         return run
 
@@ -141,7 +155,7 @@ def main() -> None:
     runners = {label: forward(m, x) for label, (m, x) in configs.items()}
     timings, cold = time_callables(runners, 1, args.repeats, warmup=3, baseline="unreduced")
     mode = "compiled" if args.compile else "eager"
-    print(f"{args.model}, batch 1, fp32 {mode}, malloc: {malloc}, {machine_label(env)}, {env['threads']} threads, "
+    print(f"{args.model}, batch 1, {args.dtype} {mode}, {args.schedule} schedule, malloc: {malloc}, {machine_label(env)}, {env['threads']} threads, "
           f"torch {env['torch']}; {load}\n")
     print(f"share: the part of {first}'s FLOP-ideal gain (x{ideal:.3f}) that became time\n")
     print("| configuration | p50 ms | speed-up, paired | share |\n|---|---|---|---|")
@@ -162,7 +176,7 @@ def main() -> None:
         split[method] = {"blocks": sched, "attention": att - sched, "steps": whole - att, "method": whole}
         print(f"| {method} | {100 * sched:.0f}% | {100 * (att - sched):+.0f} | {100 * (whole - att):+.0f} | "
               f"{100 * whole:.0f}% |")
-    step_ms = {} if args.compile else {method: step_wall_ms(m, x, args.profiled) for method, (m, x) in methods.items()}
+    step_ms = {} if args.compile else {method: step_wall_ms(m, x, args.profiled, amp) for method, (m, x) in methods.items()}
     if step_ms:
         print(f"\nwall time inside the merge steps (reduce), per forward, over {args.profiled} forwards:\n")
         print("| method | step ms | share of the forward | ms in the step of block 1, 2, ... |\n|---|---|---|---|")
@@ -188,7 +202,7 @@ def main() -> None:
             print(f"| {o['op']} | {o['self_ms_per_forward']:.2f} | {o['inclusive_ms_per_forward']:.2f} | "
                   f"{100 * o['share']:.1f}% | {o['calls_per_forward']:.0f} |")
     out = {"env": env, "uptime": load, "command": " ".join(sys.argv), "model": args.model, "size": args.size,
-           "r": args.r, "compiled": args.compile, "allocator": malloc, "equal_flops_size": side,
+           "r": args.r, "dtype": args.dtype, "schedule": args.schedule, "compiled": args.compile, "allocator": malloc, "equal_flops_size": side,
            "flop_ideal_speedup": ideal, "rows": rows, "split": split, "ops": ops,
            "step_wall_ms": {k: {"ms_per_forward": ms, "forward_ms": total, "ms_per_block": blocks}
                             for k, (ms, total, blocks) in step_ms.items()}}

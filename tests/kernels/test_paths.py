@@ -201,30 +201,55 @@ def test_fused_pair_selection_merges_as_torch(vits14, image, dtype):
                                                        "pad_keys": False}, dtype)
     finally:
         build._state["ops"] = real
-    # float32: the keys' head mean and the whole selection as one op (pair_best inside it); bf16 keys
-    # take the torch head mean and PAGTM.select's torch ops around pair_best
-    want = {"head_mean", "pagtm_pairs"} if dtype == torch.float32 else {"pair_best"}
+    # the whole selection as one op (pair_best inside it), bf16 keys upcast; the keys' head mean is
+    # fused in float32 only
+    want = {"head_mean", "pagtm_pairs"} if dtype == torch.float32 else {"pagtm_pairs"}
     assert policy.select == "fused" and set(ran) == want, ran
     _check_against_torch(vits14, image, dtype, out, assign, ref, ref_assign, step)
 
 
-def test_pagtm_selection_op_equals_its_torch_ops(vits14, image):
-    """PAGTM's one-op selection (pagtm_pairs) gives bitwise the numbers of the fused selection's
-    torch ops around pair_best (PAGTM.select), in every reading and ablation row that changes it."""
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
+@pytest.mark.parametrize("schedule", ["blocks", "stages"])
+def test_pagtm_step_op_equals_its_torch_ops(vits14, image, dtype, schedule):
+    """PAGTM's one-op step (pagtm_step: protection, split, pagtm_pairs, merge) and its one-op
+    selection (pagtm_pairs) give bitwise the numbers of the fused selection's torch ops around
+    pair_best (PAGTM.select) and the base class's step, in every reading and ablation row that
+    changes them, per block and in stages, float32 and bf16 activations (keys upcast)."""
     from pagtm.merging.base import ReductionMethod
 
+    why = select_unavailable("fused") or merge_unavailable("fused")
+    if why is not None:
+        pytest.skip(why)
     cases = [{}, {"importance_range": "candidates"}, {"use_pos": False}, {"use_feat": False},
-             {"use_att_penalty": False}, {"use_protection": False}, {"importance": "cls"}]
+             {"use_att_penalty": False}, {"use_protection": False}, {"importance": "cls"},
+             {"size_weighted": True}, {"token_order": "original"}]
+    real = build._state["ops"]
     for kw in cases:
-        out = {}
-        for one_op in (True, False):
-            with torch.inference_mode(), pagtm.patched(vits14, "pagtm", 0.5, kernels={"select": "fused"}, **kw):
-                method = pagtm.context(vits14).method
-                if not one_op:  # the base class's route: PAGTM.select, then the gathers
-                    method.pairs = lambda *a, method=method: ReductionMethod.pairs(method, *a)
-                f = vits14.forward_features(image)
-                out[one_op] = [f["x_norm_clstoken"], pagtm.last_state(vits14).assign]
-        assert all(torch.equal(a, b) for a, b in zip(out[True], out[False])), kw
+        out, ran = {}, {}
+        for route in ("step", "pairs", "select"):
+            ran[route] = []
+            build._state["ops"] = Spy(real, ran[route])
+            try:
+                with torch.inference_mode(), pagtm.patched(vits14, "pagtm", 0.5, kernels={"select": "fused"},
+                                                           schedule=schedule, **kw):
+                    method = pagtm.context(vits14).method
+                    if route != "step":  # the base class's step around the selection
+                        method._one_op = lambda *a: False
+                    if route == "select":  # the base class's route: PAGTM.select, then the gathers
+                        method.pairs = lambda *a, method=method: ReductionMethod.pairs(method, *a)
+                    with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
+                        f = vits14.forward_features(image)
+                    st = pagtm.last_state(vits14)
+                    out[route] = [f["x_norm_patchtokens"], f["x_norm_clstoken"], st.size, st.pos, st.assign]
+            finally:
+                build._state["ops"] = real
+        for route in ("pairs", "select"):
+            assert all(torch.equal(a, b) for a, b in zip(out["step"], out[route])), (kw, route)
+        assert "pagtm_step" in ran["step"] and not {"pagtm_pairs", "pair_best", "merge_apply"} & set(ran["step"])
+        assert "pagtm_pairs" in ran["pairs"] and "pagtm_step" not in ran["pairs"], kw
+        assert "pair_best" in ran["select"] and not {"pagtm_pairs", "pagtm_step"} & set(ran["select"]), kw
+    KERNEL_PATHS[f"PAGTM step one op ({NAMES[dtype]} activations, {schedule})"] = \
+        f"ran: {len(cases)} settings bitwise equal to the selection's torch ops"
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])

@@ -19,6 +19,8 @@ run is :class:`pagtm.kernels.policy.KernelPolicy`'s decision, made once when a m
 - :func:`head_mean`: the keys averaged over heads, the numbers of ``k.mean(dim=1)``;
 - :func:`pagtm_pairs`: PAGTM's whole pair selection (the attention penalty's terms, the cosine,
   :func:`pair_best`, the sources' order) in one op, the numbers of its fused path in torch;
+- :func:`pagtm_step`: PAGTM's whole merge step (protection, split, :func:`pagtm_pairs`,
+  :func:`merge_apply`) in one op;
 - :func:`merge_apply`: one merge step (new token order, merged tokens, sizes, positions, source
   map) in one pass, the same numbers as the torch ops of ``pagtm.merging.matching``.
 """
@@ -113,3 +115,16 @@ def pagtm_pairs(keys: Tensor, importance: Tensor | None, pos: Tensor, src_idx: T
     src, dst = load().pagtm_pairs(keys, importance, pos, src_idx, dst_idx, width, m, use_feat, lambda_feat,
                                   lambda_pos, lambda_att, range_candidates, eps)
     return src, dst
+
+
+def pagtm_step(x: Tensor, keys: Tensor, importance: Tensor | None, protect: int, use_att: bool, weight: Tensor,
+               size: Tensor, pos: Tensor, assign: Tensor, m: int, prefix: int, width: int, use_feat: bool,
+               lambda_feat: float, lambda_pos: float, lambda_att: float, range_candidates: bool, eps: float,
+               tome_order: bool, mode: str) -> tuple[Tensor, ...]:
+    """PAGTM's merge step of x [B, prefix + n, C] in one op: the ``protect`` tokens of largest
+    importance [B, n] kept out (as ``importance.topk``), the others split alternately,
+    :func:`pagtm_pairs` on keys [B, prefix + n, D] float32 (``use_att``: with S_att) and
+    :func:`merge_apply` -> (x, size, pos, assign, src [B, m], dst [B, m])."""
+    return tuple(load().pagtm_step(x, keys, importance, protect, use_att, weight, size, pos, assign, m, prefix, width,
+                                   use_feat, lambda_feat, lambda_pos, lambda_att, range_candidates, eps, tome_order,
+                                   mode))

@@ -9,11 +9,15 @@
 // and reads them back for the row maxima and again for the chosen rows' argmax; here the
 // distances never leave registers and each row is read once.
 //
+// pagtm_pairs: the whole selection from the keys to the pairs; pagtm_step: the whole merge step
+// (protection, split, pagtm_pairs, merge_apply), as ToMe's bipartite_step is for its matching.
+//
 // Built with softmax_colsum.cpp into one extension (pagtm/kernels/build.py).
 #define CPU_CAPABILITY pagtm_fused
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <ATen/cpu/vec/vec.h>
+#include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/library.h>
 #include <algorithm>
 #include <cmath>
@@ -135,16 +139,21 @@ std::vector<at::Tensor> pair_best(const std::optional<at::Tensor>& cos_opt, cons
   if (use_pos && ns > 0) {
     // a_b per image, from the exact extreme squared distances; rounded as the torch path does
     // it: (1 / (hi - lo + eps)) * -lambda_pos in float32 (Python's scalar / tensor is reciprocal * scalar)
-    at::parallel_for(0, B, 1, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        float lo = std::numeric_limits<float>::infinity(), hi = 0.f;
-        for (int64_t i = 0; i < ns; ++i) {
-          squared_distance_range(rs[b * ns + i], cs[b * ns + i], rd.data() + b * nd, cd.data() + b * nd, nd, lo, hi);
-        }
-        const float span = (std::sqrt(hi) - std::sqrt(lo)) + static_cast<float>(eps);
-        coef[b] = (1.f / span) * static_cast<float>(-lambda_pos);
+    // each source row's extremes in parallel (one frame's rows too), then each image's: min and
+    // max are exact in any order
+    std::vector<float> row_lo(B * ns, std::numeric_limits<float>::infinity()), row_hi(B * ns, 0.f);
+    at::parallel_for(0, B * ns, 16, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        const int64_t b = r / ns;
+        squared_distance_range(rs[r], cs[r], rd.data() + b * nd, cd.data() + b * nd, nd, row_lo[r], row_hi[r]);
       }
     });
+    for (int64_t b = 0; b < B; ++b) {
+      const float lo = *std::min_element(row_lo.begin() + b * ns, row_lo.begin() + (b + 1) * ns);
+      const float hi = *std::max_element(row_hi.begin() + b * ns, row_hi.begin() + (b + 1) * ns);
+      const float span = (std::sqrt(hi) - std::sqrt(lo)) + static_cast<float>(eps);
+      coef[b] = (1.f / span) * static_cast<float>(-lambda_pos);
+    }
   }
   at::Tensor best = at::empty({B, ns}, sp.options().dtype(at::kFloat));
   at::Tensor arg = at::empty({B, ns}, sp.options());
@@ -272,6 +281,61 @@ std::vector<at::Tensor> pagtm_pairs(const at::Tensor& keys, const std::optional<
   return {src, dst};
 }
 
+// PAGTM's whole merge step (PAGTM.reduce's one-op path): the ``protect`` most important patch
+// tokens kept out (ATen's topk of importance, as importance.topk), the others alternated in
+// their order into destinations (even ranks) and sources (odd ranks), pagtm_pairs above, then
+// merge_apply (csrc/merge_apply.cpp, through the dispatcher). x [B, P + n, C]; keys [B, P + n, D]
+// float32 (the head mean, prefix included); importance [B, n] or undefined (needed where
+// protect > 0 or use_att); use_att: S_att in this block; the rest as pagtm_pairs' and
+// merge_apply's. -> (x, size, pos, assign, src [B, m], dst [B, m]).
+std::vector<at::Tensor> pagtm_step(const at::Tensor& x, const at::Tensor& keys,
+                                   const std::optional<at::Tensor>& importance_opt, int64_t protect, bool use_att,
+                                   const at::Tensor& weight, const at::Tensor& size, const at::Tensor& pos,
+                                   const at::Tensor& assign, int64_t m, int64_t prefix, int64_t width, bool use_feat,
+                                   double lambda_feat, double lambda_pos, double lambda_att, bool range_candidates,
+                                   double eps, bool tome_order, c10::string_view mode) {
+  TORCH_CHECK(keys.dim() == 3 && x.dim() == 3 && keys.size(1) == x.size(1),
+              "pagtm_step: keys [B, P + n, D] must match x [B, P + n, C], got ", keys.sizes(), " and ", x.sizes());
+  const int64_t B = x.size(0), n = x.size(1) - prefix;
+  const bool has_imp = importance_opt.has_value() && importance_opt->defined();
+  TORCH_CHECK(has_imp || (protect == 0 && !use_att), "pagtm_step: protection and S_att need the importance");
+  TORCH_CHECK(protect >= 0 && protect < n, "pagtm_step: cannot protect ", protect, " of ", n, " tokens");
+  if (has_imp) {
+    TORCH_CHECK(importance_opt->dim() == 2 && importance_opt->size(0) == B && importance_opt->size(1) == n,
+                "pagtm_step: importance must be [B, n] = [", B, ", ", n, "], got ", importance_opt->sizes());
+  }
+  at::Tensor order;
+  if (protect > 0) {
+    const at::Tensor top = std::get<1>(at::topk(*importance_opt, protect, 1)).contiguous();
+    const int64_t* tp = top.data_ptr<int64_t>();
+    order = at::empty({B, n - protect}, pos.options().dtype(at::kLong));
+    int64_t* op = order.data_ptr<int64_t>();
+    std::vector<char> kept(n);
+    for (int64_t b = 0; b < B; ++b) {
+      std::fill(kept.begin(), kept.end(), 0);
+      for (int64_t j = 0; j < protect; ++j) kept[tp[b * protect + j]] = 1;
+      int64_t c = 0;
+      for (int64_t t = 0; t < n; ++t) {
+        if (!kept[t]) op[b * (n - protect) + c++] = t;
+      }
+    }
+  } else {
+    order = at::arange(n, pos.options().dtype(at::kLong)).unsqueeze(0).expand({B, n});
+  }
+  const int64_t nc = n - protect;
+  const at::Tensor dst_idx = order.slice(1, 0, nc, 2), src_idx = order.slice(1, 1, nc, 2);
+  const std::optional<at::Tensor> imp = use_att ? importance_opt : std::nullopt;
+  auto pairs = pagtm_pairs(keys.slice(1, prefix, prefix + n), imp, pos, src_idx, dst_idx, width, m, use_feat,
+                           lambda_feat, lambda_pos, lambda_att, range_candidates, eps);
+  static auto merge = c10::Dispatcher::singleton().findSchemaOrThrow("pagtm_kernels::merge_apply", "")
+      .typed<std::vector<at::Tensor>(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                     const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                     const c10::optional<at::Tensor>&, int64_t, c10::string_view)>();
+  const c10::optional<at::Tensor> dst_set = tome_order ? c10::optional<at::Tensor>(dst_idx) : c10::nullopt;
+  auto out = merge.call(x, weight, size, pos, assign, pairs[0], pairs[1], dst_set, prefix, mode);
+  return {out[0], out[1], out[2], out[3], pairs[0], pairs[1]};
+}
+
 }  // namespace
 
 TORCH_LIBRARY_FRAGMENT(pagtm_kernels, m) {
@@ -279,6 +343,11 @@ TORCH_LIBRARY_FRAGMENT(pagtm_kernels, m) {
         "bool use_feat, float lambda_feat, float lambda_pos, float lambda_att, bool range_candidates, float eps) "
         "-> Tensor[]");
   m.impl("pagtm_pairs", c10::DispatchKey::CPU, &pagtm_pairs);
+  m.def("pagtm_step(Tensor x, Tensor keys, Tensor? importance, int protect, bool use_att, Tensor weight, "
+        "Tensor size, Tensor pos, Tensor assign, int m, int prefix, int width, bool use_feat, float lambda_feat, "
+        "float lambda_pos, float lambda_att, bool range_candidates, float eps, bool tome_order, str mode) "
+        "-> Tensor[]");
+  m.impl("pagtm_step", c10::DispatchKey::CPU, &pagtm_step);
   m.def("pair_best(Tensor? cos, Tensor src_pos, Tensor dst_pos, int width, Tensor? dst_bias, float alpha, "
         "float lambda_pos, float eps) -> Tensor[]");
   m.impl("pair_best", c10::DispatchKey::CPU, &pair_best);

@@ -231,15 +231,49 @@ class PAGTM(ReductionMethod):
     def pairs(self, layer: int, keys: Tensor, importance: Tensor | None, state: TokenState,
               src_idx: Tensor, dst_idx: Tensor, m: int) -> tuple[Tensor, Tensor]:
         """:meth:`select`'s pairs as token indices; where its fused path applies (eager float32
-        keys on the CPU, ``select="fused"``), the whole selection as one C++ op with that path's
-        numbers (:func:`pagtm.kernels.ops.pagtm_pairs`)."""
+        scores on the CPU, 16-bit keys upcast as :meth:`select` does, ``select="fused"``), the whole
+        selection as one C++ op with that path's numbers (:func:`pagtm.kernels.ops.pagtm_pairs`)."""
         cfg = self.cfg
-        if self.kernels is not None and self.kernels.fused_select(keys, dst_idx.shape[1], under_autocast=False):
+        dtype = score_dtype(keys)
+        if self.kernels is not None and self.kernels.fused_select(keys, dst_idx.shape[1], dtype=dtype):
             att = cfg.use_att_penalty and self._attention_active(layer)
-            return ops.pagtm_pairs(keys, importance if att else None, state.pos, src_idx, dst_idx, state.grid[1], m,
-                                   cfg.use_feat, cfg.lambda_feat, cfg.lambda_pos if cfg.use_pos else 0.0,
-                                   cfg.lambda_att, cfg.importance_range == "candidates", cfg.eps)
+            with torch.autocast(keys.device.type, enabled=False):  # the op's own matmul in float32
+                return ops.pagtm_pairs(keys.to(dtype), importance if att else None, state.pos, src_idx, dst_idx,
+                                       state.grid[1], m, cfg.use_feat, cfg.lambda_feat,
+                                       cfg.lambda_pos if cfg.use_pos else 0.0, cfg.lambda_att,
+                                       cfg.importance_range == "candidates", cfg.eps)
         return super().pairs(layer, keys, importance, state, src_idx, dst_idx, m)
+
+    def reduce(self, x: Tensor, extras, state: TokenState, layer: int, m: int, k: int) -> Tensor:
+        """The base class's step; where the selection and the merge both run their C++ passes and
+        nothing is recorded, the whole step (protection, split, pairs, merge) as one op with those
+        passes' numbers (:func:`pagtm.kernels.ops.pagtm_step`): at one frame the ~15 small torch
+        ops around the passes cost more than their work."""
+        cfg = self.cfg
+        P = state.num_prefix
+        protect = k if self.protects(cfg, layer) and k > 0 else 0
+        if not self._one_op(x, extras.keys, (x.shape[1] - P - protect + 1) // 2):
+            return super().reduce(x, extras, state, layer, m, k)
+        importance = self.importance(extras, P) if self.needs_importance(layer) else None
+        att = cfg.use_att_penalty and self._attention_active(layer)
+        dtype = score_dtype(extras.keys)
+        with torch.autocast(x.device.type, enabled=False):  # the op's own matmul in float32
+            x, state.size, state.pos, state.assign, _, _ = ops.pagtm_step(
+                x, extras.keys.to(dtype), importance, protect, att, self.merge_weights(layer, state, importance),
+                state.size, state.pos, state.assign, m, P, state.grid[1], cfg.use_feat, cfg.lambda_feat,
+                cfg.lambda_pos if cfg.use_pos else 0.0, cfg.lambda_att, cfg.importance_range == "candidates",
+                cfg.eps, cfg.token_order == "tome", "mean")
+        state.merged = True
+        return x
+
+    def _one_op(self, x: Tensor, keys: Tensor, n_dst: int) -> bool:
+        """Whether :meth:`reduce` runs as one op: PAGTM's own split, pairs and plain or size-weighted
+        mean (no subclass changing them), nothing recorded, and the policy's ``merge`` and ``select``
+        both "fused" on this input (eager on the CPU, scores in float32)."""
+        cls = type(self)
+        return (cls.candidates is ReductionMethod.candidates and cls.pairs is PAGTM.pairs
+                and cls.select is PAGTM.select and cls.merge_fn is ReductionMethod.merge_fn and not self.cfg.record
+                and self._fused_merge(x) and self.kernels.fused_select(keys, n_dst, dtype=score_dtype(keys)))
 
     @classmethod
     def check_options(cls, cfg) -> None:
