@@ -206,11 +206,10 @@ class KernelPolicy:
             return None
         return self.attention_route(q, k)
 
-    def fused_select(self, keys: torch.Tensor, n_dst: int | None = None, dtype: torch.dtype | None = None,
-                     under_autocast: bool = True) -> bool:
+    def fused_select(self, keys: torch.Tensor, n_dst: int | None = None, dtype: torch.dtype | None = None) -> bool:
         """Whether one pair selection runs the C++ pass (keys: [B, n, D]): ``select="fused"`` and
         eager float32 (``dtype``: the scores', default the keys') contiguous keys on the CPU with
-        ``n_dst`` > 0 destinations (``under_autocast=False``: not inside CPU autocast); else the
+        ``n_dst`` > 0 destinations (callers turn autocast off around the op's matmul); else the
         torch ops, recorded as a fallback (an ONNX export or a compiled graph traces them)."""
         if self.select != "fused":
             return False
@@ -227,11 +226,15 @@ class KernelPolicy:
             why = "no destination"
         elif torch.is_grad_enabled() and keys.requires_grad:
             why = "under autograd (the C++ kernels have no backward)"
-        elif not under_autocast and torch.is_autocast_enabled("cpu"):
-            why = "inside CPU autocast"
         if why is not None:
             self._took(f"pair selection fused -> torch ({why})")
         return why is None
+
+    def fused_head_mean(self, k: torch.Tensor) -> bool:
+        """Whether the keys' head mean (k: [B, H, N, D], the selection's first step) runs the C++
+        pass: float32 keys where :meth:`fused_select` holds. 16-bit keys take torch's mean in their
+        own dtype by design (the numbers their merges are defined by), not recorded as a fallback."""
+        return k.dtype == torch.float32 and self.fused_select(k)
 
     def fused_merge(self, x: torch.Tensor) -> bool:
         """Whether one merge step runs the C++ pass (x: [B, N, C]): ``merge="fused"`` and eager on

@@ -179,7 +179,7 @@ def attention(
                 logits = logits + mask
             extras.cls_probs = logits.softmax(dim=-1)[:, :, 0]
     if return_keys:  # the head average is the pair selection's first step
-        fused_keys = kernels is not None and kernels.fused_select(k)
+        fused_keys = kernels is not None and kernels.fused_head_mean(k)
         extras.keys = ops.head_mean(k) if fused_keys else k.mean(dim=1)  # the same numbers
     return out.transpose(1, 2).reshape(B, N, heads * D), extras
 
