@@ -7,6 +7,7 @@ import torch
 from torch import Tensor
 
 from ...kernels import ops
+from ..attention import AttentionExtras
 from ..base import ReductionMethod, cosine_scores, score_dtype, unit_keys
 from ..matching import batched_take as batched_rows, select_pairs
 from ..config import Option
@@ -244,7 +245,7 @@ class PAGTM(ReductionMethod):
                                        cfg.importance_range == "candidates", cfg.eps)
         return super().pairs(layer, keys, importance, state, src_idx, dst_idx, m)
 
-    def reduce(self, x: Tensor, extras, state: TokenState, layer: int, m: int, k: int) -> Tensor:
+    def reduce(self, x: Tensor, extras: AttentionExtras, state: TokenState, layer: int, m: int, k: int) -> Tensor:
         """The base class's step; where the selection and the merge both run their C++ passes and
         nothing is recorded, the whole step (protection, split, pairs, merge) as one op with those
         passes' numbers (:func:`pagtm.kernels.ops.pagtm_step`): at one frame the ~15 small torch
