@@ -17,7 +17,8 @@ full input.
 
 Every configuration is patched once on its own copy of the model; each repeat times them back to
 back (after the unreduced model, for the paired ratio) after a warm-up that covers every token
-count. Speed-ups are medians of per-repeat ratios; "ideal" is the FLOP ratio.
+count. Speed-ups are medians of per-repeat ratios, with the distribution-free 95% interval of
+that median (from the order statistics of the ratios); "ideal" is the FLOP ratio.
 """
 
 from __future__ import annotations
@@ -100,19 +101,21 @@ def main() -> None:
         rows = []
         against = "" if paired == "none" else f" against {paired}"
         print(f"\nbatch {batch}\n\n| configuration | ideal (FLOPs) | first forward ms | p50 ms | p90 ms | p99 ms "
-              f"| speed-up{against}, paired | share of ideal gain | page faults per forward |\n"
-              "|---|---|---|---|---|---|---|---|---|")
+              f"| speed-up{against}, paired | its 95% interval | share of ideal gain | page faults per forward |\n"
+              "|---|---|---|---|---|---|---|---|---|---|")
         for label, t in timings.items():
             p50, p90, p99 = (1000 * float(v) for v in np.percentile(t.seconds, [50, 90, 99]))
             sp = t.speedup_adjacent or 1.0
+            ci = t.speedup_interval() if label != paired else None
             share = _timing.share_of_ideal(sp, ideal[label]) if paired == "none" else None
             faults = float(np.median(t.page_faults)) if t.page_faults else None  # minor faults, whole process
             rows.append({"label": label, "ideal": ideal[label], "cold_ms": 1000 * cold[label], "p50_ms": p50,
-                         "p90_ms": p90, "p99_ms": p99, "speedup_paired": sp, "share_of_ideal": share,
+                         "p90_ms": p90, "p99_ms": p99, "speedup_paired": sp,
+                         "speedup_interval_95": ci, "ratios_paired": t.ratios_adjacent, "share_of_ideal": share,
                          "page_faults_per_forward": faults})
             shown = ["-" if share is None else f"{share:.0%}", "-" if faults is None else f"{faults:.0f}"]
             print(f"| {label} | x{ideal[label]:.3f} | {1000 * cold[label]:.0f} | {p50:.1f} | {p90:.1f} | {p99:.1f} | "
-                  f"x{sp:.3f} | {' | '.join(shown)} |")
+                  f"x{sp:.3f} | {'-' if ci is None else f'{ci[0]:.3f}-{ci[1]:.3f}'} | {' | '.join(shown)} |")
         out["tables"].append({"batch": batch, "rows": rows})
     _timing.write_json(args.out, out)
 

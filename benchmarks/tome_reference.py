@@ -31,7 +31,7 @@ import _timing
 import pagtm
 from pagtm.bench.flops import count_flops
 from pagtm.bench.report import environment, machine_label
-from pagtm.bench.throughput import time_callables
+from pagtm.bench.throughput import median_interval, time_callables
 
 
 def load_tome_merge(repo: Path):
@@ -121,16 +121,19 @@ def main() -> None:
             timings, _ = time_callables(runners, batch, args.repeats, warmup=3, baseline="none")
         ref_t = timings["ToMe's code"].seconds
         rows = []
-        print(f"\nbatch {batch}\n\n| row | ideal (FLOPs) | p50 ms | speed-up, paired | share of ideal | vs ToMe's code |"
-              "\n|---|---|---|---|---|---|")
+        print(f"\nbatch {batch}\n\n| row | ideal (FLOPs) | p50 ms | speed-up, paired | share of ideal | vs ToMe's code "
+              "| its 95% interval |\n|---|---|---|---|---|---|---|")
         for label, t in timings.items():
             sp = t.speedup_adjacent or 1.0
             share = _timing.share_of_ideal(sp, ideal[label])
-            vs = statistics.median(a / b for a, b in zip(ref_t, t.seconds))
+            ratios = [a / b for a, b in zip(ref_t, t.seconds)]
+            vs = statistics.median(ratios)
+            ci = median_interval(ratios) if len(ratios) >= 6 and label != "ToMe's code" else None
             rows.append({"label": label, "ideal": ideal[label], "p50_ms": 1000 * t.median, "speedup_paired": sp,
-                         "share_of_ideal": share, "vs_reference": vs})
+                         "share_of_ideal": share, "vs_reference": vs, "vs_reference_interval_95": ci})
             print(f"| {label} | x{ideal[label]:.3f} | {1000 * t.median:.1f} | x{sp:.3f} | "
-                  f"{'-' if share is None else f'{share:.0%}'} | x{vs:.3f} |")
+                  f"{'-' if share is None else f'{share:.0%}'} | x{vs:.3f} | "
+                  f"{'-' if ci is None else f'{ci[0]:.3f}-{ci[1]:.3f}'} |")
         out["tables"].append({"batch": batch, "rows": rows})
     _timing.write_json(args.out, out)
 

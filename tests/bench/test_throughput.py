@@ -27,3 +27,27 @@ def test_unfused_config_runs_without_the_kernel(kernel, monkeypatch):
     attention = {"attention_colsum", "attention_colsum_brgemm", "softmax_colsum_"}
     assert any(req == "auto" and name in attention for req, name in ran)  # the default ran a C++ attention
     assert not any(req == "attention=torch" and name in attention for req, name in ran)  # the unfused one did not
+
+
+def test_median_interval_is_the_binomial_order_statistics():
+    import math
+    import random
+
+    import pytest
+
+    from pagtm.bench.throughput import Timing, median_interval
+
+    assert median_interval(list(range(1, 61))) == (22, 39)  # the tabulated ranks for n = 60 at 95%
+    assert median_interval(list(range(1, 7))) == (1, 6)  # n = 6: only the extremes (96.9%)
+    with pytest.raises(ValueError, match="at least 6 values"):
+        median_interval([1.0, 2.0, 3.0])
+    # what it promises: the true median lies inside in about 95% of samples (here a skewed law)
+    rng = random.Random(0)
+    truth = math.log(2)  # the median of an exponential of rate 1
+    inside = sum(lo <= truth <= hi for lo, hi in
+                 (median_interval([rng.expovariate(1.0) for _ in range(40)]) for _ in range(2000)))
+    assert 0.93 <= inside / 2000 <= 0.985
+    t = Timing(seconds=[1.0, 2.0, 1.0, 2.0, 1.0, 2.0], batch=1, baseline_seconds=[2.0] * 6)
+    assert t.ratios_adjacent == [2.0, 1.0, 2.0, 1.0, 2.0, 1.0]
+    assert t.speedup_interval() == (1.0, 2.0)
+    assert Timing(seconds=[1.0] * 6, batch=1).speedup_interval() is None

@@ -3,6 +3,7 @@ all configurations interleaved in every repeat, warm-up excluded, median and spr
 
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import time
@@ -82,6 +83,22 @@ class Config:
             merging.apply(model, self.method, self.r, kernels=self.kernels, **self.options)
 
 
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float]:
+    """Distribution-free interval of the median of ``values`` [N] at confidence ``level``: the
+    order statistics whose ranks the binomial(N, 1/2) puts at the tails (no assumption on the
+    shape of the distribution, only that the values are independent draws)."""
+    n = len(values)
+    if n < 6:
+        raise ValueError(f"a median interval needs at least 6 values, got {n}: time more repeats")
+    xs = sorted(values)
+    tail, k = (1 - level) / 2, 0
+    while sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n <= tail:
+        k += 1  # P(Bin(n, 1/2) <= k - 1) <= tail: the k-th smallest value bounds the median from below
+    if k == 0:
+        raise ValueError(f"{n} values cannot bound the median at {level:.0%}: time more repeats")
+    return xs[k - 1], xs[n - k]
+
+
 @dataclass
 class Timing:
     seconds: list[float]
@@ -95,7 +112,18 @@ class Timing:
         """Median over repeats of baseline / this, each pair timed back to back (None without)."""
         if not self.baseline_seconds:
             return None
-        return statistics.median(b / s for b, s in zip(self.baseline_seconds, self.seconds))
+        return statistics.median(self.ratios_adjacent)
+
+    @property
+    def ratios_adjacent(self) -> list[float]:
+        """baseline / this for each repeat, each pair timed back to back (empty without)."""
+        return [b / s for b, s in zip(self.baseline_seconds or [], self.seconds)]
+
+    def speedup_interval(self, level: float = 0.95) -> tuple[float, float] | None:
+        """Distribution-free ``level`` interval of ``speedup_adjacent`` (None without a baseline or
+        with fewer than 6 repeats)."""
+        ratios = self.ratios_adjacent
+        return median_interval(ratios, level) if len(ratios) >= 6 else None
 
     @property
     def median(self) -> float:
