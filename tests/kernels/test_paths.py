@@ -66,6 +66,15 @@ def _forward(model, image, kernels, dtype, method="pagtm", **options):
         return out, pagtm.last_state(model).assign.clone(), policy
 
 
+def _outputs(model, image, dtype) -> list[torch.Tensor]:
+    """A patched model's forward, all it returns and tracks: patch tokens, CLS, sizes, positions,
+    the source map."""
+    with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
+        f = model.forward_features(image)
+    st = pagtm.last_state(model)
+    return [f["x_norm_patchtokens"], f["x_norm_clstoken"], st.size, st.pos, st.assign]
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
 @pytest.mark.parametrize("path", [p for p in ATTENTION_PATHS if p != "torch"])
 def test_each_attention_path_merges_as_torch(vits14, image, path, dtype):
@@ -237,10 +246,7 @@ def test_pagtm_step_op_equals_its_torch_ops(vits14, image, dtype, schedule):
                         method._one_op = lambda *a: False
                     if route == "select":  # the base class's route: PAGTM.select, then the gathers
                         method.pairs = lambda *a, method=method: ReductionMethod.pairs(method, *a)
-                    with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
-                        f = vits14.forward_features(image)
-                    st = pagtm.last_state(vits14)
-                    out[route] = [f["x_norm_patchtokens"], f["x_norm_clstoken"], st.size, st.pos, st.assign]
+                    out[route] = _outputs(vits14, image, dtype)
             finally:
                 build._state["ops"] = real
         for route in ("pairs", "select"):
@@ -274,10 +280,7 @@ def test_fused_cosine_selection_gives_the_torch_numbers(vits14, image, dtype):
             try:
                 kernels = {"attention": "torch", "select": select, "merge": merge, "pad_keys": False}
                 with torch.inference_mode(), pagtm.patched(vits14, method, 0.5, kernels=kernels, **kw):
-                    with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
-                        f = vits14.forward_features(image)
-                    st = pagtm.last_state(vits14)
-                    out[select] = [f["x_norm_patchtokens"], f["x_norm_clstoken"], st.size, st.pos, st.assign]
+                    out[select] = _outputs(vits14, image, dtype)
             finally:
                 build._state["ops"] = real
         for a, b in zip(out["torch"], out["fused"]):
@@ -315,10 +318,7 @@ def test_fused_merge_step_gives_the_torch_numbers(vits14, image, dtype):
             try:
                 kernels = {"attention": "torch", "select": "torch", "merge": merge, "pad_keys": False}
                 with torch.inference_mode(), pagtm.patched(vits14, method, 0.5, kernels=kernels, **kw):
-                    with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
-                        f = vits14.forward_features(image)
-                    st = pagtm.last_state(vits14)
-                    out[merge] = [f["x_norm_patchtokens"], f["x_norm_clstoken"], st.size, st.pos, st.assign]
+                    out[merge] = _outputs(vits14, image, dtype)
                     assert pagtm.context(vits14).kernels.merge == merge
             finally:
                 build._state["ops"] = real

@@ -266,14 +266,6 @@ def test_new_methods_match_loop_reference(method, options, layer, seed):
     _check(method, options, layer, x, extras, state, 7, 1e-5)
 
 
-@pytest.mark.parametrize("method,options,layer", NEW_CASES)
-def test_new_methods_match_loop_reference_on_real_tokens(method, options, layer, real_case):
-    x, extras, state = real_case
-    st = type(state)(size=state.size.clone(), pos=state.pos.clone(), assign=state.assign.clone(),
-                     grid=state.grid, num_prefix=1)
-    _check(method, options, layer, x, extras, st, 24, 1e-4)
-
-
 def test_new_references_are_not_trivial():
     x, extras, state = _case(0, merged_layers=3)
     cfg = MergeConfig(method="pitome", r=0.5)
@@ -300,8 +292,11 @@ def _double(real_case):
 
 @pytest.mark.parametrize("method,options,layer", CASES + NEW_CASES)
 def test_every_method_merges_as_a_float64_reference_of_its_rule_on_real_tokens(method, options, layer, real_case):
-    """In float64 near-ties cannot flip a decision, so the merges must be the rule's exactly (in
-    float32 a few pairs may go the other way: docs/results.md measures how many)."""
+    """In float64 near-ties cannot flip a decision, so the merges must be the rule's exactly. In
+    float32 they can, and real tokens differ by CPU: on an AVX2 EPYC two of PiToMe's energies at
+    layer 9 lie 7e-9 apart, under float32's 5e-8 error, and trade places as source and
+    destination (docs/results.md measures how many pairs float32 turns); random tokens check the
+    float32 path above."""
     x, extras, state = _double(real_case)
     n, m, k = x.shape[1] - P, 24, 20
     cfg = MergeConfig(method=method, r=0.5, **options)

@@ -1,10 +1,13 @@
 // What the key-cosine selections (cosine_pairs.cpp, pair_best.cpp's pagtm_pairs) share: the
-// candidates' indices checked, and their keys normalised as the torch path does it.
+// candidates' indices checked, their keys normalised as the torch path does it, and the one-op
+// steps' (bipartite_step, pagtm_step) call of merge_apply on the pairs they chose.
 #pragma once
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
+#include <ATen/core/dispatch/Dispatcher.h>
 #include <algorithm>
 #include <utility>
+#include <vector>
 
 namespace pagtm_candidates {
 
@@ -46,6 +49,22 @@ inline std::pair<at::Tensor, at::Tensor> normalized_rows(const at::Tensor& keys,
     }
   });
   return {a, d};
+}
+
+// merge_apply (merge_apply.cpp, through the dispatcher) on the pairs (src [B, m], dst [B, m]) a
+// step chose among the destinations dst_idx [B, nd] -> (x, size, pos, assign, src, dst).
+// tome_order: the merged tokens in ToMe's order (the destination set named for merge_apply).
+inline std::vector<at::Tensor> merge_chosen(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& size,
+                                            const at::Tensor& pos, const at::Tensor& assign,
+                                            const std::vector<at::Tensor>& pairs, const at::Tensor& dst_idx,
+                                            bool tome_order, int64_t prefix, c10::string_view mode) {
+  static auto merge = c10::Dispatcher::singleton().findSchemaOrThrow("pagtm_kernels::merge_apply", "")
+      .typed<std::vector<at::Tensor>(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                     const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                     const c10::optional<at::Tensor>&, int64_t, c10::string_view)>();
+  const c10::optional<at::Tensor> dst_set = tome_order ? c10::optional<at::Tensor>(dst_idx) : c10::nullopt;
+  auto out = merge.call(x, weight, size, pos, assign, pairs[0], pairs[1], dst_set, prefix, mode);
+  return {out[0], out[1], out[2], out[3], pairs[0], pairs[1]};
 }
 
 }  // namespace pagtm_candidates

@@ -122,13 +122,7 @@ std::vector<at::Tensor> bipartite_step(const at::Tensor& x, const at::Tensor& ke
   const at::Tensor order = at::arange(n, pos.options()).unsqueeze(0).expand({B, n});
   const at::Tensor dst_idx = order.slice(1, 0, n, 2), src_idx = order.slice(1, 1, n, 2);
   auto pairs = cosine_pairs(keys.slice(1, prefix, prefix + n), src_idx, dst_idx, m);
-  static auto merge = c10::Dispatcher::singleton().findSchemaOrThrow("pagtm_kernels::merge_apply", "")
-      .typed<std::vector<at::Tensor>(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                     const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                     const c10::optional<at::Tensor>&, int64_t, c10::string_view)>();
-  const c10::optional<at::Tensor> dst_set = tome_order ? c10::optional<at::Tensor>(dst_idx) : c10::nullopt;
-  auto out = merge.call(x, weight, size, pos, assign, pairs[0], pairs[1], dst_set, prefix, mode);
-  return {out[0], out[1], out[2], out[3], pairs[0], pairs[1]};
+  return pagtm_candidates::merge_chosen(x, weight, size, pos, assign, pairs, dst_idx, tome_order, prefix, mode);
 }
 
 }  // namespace

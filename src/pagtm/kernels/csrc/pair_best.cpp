@@ -327,13 +327,7 @@ std::vector<at::Tensor> pagtm_step(const at::Tensor& x, const at::Tensor& keys,
   const std::optional<at::Tensor> imp = use_att ? importance_opt : std::nullopt;
   auto pairs = pagtm_pairs(keys.slice(1, prefix, prefix + n), imp, pos, src_idx, dst_idx, width, m, use_feat,
                            lambda_feat, lambda_pos, lambda_att, range_candidates, eps);
-  static auto merge = c10::Dispatcher::singleton().findSchemaOrThrow("pagtm_kernels::merge_apply", "")
-      .typed<std::vector<at::Tensor>(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                     const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                     const c10::optional<at::Tensor>&, int64_t, c10::string_view)>();
-  const c10::optional<at::Tensor> dst_set = tome_order ? c10::optional<at::Tensor>(dst_idx) : c10::nullopt;
-  auto out = merge.call(x, weight, size, pos, assign, pairs[0], pairs[1], dst_set, prefix, mode);
-  return {out[0], out[1], out[2], out[3], pairs[0], pairs[1]};
+  return pagtm_candidates::merge_chosen(x, weight, size, pos, assign, pairs, dst_idx, tome_order, prefix, mode);
 }
 
 }  // namespace
