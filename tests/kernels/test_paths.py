@@ -223,7 +223,8 @@ def test_pagtm_step_op_equals_its_torch_ops(vits14, image, dtype, schedule):
     """PAGTM's one-op step (pagtm_step: protection, split, pagtm_pairs, merge) and its one-op
     selection (pagtm_pairs) give bitwise the numbers of the fused selection's torch ops around
     pair_best (PAGTM.select) and the base class's step, in every reading and ablation row that
-    changes them, per block and in stages, float32 and bf16 activations (keys upcast)."""
+    changes them (float32; three of them with bf16 activations, keys upcast), per block and in
+    stages."""
     from pagtm.merging.base import ReductionMethod
 
     why = select_unavailable("fused") or merge_unavailable("fused")
@@ -232,6 +233,8 @@ def test_pagtm_step_op_equals_its_torch_ops(vits14, image, dtype, schedule):
     cases = [{}, {"importance_range": "candidates"}, {"use_pos": False}, {"use_feat": False},
              {"use_att_penalty": False}, {"use_protection": False}, {"importance": "cls"},
              {"size_weighted": True}, {"token_order": "original"}]
+    if dtype != torch.float32:  # bf16 only adds the keys' upcast, the same in every row: three rows
+        cases = [{}, {"use_protection": False}, {"token_order": "original"}]  # (bf16 is emulated, slow, on AVX2)
     real = build._state["ops"]
     for kw in cases:
         out, ran = {}, {}
