@@ -91,9 +91,10 @@ def median_interval(values: list[float], level: float = 0.95) -> tuple[float, fl
     if n < 6:
         raise ValueError(f"a median interval needs at least 6 values, got {n}: time more repeats")
     xs = sorted(values)
-    tail, k = (1 - level) / 2, 0
-    while sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n <= tail:
+    tail, k, cdf = (1 - level) / 2, 0, 1 / 2 ** n  # cdf: P(Bin(n, 1/2) <= k)
+    while cdf <= tail:
         k += 1  # P(Bin(n, 1/2) <= k - 1) <= tail: the k-th smallest value bounds the median from below
+        cdf += math.comb(n, k) / 2 ** n
     if k == 0:
         raise ValueError(f"{n} values cannot bound the median at {level:.0%}: time more repeats")
     return xs[k - 1], xs[n - k]
