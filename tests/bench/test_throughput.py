@@ -12,10 +12,14 @@ def test_unfused_config_runs_without_the_kernel(kernel, monkeypatch):
     ran = []
     real = build._state["ops"]
 
-    class Spy:  # every C++ op a forward calls, with the policy of the model at that moment
+    def request():  # the policy of the model at that moment (None: not patched, e.g. a CPU probe of resolve)
+        ctx = pagtm.context(model)
+        return None if ctx is None else ctx.kernels.request
+
+    class Spy:  # every C++ op called, with that policy
         def __getattr__(self, name):
             op = getattr(real, name)
-            return lambda *a: ran.append((pagtm.context(model).kernels.request, name)) or op(*a)
+            return lambda *a: ran.append((request(), name)) or op(*a)
 
     model = pagtm.models.create_model("dinov2_vits14", depth=4).eval()
     configs = [Config("none", 0.0), Config("pagtm", 0.5),
