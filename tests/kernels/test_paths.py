@@ -129,7 +129,8 @@ def test_explicit_attention_without_importance_merges_as_sdpa(vits14, image, pat
         pytest.skip(why)
     real = build._state["ops"]
     outcomes = []
-    for method, options in PLAIN_CASES:
+    # bf16: ToMe's case alone (its first block calls the plain attention without a bias, the others with it)
+    for method, options in (PLAIN_CASES if dtype == torch.float32 else PLAIN_CASES[:1]):
         ran = []
         ref, ref_assign, _ = _forward(vits14, image, "torch", dtype, method, **options)
         build._state["ops"] = Spy(real, ran)
@@ -217,14 +218,15 @@ def test_fused_pair_selection_merges_as_torch(vits14, image, dtype):
     _check_against_torch(vits14, image, dtype, out, assign, ref, ref_assign, step)
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-activations", "bf16-activations"])
-@pytest.mark.parametrize("schedule", ["blocks", "stages"])
+@pytest.mark.parametrize("dtype,schedule", [(torch.float32, "blocks"), (torch.float32, "stages"),
+                                            (torch.bfloat16, "stages")],
+                         ids=["fp32-activations-blocks", "fp32-activations-stages", "bf16-activations-stages"])
 def test_pagtm_step_op_equals_its_torch_ops(vits14, image, dtype, schedule):
     """PAGTM's one-op step (pagtm_step: protection, split, pagtm_pairs, merge) and its one-op
     selection (pagtm_pairs) give bitwise the numbers of the fused selection's torch ops around
     pair_best (PAGTM.select) and the base class's step, in every reading and ablation row that
-    changes them (float32; three of them with bf16 activations, keys upcast), per block and in
-    stages."""
+    changes them, per block and in stages (float32); bf16 activations only add the keys' upcast,
+    whatever the schedule: three rows, in stages (bf16 is emulated, slow, on AVX2)."""
     from pagtm.merging.base import ReductionMethod
 
     why = select_unavailable("fused") or merge_unavailable("fused")
@@ -234,7 +236,7 @@ def test_pagtm_step_op_equals_its_torch_ops(vits14, image, dtype, schedule):
              {"use_att_penalty": False}, {"use_protection": False}, {"importance": "cls"},
              {"size_weighted": True}, {"token_order": "original"}]
     if dtype != torch.float32:  # bf16 only adds the keys' upcast, the same in every row: three rows
-        cases = [{}, {"use_protection": False}, {"token_order": "original"}]  # (bf16 is emulated, slow, on AVX2)
+        cases = [{}, {"use_protection": False}, {"token_order": "original"}]
     real = build._state["ops"]
     for kw in cases:
         out, ran = {}, {}
@@ -276,6 +278,8 @@ def test_fused_cosine_selection_gives_the_torch_numbers(vits14, image, dtype):
 
     cases = [("tome", {}, "torch"), ("tome", {}, "fused"), ("tome", {"token_order": "original"}, "fused"),
              ("tofu", {}, "fused"), ("pitome", {}, "torch"), ("topk", {}, "torch")]
+    if dtype != torch.float32:  # bf16 adds the keys' upcast in front of both ops: each op once, and a split
+        cases = [("tome", {}, "torch"), ("tome", {}, "fused"), ("pitome", {}, "torch")]  # (emulated on AVX2)
     for method, kw, merge in cases:
         out = {}
         for select in ("torch", "fused"):

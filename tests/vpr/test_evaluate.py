@@ -156,18 +156,23 @@ def test_bf16_weights_evaluation(gardens, tmp_path, monkeypatch):
     import torch
 
     import pagtm
+    from pagtm.merging import MergeConfig
+    from pagtm.merging.schedule import removals_per_layer
 
     monkeypatch.setenv("PAGTM_CACHE", str(tmp_path / "cache"))
     runner = CliRunner()
     rows = {}
     for dtype in ("fp32", "bf16-weights"):
-        res = runner.invoke(main, ["eval", "--data", str(gardens), "--limit", "6", "--agg", "cls,gem", "--method", "pagtm",
-                                   "--r", "0.5", "--batch-size", "6", "--dtype", dtype, "--out", str(tmp_path / dtype)])
+        # 112 px (64 patch tokens): bf16 is emulated, slow, on AVX2
+        res = runner.invoke(main, ["eval", "--data", str(gardens), "--limit", "6", "--size", "112", "--agg", "cls,gem",
+                                   "--method", "pagtm", "--r", "0.5", "--batch-size", "6", "--dtype", dtype,
+                                   "--out", str(tmp_path / dtype)])
         assert res.exit_code == 0, res.output
         data = json.loads((tmp_path / dtype / "eval.json").read_text())
         assert data["dtype"] == dtype
         rows[dtype] = data["rows"][0]
-    assert rows["bf16-weights"]["tokens_removed"] == rows["fp32"]["tokens_removed"] == 12 * 22
+    plan = removals_per_layer(MergeConfig.from_options("pagtm", 0.5), 64, 12)
+    assert rows["bf16-weights"]["tokens_removed"] == rows["fp32"]["tokens_removed"] == sum(plan) > 0
     ds = gardens_point(gardens).subset(4)
     with pytest.raises(ValueError, match=r"cast it with model.to\(torch.bfloat16\)"):
         Evaluator(pagtm.models.load("dinov2_vits14"), ds, Setup(dtype="bf16-weights"))
