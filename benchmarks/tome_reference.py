@@ -31,7 +31,7 @@ import _timing
 import pagtm
 from pagtm.bench.flops import count_flops
 from pagtm.bench.report import environment, machine_label
-from pagtm.bench.throughput import median_interval, time_callables
+from pagtm.bench.throughput import median_interval_or_none, time_callables
 
 
 def load_tome_merge(repo: Path):
@@ -128,7 +128,7 @@ def main() -> None:
             share = _timing.share_of_ideal(sp, ideal[label])
             ratios = [a / b for a, b in zip(ref_t, t.seconds)]
             vs = statistics.median(ratios)
-            ci = median_interval(ratios) if len(ratios) >= 6 and label != "ToMe's code" else None
+            ci = median_interval_or_none(ratios) if label != "ToMe's code" else None
             rows.append({"label": label, "ideal": ideal[label], "p50_ms": 1000 * t.median, "speedup_paired": sp,
                          "share_of_ideal": share, "vs_reference": vs, "vs_reference_interval_95": ci})
             print(f"| {label} | x{ideal[label]:.3f} | {1000 * t.median:.1f} | x{sp:.3f} | "

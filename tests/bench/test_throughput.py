@@ -39,12 +39,14 @@ def test_median_interval_is_the_binomial_order_statistics():
 
     import pytest
 
-    from pagtm.bench.throughput import Timing, median_interval
+    from pagtm.bench.throughput import Timing, median_interval, median_interval_or_none
 
     assert median_interval(list(range(1, 61))) == (22, 39)  # the tabulated ranks for n = 60 at 95%
     assert median_interval(list(range(1, 7))) == (1, 6)  # n = 6: only the extremes (96.9%)
     with pytest.raises(ValueError, match="at least 6 values"):
         median_interval([1.0, 2.0, 3.0])
+    assert median_interval_or_none([1.0, 2.0, 3.0]) is None  # what tables print "-" for
+    assert median_interval_or_none(list(range(1, 7))) == (1, 6)
     # what it promises: the true median lies inside in about 95% of samples (here a skewed law)
     rng = random.Random(0)
     truth = math.log(2)  # the median of an exponential of rate 1

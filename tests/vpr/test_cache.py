@@ -219,9 +219,12 @@ def test_cache_info_and_clear(vits14, small_set, tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_compiled_backbone_gives_eager_descriptors_cached_apart(vits14, small_set, tmp_path, monkeypatch, count_encodes):
+def test_compiled_backbone_gives_eager_descriptors_cached_apart(vits14_4blocks, small_set, tmp_path, monkeypatch,
+                                                                count_encodes):
     """Setup(compile=True) really runs torch.compile'd graphs (one per configuration), gives the
-    eager descriptors in float32, and caches them apart from eager ones."""
+    eager descriptors in float32, and caches them apart from eager ones. Four blocks and one batch
+    shape (6 images) keep the inductor build short: cold, 12 blocks in batches of 4 and 2 took
+    140 s of a 2-core CPU."""
     import torch
 
     compiled = []
@@ -236,13 +239,13 @@ def test_compiled_backbone_gives_eager_descriptors_cached_apart(vits14, small_se
     ds = index_aligned(small_set / "db", small_set / "q", tolerance=1)
 
     def evaluator(compile_):
-        return Evaluator(vits14, ds, Setup(aggregators=["cls", "gem"], image_size=SIZE, batch_size=4,
+        return Evaluator(vits14_4blocks, ds, Setup(aggregators=["cls", "gem"], image_size=SIZE, batch_size=6,
                                            cache_dir=cache, compile=compile_))
 
     eager, _ = evaluator(False).descriptors("tome", 0.5, tokens_per_layer=1)
     assert not compiled
     got, _ = evaluator(True).descriptors("tome", 0.5, tokens_per_layer=1)
     assert compiled == [{"dynamic": False}] and len(count_encodes) == 2  # not read from the eager entry
-    assert "forward_features" not in vars(vits14)  # the eager method is back
+    assert "forward_features" not in vars(vits14_4blocks)  # the eager method is back
     for agg in ("cls", "gem"):
         np.testing.assert_allclose(got[agg], eager[agg], atol=1e-4)

@@ -83,13 +83,17 @@ class Config:
             merging.apply(model, self.method, self.r, kernels=self.kernels, **self.options)
 
 
+MIN_INTERVAL_VALUES = 6  # the fewest values whose extremes bound the median at 95% (96.9%)
+
+
 def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float]:
     """Distribution-free interval of the median of ``values`` [N] at confidence ``level``: the
     order statistics whose ranks the binomial(N, 1/2) puts at the tails (no assumption on the
     shape of the distribution, only that the values are independent draws)."""
     n = len(values)
-    if n < 6:
-        raise ValueError(f"a median interval needs at least 6 values, got {n}: time more repeats")
+    if n < MIN_INTERVAL_VALUES:
+        raise ValueError(f"a median interval needs at least {MIN_INTERVAL_VALUES} values, got {n}: "
+                         "time more repeats")
     xs = sorted(values)
     tail, k, cdf = (1 - level) / 2, 0, 1 / 2 ** n  # cdf: P(Bin(n, 1/2) <= k)
     while cdf <= tail:
@@ -98,6 +102,11 @@ def median_interval(values: list[float], level: float = 0.95) -> tuple[float, fl
     if k == 0:
         raise ValueError(f"{n} values cannot bound the median at {level:.0%}: time more repeats")
     return xs[k - 1], xs[n - k]
+
+
+def median_interval_or_none(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+    """:func:`median_interval`, or None for fewer than 6 values (a table prints "-" there)."""
+    return median_interval(values, level) if len(values) >= MIN_INTERVAL_VALUES else None
 
 
 @dataclass
@@ -123,8 +132,7 @@ class Timing:
     def speedup_interval(self, level: float = 0.95) -> tuple[float, float] | None:
         """Distribution-free ``level`` interval of ``speedup_adjacent`` (None without a baseline or
         with fewer than 6 repeats)."""
-        ratios = self.ratios_adjacent
-        return median_interval(ratios, level) if len(ratios) >= 6 else None
+        return median_interval_or_none(self.ratios_adjacent, level)
 
     @property
     def median(self) -> float:
