@@ -3,7 +3,14 @@ unreduced cost), paired against the unreduced model, next to the same methods at
 A speed-up below 1 at one token per block is the fixed price of the patched path (the merge
 step, proportional attention's mask, PAGTM's explicit attention) that the saved tokens must pay.
 
+The first rows split off the price of the patched block forward itself: every block through
+pagtm's block forward with nothing merged anywhere (m = 0, past the shortcut that otherwise runs
+the model's own forward until the first merge), no side outputs, no bias; with ``plain=sdpa``
+the attention is the unpatched model's SDPA, so what is left is the Python and dispatch of the
+patched path, and with the default kernels the explicit attention's gain comes in.
+
     python benchmarks/overhead.py --bf16 --keep-freed-memory --out runs/overhead_bf16
+    python benchmarks/overhead.py --batch-size 1 --repeats 60 --rs 0.5
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ import torch
 
 import _timing
 import pagtm
+from pagtm.bench.report import environment, machine_label
 from pagtm.bench.throughput import time_callables
 
 
@@ -33,9 +41,15 @@ def main() -> None:
     ap.add_argument("--out", default="runs/overhead")
     args = ap.parse_args()
     malloc = _timing.prepare(args)
+    load = _timing.uptime()
     model = _timing.load_model(args.model)
     x = torch.randn(args.batch_size, 3, args.size, args.size)
     configs: dict[str, tuple[str, dict] | None] = {"none": None}
+    first = args.methods.split(",")[0]
+    for plain in ("sdpa", "auto"):  # the block forward alone: nothing merged, no bias, no side outputs
+        kernels = {"plain": "sdpa"} if plain == "sdpa" else "auto"
+        configs[f"patched block forward, nothing merged, plain={plain}"] = \
+            (first, {"r": 0.0, "prop_attn": False, "kernels": kernels, "through_every_block": True})
     for m in args.methods.split(","):
         configs[f"{m}, 1 token per block"] = (m, {"r": 0.0, "tokens_per_layer": 1})
         if m == "pagtm":
@@ -48,7 +62,19 @@ def main() -> None:
             pagtm.remove(model)
             if cfg is not None:
                 method, opts = cfg
+                opts = dict(opts)
+                every = opts.pop("through_every_block", False)
                 pagtm.apply(model, method, **opts)
+                if every:  # each block as if a merge had happened before it (it merges nothing)
+                    ctx = pagtm.context(model)
+                    begin = ctx.begin
+
+                    def merged_begin(x, begin=begin):
+                        state = begin(x)
+                        state.merged = True
+                        return state
+
+                    ctx.begin = merged_begin
         return run
 
     def forward():
@@ -59,20 +85,25 @@ def main() -> None:
                                 prepare={k: prepare(c) for k, c in configs.items()}, baseline="none")
     pagtm.remove(model)
     precision = "bf16 autocast" if args.bf16 else "fp32"
+    env = environment()
     lines = [f"{args.model}, {args.size}x{args.size}, batch {args.batch_size}, {precision}, malloc: {malloc}, "
-             f"{args.repeats} paired repeats", "", "| Configuration | Latency ms, median | Speed-up, paired |", "|---|---|---|"]
+             f"{machine_label(env)}, {env['threads']} threads, torch {env['torch']}, {args.repeats} paired repeats; "
+             f"{load}", "", "| Configuration | Latency ms, median | Speed-up, paired | its 95% interval |",
+             "|---|---|---|---|"]
     rows = []
     for label, t in timings.items():
-        sp = t.speedup_adjacent
-        rows.append({"label": label, "latency_ms": 1000 * t.median, "speedup_paired": sp})
-        lines.append(f"| {label} | {1000 * t.median:.0f} | {'-' if sp is None else f'x{sp:.3f}'} |")
+        sp, ci = t.speedup_adjacent, t.speedup_interval()
+        rows.append({"label": label, "latency_ms": 1000 * t.median, "speedup_paired": sp, "interval_95": ci,
+                     "ratios": t.ratios_adjacent})
+        lines.append(f"| {label} | {1000 * t.median:.1f} | {'-' if sp is None else f'x{sp:.3f}'} | "
+                     f"{'-' if ci is None else f'{ci[0]:.3f}-{ci[1]:.3f}'} |")
     text = "\n".join(lines)
     print(text)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "overhead.md").write_text(text + "\n")
     (out / "overhead.json").write_text(json.dumps({"command": "python benchmarks/overhead.py " + " ".join(sys.argv[1:]),
-                                                   "rows": rows}, indent=2))
+                                                   "env": env, "uptime": load, "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":

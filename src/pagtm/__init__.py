@@ -26,6 +26,6 @@ def apply(model, method: str = "pagtm", r: float | None = 0.5, kernels=None, con
     return merging.apply(model, method, r, kernels, **options)
 
 
-__version__ = "0.23.0"
+__version__ = "0.23.1"
 __all__ = ["MergeConfig", "apply", "context", "kernels", "last_state", "merging", "models", "patched", "remove",
            "unmerge", "unmerge_to_grid", "warm_up"]
