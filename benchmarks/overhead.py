@@ -28,6 +28,20 @@ from pagtm.bench.report import environment, machine_label
 from pagtm.bench.throughput import time_callables
 
 
+def through_every_block(model: torch.nn.Module) -> None:
+    """Every block of the patched ``model`` runs pagtm's block forward, as if a merge had happened
+    before it, instead of the model's own forward until the first merge (it merges nothing at r = 0)."""
+    ctx = pagtm.context(model)
+    begin = ctx.begin
+
+    def merged_begin(x):
+        state = begin(x)
+        state.merged = True
+        return state
+
+    ctx.begin = merged_begin
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--model", default="dinov2_vits14")
@@ -46,10 +60,11 @@ def main() -> None:
     x = torch.randn(args.batch_size, 3, args.size, args.size)
     configs: dict[str, tuple[str, dict] | None] = {"none": None}
     first = args.methods.split(",")[0]
-    for plain in ("sdpa", "auto"):  # the block forward alone: nothing merged, no bias, no side outputs
-        kernels = {"plain": "sdpa"} if plain == "sdpa" else "auto"
-        configs[f"patched block forward, nothing merged, plain={plain}"] = \
-            (first, {"r": 0.0, "prop_attn": False, "kernels": kernels, "through_every_block": True})
+    every_block = set()  # labels whose blocks all run the patched forward, nothing merged, no bias, no side outputs
+    for plain, kernels in (("sdpa", {"plain": "sdpa"}), ("auto", "auto")):
+        label = f"patched block forward, nothing merged, plain={plain}"
+        configs[label] = (first, {"r": 0.0, "prop_attn": False, "kernels": kernels})
+        every_block.add(label)
     for m in args.methods.split(","):
         configs[f"{m}, 1 token per block"] = (m, {"r": 0.0, "tokens_per_layer": 1})
         if m == "pagtm":
@@ -57,24 +72,14 @@ def main() -> None:
         for r in args.rs.split(","):
             configs[f"{m}, r = {r}"] = (m, {"r": float(r)})
 
-    def prepare(cfg):
+    def prepare(label, cfg):
         def run():
             pagtm.remove(model)
             if cfg is not None:
                 method, opts = cfg
-                opts = dict(opts)
-                every = opts.pop("through_every_block", False)
                 pagtm.apply(model, method, **opts)
-                if every:  # each block as if a merge had happened before it (it merges nothing)
-                    ctx = pagtm.context(model)
-                    begin = ctx.begin
-
-                    def merged_begin(x, begin=begin):
-                        state = begin(x)
-                        state.merged = True
-                        return state
-
-                    ctx.begin = merged_begin
+                if label in every_block:
+                    through_every_block(model)
         return run
 
     def forward():
@@ -82,7 +87,7 @@ def main() -> None:
             model.forward_features(x)
 
     timings, _ = time_callables({k: forward for k in configs}, args.batch_size, repeats=args.repeats,
-                                prepare={k: prepare(c) for k, c in configs.items()}, baseline="none")
+                                prepare={k: prepare(k, c) for k, c in configs.items()}, baseline="none")
     pagtm.remove(model)
     precision = "bf16 autocast" if args.bf16 else "fp32"
     env = environment()

@@ -240,7 +240,7 @@ def test_compiled_backbone_gives_eager_descriptors_cached_apart(vits14_4blocks, 
 
     def evaluator(compile_):
         return Evaluator(vits14_4blocks, ds, Setup(aggregators=["cls", "gem"], image_size=SIZE, batch_size=6,
-                                           cache_dir=cache, compile=compile_))
+                                                   cache_dir=cache, compile=compile_))
 
     eager, _ = evaluator(False).descriptors("tome", 0.5, tokens_per_layer=1)
     assert not compiled
